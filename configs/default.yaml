@@ -1,0 +1,98 @@
+# oclplace: every key the code reads, with its unit and allowed values. Experiment files hold only deltas
+# (see configs/README.md); CLI overrides look like `ocl.lr=1e-4`. Values here are the paper's (Sec. V-F).
+
+seed: 0                      # int; seeds python, numpy and torch through utils.seed.seed_everything
+device: auto                 # auto | cpu | cuda  (auto = cuda when available)
+run_dir: runs/default        # str; resolved config, log, checkpoints and results of this run go here
+cache_dir: .cache            # str; synthetic world, BEV caches and shared pre-trained checkpoints
+num_threads: 0               # int; torch CPU threads, 0 = torch's default
+progress: true               # bool; tqdm progress bars
+
+protocol: synthetic          # synthetic | real: which environment block below the run uses
+
+bev:                         # BEVPlace++ geometry (shared/reference/bevplace.md §1); per-env keys refine it
+  range_m: 40.0              # float, m; crop |x|, |y| < range_m before voxelising
+  voxel_m: 0.4               # float, m; voxel-centroid downsampling size
+  pixel_m: 0.4               # float, m/px; image is 2*round(range/pixel)+1 pixels square (201)
+  density_cap: 10            # int; points per pixel at which the density image saturates (Eq. 3)
+  height_clip_m: 20.0        # float, m; H_max clip of the height image (Eq. 6)
+
+model:                       # BEVPlace++ (REM + ResNet-34 conv1..layer2 + NetVLAD)
+  rotations: 8               # int; REM rotations (multiples of -360/rotations degrees)
+  width: 64                  # int; channels of conv1/layer1 (layer2 = 2*width); 64 = official network
+  num_clusters: 64           # int; NetVLAD clusters; descriptor dim = num_clusters * 2 * width (8192)
+  imagenet: ''               # str; torchvision resnet34 ImageNet state dict file for the trunk ('' = random)
+
+pretrain:                    # train_offline.py: BEVPlace++ recipe on the first environment's train sequence
+  checkpoint: ''             # str; skip training and start the online protocol from this file (ours or official)
+  epochs: 8                  # int; passes over all queries, negatives re-mined from fresh descriptors each epoch
+  lr: 1.0e-4                 # float; Adam learning rate, no decay, no schedule
+  batch_tuples: 4            # int; (query, positive, negatives) tuples per optimiser step
+  negatives: 10              # int; hardest negatives per query (lazy triplet max over them)
+  pos_radius_m: 5.0          # float, m; positives closer than this (query excluded)
+  neg_radius_m: 7.0          # float, m; negatives farther than this (official code; paper text says 5)
+  margin: 0.3                # float; lazy triplet margin
+  rotate_aug: true           # bool; random rotation of every training image in [0, 360) degrees
+  kmeans_init: true          # bool; NetVLAD centroids from k-means on local features before training
+  max_queries: 0             # int; cap on queries per epoch (0 = all)
+
+ocl:                         # run_ocl.py: the online protocol (Sec. V-D)
+  stream_batch: 1            # int; frames delivered per observe() call
+  steps_per_batch: 1         # int; optimiser steps after each stream batch (once the memory can form a batch)
+  batch_size: 8              # int; training triplets per optimiser step (current + replay)
+  lr: 1.0e-4                 # float; Adam learning rate of the online updates
+  ckpt_every: 100            # int; stream frames between mid-environment checkpoints (0 = boundaries only)
+  eval_batch: 32             # int; images per forward pass when embedding test sequences
+
+memory:                      # shared by every method that stores data (Sec. IV-B, V-F)
+  size: 500                  # int; M, items in the short-term memory (M/2 query-positive pairs), per LTM unit
+  tau_min_m: 0.5             # float, m; a pair needs tau_min <= |p_q - p_p|
+  tau_pos_m: 5.0             # float, m; ... <= tau_pos (also the positive radius of mining, Eq. 14)
+  tau_neg_m: 10.0            # float, m; negatives lie beyond this (Eq. 9, negative mining)
+  negatives: 3               # int; K hardest negatives per anchor
+  margin: 0.3                # float; delta of the lazy triplet loss (Eq. 17) and of the hardness score (Eq. 11)
+  refresh_every: 200         # int; frames between re-embeddings of the stored images (feature refreshing)
+
+method:
+  name: oclplace             # str; a key of methods/__init__.py METHODS (source_only, finetune, er, ...)
+
+methods:                     # one block per method; a method reads only its own block
+  source_only: {}            # no online learning: the offline model is evaluated after every step
+  oclplace:                  # Sec. IV
+    tau_hard: 0.15           # float; hardness above which a triplet goes to the LTM (Alg. 1 line 13)
+    pca_dim: 64              # int; D', PCA dimension of the hardness computation (Eq. 7)
+    forget_every: 50         # int; frames between memory-forgetting passes (Alg. 1)
+    gamma_s: 30.0            # float, s; minimum time gap of a loop-closure positive (Eq. 15)
+    ltm_share: 0.5           # float in [0, 1]; share of each training batch drawn from the LTM
+    ltm_budget: 0            # int; global LTM budget in triplets after each environment (0 = memory.size)
+    loop_aware_mining: true  # bool; off: the positive is always the stored partner (plain pair replay)
+    memory_forgetting: true  # bool; off: the STM is a pure reservoir (no hardness pruning)
+    hardness_consolidation: true  # bool; off: the LTM is filled with uniformly drawn STM triplets and the
+                                  # budgeted pass downsamples uniformly instead of by hardness
+
+synthetic:                   # the embedded LiDAR world (datasets/synthetic); protocol order below
+  order: [roads, campus, city, garden, forest, aerial]
+  world:                     # generation settings passed to datasets.synthetic.generate_world
+    seed: 0                  # int; the world's own seed (independent of the run seed)
+    length_scale: 1.0        # float; multiplier on trajectory lengths (tests use ~0.1)
+    frame_spacing_m: 2.0     # float, m; travel between saved scans
+    azimuth_scale: 1.0       # float; fraction of each sensor's native horizontal resolution
+    workers: 2               # int; processes generating environments in parallel
+  environments:
+    roads:   {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
+    campus:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
+    city:    {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
+    garden:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
+    forest:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
+    aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0}}
+
+real:                        # the paper's datasets in their native layouts (README "Real datasets")
+  data_root: ''              # str; folder holding kitti/, nclt/, helipr/, botanic/, wildplaces/, mars/
+  order: [kitti, nclt, helipr, botanic, wildplaces, mars]
+  environments:              # loader: kitti | nclt | helipr | botanic | wildplaces | mars; path below data_root
+    kitti:      {loader: kitti,      path: kitti,      train: '00',         test: ['02', '08'],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 30.0}}
+    nclt:       {loader: nclt,       path: nclt,       train: '2013-02-23', test: ['2012-09-28', '2012-11-16'], bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
+    helipr:     {loader: helipr,     path: helipr,     train: KAIST04,      test: [KAIST06],                    bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
+    botanic:    {loader: botanic,    path: botanic,    train: '1005_00',    test: ['1006_01', '1008_03'],       bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
+    wildplaces: {loader: wildplaces, path: wildplaces, train: V-01,         test: [V-04, K-04],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 300.0}}
+    mars:       {loader: mars,       path: mars,       train: AMtown02,     test: [AMtown01],                   bev: height,  z_range_m: 200.0, aggregate: 10, subsample_m: 1.0, eval: {revisit_radius_m: 10.0, fp_radius_m: 20.0, exclusion_s: 90.0}}

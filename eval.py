@@ -1,0 +1,72 @@
+"""Loop-closure evaluation of one checkpoint on the test sequences of every environment.
+
+Protocol (metrics.py): for each query, the top-1 match by L2 descriptor distance among frames older than
+the environment's exclusion window (eval.exclusion_s); a query is a revisit when a searchable frame lies
+within eval.revisit_radius_m; accepted matches within that radius are true positives, others false
+positives (grey zone up to eval.fp_radius_m, when set, is not counted); max F1 over an exact sweep of every
+distinct top-1 distance. An environment's score is the mean over its test sequences.
+
+    python eval.py --checkpoint runs/pretrain/model.pth
+    python eval.py configs/cpu.yaml --checkpoint runs/x/model.pth --out results/eval.json
+    python eval.py --checkpoint model_best.pth.tar protocol=real real.data_root=/data   # official weights
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from datasets.base import DatasetError
+from datasets.protocol import load_environments
+from models.bevplace import load_weights
+from utils.config import ConfigError, load_config
+from utils.io import atomic_write_json, git_revision, torch_load
+from utils.runtime import build_model, evaluate_environments, resolve_device
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('config', nargs='?', default=None, help='experiment YAML (deltas on configs/default.yaml)')
+    p.add_argument('overrides', nargs='*', help='dotted overrides, e.g. synthetic.order=[roads,city]')
+    p.add_argument('--checkpoint', required=True, help="this repo's .pth or the official model_best.pth.tar")
+    p.add_argument('--out', default=None, help='results JSON (default: next to the checkpoint)')
+    return p.parse_args(argv)
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = ['| environment | max F1 | R@1 |', '|---|---|---|']
+    lines += [f'| {r["env"]} | {r["max_f1"]:.3f} | {r["recall_at_1"]:.3f} |' for r in rows]
+    mean = sum(r['max_f1'] for r in rows) / max(len(rows), 1)
+    lines.append(f'| **mean** | **{mean:.3f}** | |')
+    return '\n'.join(lines)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    cfg = load_config(args.config, args.overrides)
+    ckpt = Path(args.checkpoint)
+    if not ckpt.is_file():
+        raise ConfigError(f'{ckpt}: checkpoint not found')
+    # Our checkpoints carry their config: build the network they were trained with. Official ones are the
+    # paper network (the defaults).
+    stored = torch_load(ckpt)
+    if isinstance(stored, dict) and isinstance(stored.get('config'), dict):
+        cfg['model'] = stored['config']['model']
+    device = resolve_device(cfg)
+    model = build_model(cfg['model']).to(device)
+    print(f'{ckpt}: {load_weights(model, ckpt)}')
+
+    envs = load_environments(cfg)
+    rows = evaluate_environments(model, envs, device, cfg['ocl']['eval_batch'], cfg['progress'])
+    print(format_table(rows))
+    out = Path(args.out) if args.out else ckpt.with_name(ckpt.stem + '_eval.json')
+    atomic_write_json(out, {'checkpoint': str(ckpt), 'protocol': cfg['protocol'], 'model': cfg['model'],
+                            'git': git_revision(), 'environments': rows})
+    print(f'wrote {out}')
+
+
+if __name__ == '__main__':
+    try:
+        main()
+    except (ConfigError, DatasetError, ValueError) as e:
+        sys.exit(f'error: {e}')

@@ -1,0 +1,198 @@
+"""Offline pre-training of BEVPlace++ on the first environment's training sequence (the paper's KITTI 00 step).
+
+The BEVPlace++ recipe (shared/reference/bevplace.md §3): positives closer than pretrain.pos_radius_m,
+negatives farther than pretrain.neg_radius_m; each epoch re-embeds every training frame (randomly rotated)
+and takes, per query, one random positive and the pretrain.negatives nearest negatives in descriptor space;
+lazy triplet loss; Adam; random rotation of every training image. Model selection: the last epoch (no test
+data is used for selection; the per-epoch test F1 is logged for information only).
+
+    python train_offline.py                                  # synthetic world, environment 'roads'
+    python train_offline.py configs/cpu.yaml                 # the CPU preset
+    python train_offline.py --dataset kitti --root /data/kitti/odometry   # real KITTI 00
+    python train_offline.py configs/cpu.yaml --resume        # continue a killed run
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from datasets.base import DatasetError
+from datasets.protocol import environment_names, load_environments
+from models.bev import to_network_input
+from models.bevplace import init_netvlad_kmeans, load_torchvision_resnet34, load_weights
+from models.losses import lazy_triplet_loss
+from utils.config import ConfigError, load_config
+from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
+from utils.runtime import build_model, evaluate_environments, resolve_device, start_run
+from utils.seed import rng_state, seed_everything, set_rng_state
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('config', nargs='?', default=None, help='experiment YAML (deltas on configs/default.yaml)')
+    p.add_argument('overrides', nargs='*', help='dotted overrides, e.g. pretrain.epochs=4')
+    p.add_argument('--dataset', choices=['synthetic', 'kitti'], default=None,
+                   help='synthetic: first synthetic environment (default); kitti: real KITTI odometry')
+    p.add_argument('--root', default=None, help='KITTI odometry folder holding sequences/ and poses/')
+    p.add_argument('--seq', default=None, help="KITTI training sequence (default '00')")
+    p.add_argument('--init', default=None, help='start from this checkpoint (ours or official model_best.pth.tar)')
+    p.add_argument('--resume', action='store_true', help='continue from <run_dir>/checkpoint.pth')
+    return p.parse_args(argv)
+
+
+def random_rotate(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Rotate each image (B, C, H, W) by its own random angle in [0, 360) about the centre (bilinear)."""
+    theta = torch.rand(x.shape[0], generator=gen) * 2 * math.pi
+    c, s = torch.cos(theta), torch.sin(theta)
+    zero = torch.zeros_like(c)
+    mat = torch.stack([torch.stack([c, -s, zero], 1), torch.stack([s, c, zero], 1)], 1).to(x)
+    grid = F.affine_grid(mat, list(x.shape), align_corners=False)
+    return F.grid_sample(x, grid, mode='bilinear', padding_mode='zeros', align_corners=False)
+
+
+@torch.no_grad()
+def embed_rotated(model, images: np.ndarray, gen: torch.Generator | None, device, batch: int = 64) -> np.ndarray:
+    """Descriptors (N, D) of uint8 images (N, S, S), each randomly rotated first when gen is given."""
+    model.eval()
+    out = []
+    for s in range(0, len(images), batch):
+        x = to_network_input(np.asarray(images[s:s + batch]))
+        out.append(model((random_rotate(x, gen) if gen is not None else x).to(device)).cpu().numpy())
+    return np.concatenate(out)
+
+
+def mine_tuples(desc: np.ndarray, positions: np.ndarray, pos_r: float, neg_r: float, k: int,
+                rng: np.random.Generator, chunk: int = 1024) -> list[tuple[int, int, np.ndarray]]:
+    """(query, random positive, k hardest negatives) for every frame that has a positive and k negatives.
+
+    desc (N, D) unit descriptors, positions (N, 3) m. Rows are processed `chunk` at a time so memory stays
+    O(chunk * N) for long sequences.
+    """
+    z, p = torch.from_numpy(desc), torch.from_numpy(positions)
+    tuples = []
+    for s in range(0, len(p), chunk):
+        d_geo = torch.cdist(p[s:s + chunk], p)                        # (c, N) m
+        d_feat = torch.cdist(z[s:s + chunk], z)                       # (c, N)
+        d_feat[d_geo <= neg_r] = float('inf')                         # only true negatives compete
+        n_valid = torch.isfinite(d_feat).sum(1)
+        hard = torch.topk(d_feat, min(k, d_feat.shape[1]), dim=1, largest=False).indices.numpy()
+        is_pos = (d_geo < pos_r).numpy()
+        for r in range(len(is_pos)):
+            q = s + r
+            is_pos[r, q] = False
+            pos = np.flatnonzero(is_pos[r])
+            if len(pos) and n_valid[r] >= k:
+                tuples.append((q, int(rng.choice(pos)), hard[r]))
+    return tuples
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    overrides = list(args.overrides)
+    if args.dataset == 'kitti':
+        if not args.root:
+            raise ConfigError('--dataset kitti needs --root DIR (the folder holding sequences/ and poses/)')
+        root = Path(args.root).resolve()
+        overrides += ['protocol=real', f'real.data_root={root.parent}', f'real.environments.kitti.path={root.name}',
+                      'real.order=[kitti]']
+        if args.seq:
+            overrides.append(f"real.environments.kitti.train='{args.seq}'")
+    cfg = load_config(args.config, overrides)
+    if args.init:
+        cfg['pretrain']['checkpoint'] = args.init
+    pc = cfg['pretrain']
+
+    # ==== run folder, seed, device ====
+    run_dir = start_run(cfg, 'train_offline.py')
+    rng = seed_everything(cfg['seed'])
+    gen = torch.Generator().manual_seed(cfg['seed'])
+    device = resolve_device(cfg)
+
+    # ==== data: the first environment of the protocol ====
+    env = load_environments(cfg, names=environment_names(cfg)[:1])[0]
+    images, positions = env.train.images, env.train.positions
+    print(f'environment {env.name}: {len(images)} training frames {images.shape[1:]}, '
+          f'{len(env.tests)} test sequences')
+
+    # ==== model and optimiser ====
+    model = build_model(cfg['model']).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=pc['lr'])
+    ckpt_path, start_epoch = run_dir / 'checkpoint.pth', 0
+    if args.resume and ckpt_path.is_file():
+        ck = torch_load(ckpt_path)
+        model.load_state_dict(ck['model'])
+        opt.load_state_dict(ck['optimizer'])
+        set_rng_state(rng, ck['rng'])
+        gen.set_state(ck['torch_gen'])
+        start_epoch = ck['epoch'] + 1
+        print(f'resumed from {ckpt_path} after epoch {ck["epoch"]}')
+    elif args.resume:
+        print(f'--resume: no {ckpt_path}, starting fresh')
+    if start_epoch == 0:
+        if pc['checkpoint']:
+            print(f'init: {load_weights(model, pc["checkpoint"])}')
+        else:
+            if cfg['model']['imagenet']:
+                load_torchvision_resnet34(model, cfg['model']['imagenet'])
+            if pc['kmeans_init']:
+                pick = rng.choice(len(images), size=min(400, len(images)), replace=False)
+                init_netvlad_kmeans(model, to_network_input(np.asarray(images[np.sort(pick)])).to(device),
+                                    generator=gen)
+
+    # ==== epochs: re-mine, then one pass over the tuples ====
+    history = []
+    for epoch in range(start_epoch, pc['epochs']):
+        # descriptors of randomly rotated copies: mining sees the same augmentation as training
+        desc = embed_rotated(model, images, gen if pc['rotate_aug'] else None, device)
+        tuples = mine_tuples(desc, positions, pc['pos_radius_m'], pc['neg_radius_m'], pc['negatives'], rng)
+        order = rng.permutation(len(tuples))
+        if pc['max_queries']:
+            order = order[:pc['max_queries']]
+        model.train()
+        losses = []
+        bar = tqdm(range(0, len(order), pc['batch_tuples']), desc=f'epoch {epoch}', unit='step',
+                   disable=not cfg['progress'], leave=False)
+        for s in bar:
+            batch = [tuples[i] for i in order[s:s + pc['batch_tuples']]]
+            idx = np.concatenate([[q, p, *n] for q, p, n in batch])  # (B*(2+K),) query, positive, negatives
+            x = to_network_input(np.asarray(images[idx]))
+            if pc['rotate_aug']:
+                x = random_rotate(x, gen)
+            z = model(x.to(device)).view(len(batch), 2 + pc['negatives'], -1)  # (B, 2+K, D)
+            loss = lazy_triplet_loss(z[:, 0], z[:, 1], z[:, 2:], margin=pc['margin'])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+            bar.set_postfix(loss=f'{np.mean(losses):.4f}')
+        rows = evaluate_environments(model, [env], device, cfg['ocl']['eval_batch'])
+        rec = {'epoch': epoch, 'loss': float(np.mean(losses)) if losses else float('nan'), 'tuples': len(tuples),
+               'test_max_f1': rows[0]['max_f1'], 'test_recall_at_1': rows[0]['recall_at_1']}
+        history.append(rec)
+        print(f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  tuples {len(tuples)}  '
+              f'{env.name} test max-F1 {rec["test_max_f1"]:.3f}  R@1 {rec["test_recall_at_1"]:.3f}')
+        atomic_torch_save(ckpt_path, {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'epoch': epoch,
+                                      'config': cfg, 'git': git_revision(), 'rng': rng_state(rng),
+                                      'torch_gen': gen.get_state()})
+
+    # ==== records ====
+    atomic_torch_save(run_dir / 'model.pth', {'model': model.state_dict(), 'config': cfg, 'git': git_revision(),
+                                              'epoch': pc['epochs'] - 1})
+    atomic_write_json(run_dir / 'results.json', {'script': 'train_offline.py', 'env': env.name,
+                                                 'epochs': history, 'git': git_revision()})
+    (run_dir / 'done').write_text('ok\n')
+    print(f'saved {run_dir / "model.pth"}')
+
+
+if __name__ == '__main__':
+    try:
+        main()
+    except (ConfigError, DatasetError) as e:
+        sys.exit(f'error: {e}')

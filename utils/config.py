@@ -1,0 +1,165 @@
+"""Strict YAML configuration: configs/default.yaml is the schema, experiment files and CLI overrides are deltas.
+
+    cfg = load_config('configs/demo.yaml', ['ocl.lr=1e-4', 'method.name=er'])
+
+Rules (nanoGPT's strict configurator, without exec):
+- configs/default.yaml lists every key the code reads. A delta may only set keys that exist there.
+- A delta file may start with `_base_: other.yaml` (or a list); bases are merged first, paths are relative
+  to the file that names them.
+- Types must match the default: int for int, int or float for float, bool for bool, str for str, list for
+  list, mapping for mapping. A default of null marks an optional value: null, a number or a string.
+- CLI overrides are `dotted.key=value`, the value parsed as YAML (`1e-4`, `true`, `[a, b]`).
+Any violation raises ConfigError with one line naming the file (or `command line`) and the dotted key.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_PATH = REPO / 'configs' / 'default.yaml'
+
+
+class ConfigError(ValueError):
+    """A config file or override is invalid; the message names the file and the key."""
+
+
+def _read_yaml(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f'{path}: config file not found')
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        mark = getattr(e, 'problem_mark', None)
+        where = f' line {mark.line + 1}' if mark is not None else ''
+        raise ConfigError(f'{path}{where}: invalid YAML ({getattr(e, "problem", e)})') from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f'{path}: top level must be a mapping of keys')
+    return data
+
+
+def _check_type(default: Any, value: Any, key: str, source: str) -> Any:
+    def bad(kind: str) -> ConfigError:
+        return ConfigError(f'{source}: key {key!r} must be {kind}, got {value!r}')
+
+    if default is None:
+        if value is None or isinstance(value, (int, float, str)) and not isinstance(value, bool):
+            return value
+        raise bad('null, a number or a string')
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise bad('true or false')
+    elif isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad('an integer')
+    elif isinstance(default, float):
+        if isinstance(value, str):  # YAML 1.1 reads `1e-4` (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise bad('a number') from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad('a number')
+        return float(value)
+    elif isinstance(default, str):
+        if not isinstance(value, str):
+            raise bad('a string')
+    elif isinstance(default, list):
+        if not isinstance(value, list):
+            raise bad('a list')
+    elif isinstance(default, dict):
+        if not isinstance(value, dict):
+            raise bad('a mapping')
+    return value
+
+
+def merge(base: dict, delta: dict, source: str, prefix: str = '') -> dict:
+    """Return base updated by delta; every key of delta must exist in base with a matching type."""
+    out = copy.deepcopy(base)
+    for k, v in delta.items():
+        key = f'{prefix}{k}'
+        if k not in base:
+            valid = ', '.join(sorted(base)) or '(none)'
+            raise ConfigError(f'{source}: unknown key {key!r} (valid here: {valid})')
+        v = _check_type(base[k], v, key, source)
+        out[k] = merge(base[k], v, source, key + '.') if isinstance(base[k], dict) else v
+    return out
+
+
+def _apply_file(cfg: dict, path: Path, seen: tuple = ()) -> dict:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f'{path}: _base_ cycle')
+    data = _read_yaml(path)
+    bases = data.pop('_base_', [])
+    for b in [bases] if isinstance(bases, str) else bases:
+        cfg = _apply_file(cfg, path.parent / b, seen + (path,))
+    return merge(cfg, data, str(path))
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    if '=' not in item:
+        raise ConfigError(f'command line: override {item!r} must look like key.sub=value')
+    key, raw = item.split('=', 1)
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ''
+    except yaml.YAMLError:
+        value = raw
+    return key.strip().split('.'), value
+
+
+# Keys whose value must be one of a few words; '*' matches any key at that level.
+CHOICES = {
+    'device': ('auto', 'cpu', 'cuda'),
+    'protocol': ('synthetic', 'real'),
+    'synthetic.environments.*.bev': ('density', 'height'),
+    'real.environments.*.bev': ('density', 'height'),
+    'real.environments.*.loader': ('kitti', 'nclt', 'helipr', 'botanic', 'wildplaces', 'mars'),
+}
+
+
+def _check_choices(cfg: dict) -> None:
+    for pattern, allowed in CHOICES.items():
+        nodes = [('', cfg)]
+        *parents, leaf = pattern.split('.')
+        for part in parents:
+            nodes = [(f'{p}{k}.', v) for p, n in nodes for k, v in n.items() if part in ('*', k)]
+        for p, n in nodes:
+            if n.get(leaf) not in allowed:
+                raise ConfigError(f'key {p + leaf!r} must be one of {", ".join(allowed)}, got {n.get(leaf)!r}')
+    for name in ('synthetic', 'real'):
+        for env in cfg[name]['order']:
+            if env not in cfg[name]['environments']:
+                raise ConfigError(f'key {name}.order names {env!r}, which is not in {name}.environments')
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> dict:
+    """default.yaml, then the delta file chain, then dotted overrides; all strictly validated."""
+    cfg = _read_yaml(DEFAULT_PATH)
+    if path:
+        cfg = _apply_file(cfg, Path(path))
+    for item in overrides:
+        keys, value = parse_override(item)
+        delta: Any = value
+        for k in reversed(keys):
+            delta = {k: delta}
+        cfg = merge(cfg, delta, 'command line')
+    _check_choices(cfg)
+    return cfg
+
+
+def save_config(cfg: dict, path: Path) -> None:
+    from utils.io import atomic_write_text
+    atomic_write_text(path, yaml.safe_dump(cfg, sort_keys=False))
+
+
+def config_hash(cfg: dict, n: int = 8) -> str:
+    """Short stable hash of a (sub-)config, used to key caches and run directories."""
+    return hashlib.sha1(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:n]

@@ -1,0 +1,88 @@
+"""What the three entry scripts share: run folder + log, device, model construction, embedding, evaluation."""
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import metrics
+from models.bev import to_network_input
+from models.bevplace import BEVPlace
+from utils.config import save_config
+from utils.io import git_revision
+
+
+class Tee:
+    """Mirror stdout/stderr into <run_dir>/log.txt (appending, so a resumed run keeps its history)."""
+
+    def __init__(self, path: Path, stream):
+        self.file, self.stream = open(path, 'a', buffering=1), stream
+
+    def write(self, text: str) -> int:
+        self.file.write(text)
+        return self.stream.write(text)
+
+    def flush(self) -> None:
+        self.file.flush()
+        self.stream.flush()
+
+    def isatty(self) -> bool:
+        return self.stream.isatty()
+
+
+def start_run(cfg: dict, script: str) -> Path:
+    """Create the run folder, tee the log, save the resolved config and print what runs where."""
+    run_dir = Path(cfg['run_dir'])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    sys.stdout = Tee(run_dir / 'log.txt', sys.stdout)
+    save_config(cfg, run_dir / 'config.yaml')
+    if cfg['num_threads'] > 0:
+        torch.set_num_threads(cfg['num_threads'])
+    print(f'[{time.strftime("%Y-%m-%d %H:%M:%S")}] {script} git={git_revision()} python={platform.python_version()}'
+          f' torch={torch.__version__} numpy={np.__version__} threads={torch.get_num_threads()} run_dir={run_dir}')
+    return run_dir
+
+
+def resolve_device(cfg: dict) -> torch.device:
+    if cfg['device'] == 'cuda' and not torch.cuda.is_available():
+        raise SystemExit('error: device=cuda but CUDA is not available (use device=auto or device=cpu)')
+    return torch.device('cuda' if cfg['device'] != 'cpu' and torch.cuda.is_available() else 'cpu')
+
+
+def build_model(model_cfg: dict) -> BEVPlace:
+    return BEVPlace(rotations=model_cfg['rotations'], width=model_cfg['width'],
+                    num_clusters=model_cfg['num_clusters'])
+
+
+@torch.no_grad()
+def embed_images(model: torch.nn.Module, images: np.ndarray, device: torch.device, batch: int = 32,
+                 progress: bool = False, desc: str = 'embed') -> np.ndarray:
+    """Global descriptors (N, D) float32 of uint8 BEV images (N, S, S), in eval mode, `batch` at a time."""
+    was_training = model.training
+    model.eval()
+    out = []
+    for s in tqdm(range(0, len(images), batch), desc=desc, disable=not progress, leave=False, unit='batch'):
+        x = to_network_input(np.asarray(images[s:s + batch])).to(device)
+        out.append(model(x).float().cpu().numpy())
+    model.train(was_training)
+    dim = model.pooling.centroids.numel()
+    return np.concatenate(out) if out else np.zeros((0, dim), np.float32)
+
+
+def evaluate_environments(model, envs, device, batch: int, progress: bool = False) -> list[dict]:
+    """Loop-closure results per environment: mean max-F1 / R@1 over its test sequences, plus each one."""
+    rows = []
+    for env in envs:
+        per_seq = []
+        for seq in env.tests:
+            desc = embed_images(model, seq.images, device, batch, progress, desc=f'eval {env.name}')
+            res = metrics.evaluate_sequence(desc, seq.positions, seq.times, **env.eval)
+            per_seq.append({'sequence': seq.name, **res})
+        rows.append({'env': env.name, 'max_f1': float(np.mean([r['max_f1'] for r in per_seq])),
+                     'recall_at_1': float(np.mean([r['recall_at_1'] for r in per_seq])), 'sequences': per_seq})
+    return rows
