@@ -1,0 +1,14 @@
+# CPU preset: the same code path as the paper network, scaled so a 2-core laptop runs the whole protocol.
+# 65x65 images (±40 m at 1.25 m/px), 4 REM rotations, a quarter of the channels (conv1/layer1 16,
+# layer2 32), 16 NetVLAD clusters -> 512-D descriptors (paper: 201x201, 8 rotations, 8192-D).
+bev:
+  pixel_m: 1.25
+model:
+  rotations: 4
+  width: 16
+  num_clusters: 16
+pretrain:
+  epochs: 6
+synthetic:
+  world:
+    azimuth_scale: 0.25      # a quarter of the native horizontal resolution: 4x fewer rays per scan

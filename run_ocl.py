@@ -1,0 +1,160 @@
+"""The online continual-learning protocol (paper Sec. V-D): offline model -> one environment after another.
+
+For each environment after the first, its training sequence arrives as a stream (each scan once, in time
+order, nothing from the future); the method observes stream batches and learns online. Before the first
+stream and after each one, every environment's test sequences are evaluated, giving the F1 matrix
+F1[i][j] (after step i, on environment j; row 0 = the offline model). Results: <run_dir>/results.json with
+the matrix, mF1 (Eq. 21) and forgetting F (Eq. 22), then a `done` marker.
+
+    python run_ocl.py                                        # paper settings, synthetic world, OCLPlace
+    python run_ocl.py configs/cpu.yaml method.name=er        # CPU preset, experience replay
+    python run_ocl.py configs/cpu.yaml --resume              # continue a killed run where it stopped
+    python run_ocl.py protocol=real real.data_root=/data     # the paper's six datasets
+
+The offline model is pretrain.checkpoint when set; otherwise train_offline.py runs once (same config and
+seed) into <cache_dir>/pretrained/<hash>/ and every method and run with those settings reuses it.
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+import metrics
+from datasets.base import DatasetError
+from datasets.protocol import environment_names, load_environments
+from datasets.stream import Stream
+from methods import get_method
+from models.bevplace import load_weights
+from utils.config import ConfigError, config_hash, load_config, split_args
+from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
+from utils.runtime import build_model, evaluate_environments, resolve_device, start_run
+from utils.seed import rng_state, seed_everything, set_rng_state
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value',
+                   help='delta YAML files (applied in order on configs/default.yaml), then dotted overrides, '
+                        'e.g. method.name=er memory.size=200 seed=1')
+    p.add_argument('--resume', action='store_true', help='continue from <run_dir>/checkpoints/last.pth')
+    return p.parse_args(argv)
+
+
+def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> Path:
+    """The offline model for this config: pretrain.checkpoint, or a shared one trained on first use."""
+    if cfg['pretrain']['checkpoint']:
+        return Path(cfg['pretrain']['checkpoint'])
+    block = cfg[cfg['protocol']]
+    first = environment_names(cfg)[0]
+    key = config_hash({'protocol': cfg['protocol'], 'env': first, 'env_cfg': block['environments'][first],
+                       'data': block.get('world', block.get('data_root')), 'bev': cfg['bev'],
+                       'model': cfg['model'], 'pretrain': cfg['pretrain'], 'seed': cfg['seed']})
+    out = Path(cfg['cache_dir']) / 'pretrained' / key
+    if not (out / 'done').is_file():
+        print(f'no offline model for these settings yet: running train_offline.py into {out}')
+        cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), *files, *overrides,
+               f'run_dir={out}', f'progress={str(cfg["progress"]).lower()}']
+        if subprocess.run(cmd).returncode != 0:
+            raise SystemExit(f'error: offline training failed (log: {out / "log.txt"})')
+    return out / 'model.pth'
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    files, overrides = split_args(args.args)
+    cfg = load_config(files, overrides)
+
+    # ==== run folder, seed, device ====
+    run_dir = start_run(cfg, 'run_ocl.py')
+    if (run_dir / 'done').is_file():
+        print(f'{run_dir} is finished already (delete its done file to run again)')
+        return
+    rng = seed_everything(cfg['seed'])
+    device = resolve_device(cfg)
+    t_start = time.time()
+
+    # ==== data: every environment, BEV caches built on first use ====
+    envs = load_environments(cfg)
+    names = [e.name for e in envs]
+    print('environments: ' + ', '.join(f'{e.name} ({len(e.train)} stream, '
+                                       f'{"+".join(str(len(s)) for s in e.tests)} test)' for e in envs))
+
+    # ==== model (offline pre-trained) and method ====
+    model = build_model(cfg['model']).to(device)
+    ckpt = pretrained_checkpoint(cfg, files, overrides)
+    print(f'offline model {ckpt}: {load_weights(model, ckpt)}')
+    method = get_method(cfg['method']['name'])(model, cfg, envs[0].train.images.shape[1:], device, rng)
+
+    # ==== resume ====
+    ckpt_dir = run_dir / 'checkpoints'
+    progress = {'env': 1, 'pos': 0, 'f1': [], 'r1': [], 'rows': [], 'elapsed_s': 0.0}
+    if args.resume and (ckpt_dir / 'last.pth').is_file():
+        state = torch_load(ckpt_dir / 'last.pth')
+        method.load_state_dict(state['method'])
+        set_rng_state(rng, state['rng'])
+        progress = state['progress']
+        t_start = time.time() - progress['elapsed_s']  # time_s counts the killed run's time too
+        print(f'resumed at environment {progress["env"]} frame {progress["pos"]}')
+
+    def save(name: str) -> None:
+        progress['elapsed_s'] = time.time() - t_start
+        atomic_torch_save(ckpt_dir / name, {'method': method.state_dict(), 'rng': rng_state(rng),
+                                            'progress': progress, 'config': cfg, 'git': git_revision()})
+
+    def evaluate(step: int) -> None:
+        rows = evaluate_environments(method.model, envs, device, cfg['ocl']['eval_batch'])
+        progress['f1'].append([r['max_f1'] for r in rows])
+        progress['r1'].append([r['recall_at_1'] for r in rows])
+        progress['rows'].append(rows)
+        print(f'after step {step} ({names[step]}): F1 ' +
+              ' '.join(f'{n}={v:.3f}' for n, v in zip(names, progress['f1'][-1])))
+
+    if not progress['f1']:
+        evaluate(0)
+        save('last.pth')
+
+    # ==== the online stream, environment after environment ====
+    for e in range(progress['env'], len(envs)):
+        if progress['pos'] == 0:
+            method.begin_env(e)
+        stream = Stream(envs[e].train, env=e, start=progress['pos'])
+        bar = tqdm(total=len(stream), initial=stream.next_index, desc=f'{cfg["method"]["name"]} {names[e]}',
+                   unit='scan', disable=not cfg['progress'])
+        every = cfg['ocl']['ckpt_every']
+        while frames := stream.take(cfg['ocl']['stream_batch']):
+            logs = method.observe(frames)
+            bar.update(len(frames))
+            bar.set_postfix(mem=len(method.stm), **{k: f'{v:.3f}' for k, v in logs.items()})
+            progress['pos'] = stream.next_index
+            if every and stream.next_index // every > (stream.next_index - len(frames)) // every:
+                save('last.pth')
+        bar.close()
+        method.end_env(e)
+        evaluate(e)
+        progress['env'], progress['pos'] = e + 1, 0
+        save(f'env{e}.pth')
+        save('last.pth')
+
+    # ==== records ====
+    f1 = np.asarray(progress['f1'])
+    results = {'method': cfg['method']['name'], 'seed': cfg['seed'], 'protocol': cfg['protocol'],
+               'memory_size': cfg['memory']['size'], 'envs': names, 'f1': f1.tolist(), 'recall_at_1': progress['r1'],
+               'mf1': metrics.mean_f1(f1), 'forgetting': metrics.forgetting(f1), 'git': git_revision(),
+               'time_s': time.time() - t_start, 'evaluations': progress['rows'], 'config': cfg}
+    atomic_write_json(run_dir / 'results.json', results)
+    (run_dir / 'done').write_text('ok\n')
+    print(f'mF1 {100 * results["mf1"]:.2f}%  F {100 * results["forgetting"]:.2f}%  ({results["time_s"]:.0f} s)'
+          f'  -> {run_dir / "results.json"}')
+
+
+if __name__ == '__main__':
+    try:
+        main()
+    except (ConfigError, DatasetError, KeyError) as e:
+        sys.exit(f'error: {e}')
