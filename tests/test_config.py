@@ -1,0 +1,61 @@
+"""Strict config loading: deltas, bases, overrides, types, choices and one-line errors."""
+import pytest
+import yaml
+
+from utils.config import ConfigError, load_config, save_config, split_args
+
+
+def test_defaults_load_and_are_typed():
+    cfg = load_config()
+    assert cfg['memory']['size'] == 500 and isinstance(cfg['ocl']['lr'], float)
+    assert cfg['synthetic']['order'][0] == 'roads'
+
+
+def test_delta_file_with_base_chain_and_overrides(tmp_path):
+    (tmp_path / 'preset.yaml').write_text('model: {width: 16}\nmemory: {size: 100}\n')
+    (tmp_path / 'exp.yaml').write_text('_base_: preset.yaml\nmemory: {size: 200}\n')
+    cfg = load_config([tmp_path / 'exp.yaml'], ['ocl.lr=1e-3', 'method.name=er', 'synthetic.order=[roads, city]'])
+    assert cfg['model']['width'] == 16 and cfg['memory']['size'] == 200
+    assert cfg['ocl']['lr'] == pytest.approx(1e-3) and cfg['method']['name'] == 'er'
+    assert cfg['synthetic']['order'] == ['roads', 'city']
+    assert cfg['model']['rotations'] == 8  # untouched keys keep their default
+
+
+@pytest.mark.parametrize('override, words', [
+    ('ocl.lrr=1', ["unknown key 'ocl.lrr'", 'lr']),
+    ('ocl.lr=fast', ["'ocl.lr'", 'number']),
+    ('seed=1.5', ["'seed'", 'integer']),
+    ('progress=1', ["'progress'", 'true or false']),
+    ('device=gpu', ["'device'", 'auto, cpu, cuda']),
+    ('synthetic.environments.aerial.bev=hight', ['density, height']),
+    ('synthetic.order=[roads, moon]', ["'moon'"]),
+    ('nonsense', ['key.sub=value']),
+])
+def test_bad_overrides_are_one_line_errors(override, words):
+    with pytest.raises(ConfigError) as e:
+        load_config(None, [override])
+    msg = str(e.value)
+    assert '\n' not in msg and all(w in msg for w in words), msg
+
+
+def test_bad_files_name_the_file_and_line(tmp_path):
+    with pytest.raises(ConfigError, match='missing.yaml: config file not found'):
+        load_config([tmp_path / 'missing.yaml'])
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('memory:\n  size: 100\n  tau_pos_m: [1, 2\n')
+    with pytest.raises(ConfigError, match=r'bad\.yaml line \d+'):
+        load_config([bad])
+    typo = tmp_path / 'typo.yaml'
+    typo.write_text('memory: {sise: 100}\n')
+    with pytest.raises(ConfigError, match=r"typo\.yaml: unknown key 'memory.sise'"):
+        load_config([typo])
+
+
+def test_split_args_and_saved_config_round_trip(tmp_path):
+    files, overrides = split_args(['configs/cpu.yaml', 'seed=3', 'x.yaml'])
+    assert files == ['configs/cpu.yaml', 'x.yaml'] and overrides == ['seed=3']
+    cfg = load_config(['configs/cpu.yaml'], ['seed=3'])
+    save_config(cfg, tmp_path / 'config.yaml')
+    assert yaml.safe_load((tmp_path / 'config.yaml').read_text()) == cfg
+    # A saved resolved config is itself a valid delta file and reproduces the same config.
+    assert load_config([tmp_path / 'config.yaml']) == cfg
