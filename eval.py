@@ -19,15 +19,15 @@ from pathlib import Path
 from datasets.base import DatasetError
 from datasets.protocol import load_environments
 from models.bevplace import load_weights
-from utils.config import ConfigError, load_config
+from utils.config import ConfigError, load_config, split_args
 from utils.io import atomic_write_json, git_revision, torch_load
 from utils.runtime import build_model, evaluate_environments, resolve_device
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    p.add_argument('config', nargs='?', default=None, help='experiment YAML (deltas on configs/default.yaml)')
-    p.add_argument('overrides', nargs='*', help='dotted overrides, e.g. synthetic.order=[roads,city]')
+    p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value',
+                   help='delta YAML files (applied in order on configs/default.yaml), then dotted overrides, e.g. synthetic.order=[roads,city]')
     p.add_argument('--checkpoint', required=True, help="this repo's .pth or the official model_best.pth.tar")
     p.add_argument('--out', default=None, help='results JSON (default: next to the checkpoint)')
     return p.parse_args(argv)
@@ -43,7 +43,8 @@ def format_table(rows: list[dict]) -> str:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
-    cfg = load_config(args.config, args.overrides)
+    files, overrides = split_args(args.args)
+    cfg = load_config(files, overrides)
     ckpt = Path(args.checkpoint)
     if not ckpt.is_file():
         raise ConfigError(f'{ckpt}: checkpoint not found')

@@ -28,7 +28,7 @@ from datasets.protocol import environment_names, load_environments
 from models.bev import to_network_input
 from models.bevplace import init_netvlad_kmeans, load_torchvision_resnet34, load_weights
 from models.losses import lazy_triplet_loss
-from utils.config import ConfigError, load_config
+from utils.config import ConfigError, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
 from utils.runtime import build_model, evaluate_environments, resolve_device, start_run
 from utils.seed import rng_state, seed_everything, set_rng_state
@@ -36,8 +36,8 @@ from utils.seed import rng_state, seed_everything, set_rng_state
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    p.add_argument('config', nargs='?', default=None, help='experiment YAML (deltas on configs/default.yaml)')
-    p.add_argument('overrides', nargs='*', help='dotted overrides, e.g. pretrain.epochs=4')
+    p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value',
+                   help='delta YAML files (applied in order on configs/default.yaml), then dotted overrides, e.g. pretrain.epochs=4')
     p.add_argument('--dataset', choices=['synthetic', 'kitti'], default=None,
                    help='synthetic: first synthetic environment (default); kitti: real KITTI odometry')
     p.add_argument('--root', default=None, help='KITTI odometry folder holding sequences/ and poses/')
@@ -95,7 +95,7 @@ def mine_tuples(desc: np.ndarray, positions: np.ndarray, pos_r: float, neg_r: fl
 
 def main(argv=None) -> None:
     args = parse_args(argv)
-    overrides = list(args.overrides)
+    files, overrides = split_args(args.args)
     if args.dataset == 'kitti':
         if not args.root:
             raise ConfigError('--dataset kitti needs --root DIR (the folder holding sequences/ and poses/)')
@@ -104,7 +104,7 @@ def main(argv=None) -> None:
                       'real.order=[kitti]']
         if args.seq:
             overrides.append(f"real.environments.kitti.train='{args.seq}'")
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(files, overrides)
     if args.init:
         cfg['pretrain']['checkpoint'] = args.init
     pc = cfg['pretrain']

@@ -1,9 +1,10 @@
 """Strict YAML configuration: configs/default.yaml is the schema, experiment files and CLI overrides are deltas.
 
-    cfg = load_config('configs/demo.yaml', ['ocl.lr=1e-4', 'method.name=er'])
+    cfg = load_config(['configs/cpu.yaml', 'configs/table2/er_m100.yaml'], ['ocl.lr=1e-4', 'seed=1'])
 
 Rules (nanoGPT's strict configurator, without exec):
 - configs/default.yaml lists every key the code reads. A delta may only set keys that exist there.
+- Several delta files apply in order (a preset first, then an experiment).
 - A delta file may start with `_base_: other.yaml` (or a list); bases are merged first, paths are relative
   to the file that names them.
 - Types must match the default: int for int, int or float for float, bool for bool, str for str, list for
@@ -140,10 +141,15 @@ def _check_choices(cfg: dict) -> None:
                 raise ConfigError(f'key {name}.order names {env!r}, which is not in {name}.environments')
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> dict:
-    """default.yaml, then the delta file chain, then dotted overrides; all strictly validated."""
+def split_args(items: list[str]) -> tuple[list[str], list[str]]:
+    """Command-line words -> (config files, dotted overrides): a word with '=' is an override."""
+    return [i for i in items if '=' not in i], [i for i in items if '=' in i]
+
+
+def load_config(paths: str | Path | list | None = None, overrides: list[str] = ()) -> dict:
+    """default.yaml, then each delta file (with its _base_ chain) in order, then dotted overrides."""
     cfg = _read_yaml(DEFAULT_PATH)
-    if path:
+    for path in [paths] if isinstance(paths, (str, Path)) else (paths or []):
         cfg = _apply_file(cfg, Path(path))
     for item in overrides:
         keys, value = parse_override(item)
