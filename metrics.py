@@ -1,0 +1,367 @@
+"""Loop-closure and continual-learning metrics (OCLPlace Sec. V-E, Eq. 18-22), as pure numpy functions.
+
+Loop closure on one sequence (Eq. 18-20), online protocol (reference/bevplace.md §4.2):
+  * Frames are in time order. For query i the *searchable* frames are those with
+    times[j] < times[i] - exclusion_s (strictly older than the exclusion window).
+  * The top-1 candidate is the searchable frame nearest in plain L2 descriptor distance d.
+    Queries with no searchable frame are skipped (counted, never scored).
+  * The query is a *revisit* if some searchable frame lies within revisit_radius_m (metres,
+    3-D, or 2-D x-y with planar=True).
+  * At threshold tau the candidate is accepted iff d <= tau. Accepted and the top-1 within
+    revisit_radius_m -> TP; accepted and the top-1 beyond fp_radius_m -> FP (this includes
+    queries that are not revisits); accepted and the top-1 in the grey zone
+    (revisit_radius_m, fp_radius_m] -> ignored; rejected revisit -> FN; rejected non-revisit -> TN.
+    An accepted wrong top-1 is an FP only, never also an FN. fp_radius_m defaults to
+    revisit_radius_m (no grey zone).
+  * P = TP / (TP + FP), R = TP / (TP + FN), F1 = 2PR / (P + R) = 2TP / (2TP + FP + FN), and
+    F1max is the exact maximum over every distinct top-1 distance (no fixed grid).
+  * R@1 = share of revisit queries whose top-1 lies within revisit_radius_m (no threshold).
+
+Continual learning over the (T, T) matrix F1[i, j] = score on environment j after training step i
+(row 0 = after offline training on environment 0): mF1 (Eq. 21), forgetting (Eq. 22 with
+L_t = steps after t was learned, reference/continual_learning.md §4) and backward transfer.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_CHUNK = 512  # queries per matrix product: 61 MB float32 scratch at N = 30 000; fastest of 128-1024
+_PAIRS_PER_BLOCK = 1 << 22  # position pairs per block of the revisit search: 32 MB of float64 scratch
+
+
+# ==== input checks ====
+
+def _check_times(times: np.ndarray, n: int | None = None) -> np.ndarray:
+    t = np.asarray(times, dtype=np.float64)
+    if t.ndim != 1 or (n is not None and t.shape[0] != n):
+        raise ValueError(f"times: expected shape ({'N' if n is None else n},), got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("times: every entry must be finite (seconds)")
+    if np.any(np.diff(t) < 0):
+        raise ValueError("times: must be sorted non-decreasing (frames in stream order)")
+    return t
+
+
+def _check_length(name: str, value: float, allow_zero: bool) -> float:
+    value = float(value)
+    if not np.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise ValueError(f"{name}: must be finite and {'>= 0' if allow_zero else '> 0'}, got {value}")
+    return value
+
+
+def _check_positions(positions: np.ndarray, n: int | None, planar: bool) -> np.ndarray:
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or (n is not None and p.shape[0] != n):
+        raise ValueError(f"positions: expected shape ({'N' if n is None else n}, 3) in metres, got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("positions: every entry must be finite (metres)")
+    return p[:, :2] if planar else p
+
+
+def _check_chunk(chunk: int) -> int:
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: must be a positive integer, got {chunk}")
+    return int(chunk)
+
+
+# ==== search: top-1 among frames older than the exclusion window ====
+
+def searchable_count(times: np.ndarray, exclusion_s: float) -> np.ndarray:
+    """(N,) int k with: frame j is searchable for query i  <=>  j < k[i]  <=>  times[j] < times[i] - exclusion_s.
+
+    Sorted times make the searchable set a prefix, and k is non-decreasing. Raises ValueError on
+    unsorted or non-finite times or a negative exclusion_s (seconds).
+    """
+    exclusion_s = _check_length("exclusion_s", exclusion_s, allow_zero=True)
+    t = _check_times(times)
+    # side='left': k[i] is the first j with times[j] >= times[i] - exclusion_s, so a frame exactly
+    # exclusion_s older than the query is not searchable.
+    return np.searchsorted(t, t - exclusion_s, side="left")
+
+
+def top1_candidates(desc: np.ndarray, times: np.ndarray, exclusion_s: float,
+                    chunk: int = DEFAULT_CHUNK) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest older frame of every query: (idx (N,) int64, dist (N,) float64); -1 / inf when none.
+
+    desc: (N, D) descriptors (cast to float32), times: (N,) seconds, sorted non-decreasing.
+    For query i the candidates are frames j with times[j] < times[i] - exclusion_s; idx[i] is the
+    one with the smallest plain L2 distance and dist[i] that distance.
+
+    Ranking uses |x|^2 - 2 q.x (|q - x|^2 less the constant |q|^2) from float32 matrix products over blocks of `chunk`
+    queries against their searchable prefix only (causality halves the work); dist is then
+    recomputed directly as |q - x| for the chosen frame, so it carries no cancellation error.
+    (Near-ties closer than ~1e-6 |x|^2 in squared distance may resolve to either frame.)
+    Memory: the (N, D) float32 copy of desc (none if already float32 and contiguous) plus
+    O(chunk * N) scratch.
+    """
+    x = np.ascontiguousarray(desc, dtype=np.float32)
+    if x.ndim != 2 or x.shape[1] < 1:
+        raise ValueError(f"desc: expected shape (N, D) with D >= 1, got {x.shape}")
+    n = x.shape[0]
+    chunk = _check_chunk(chunk)
+    k = searchable_count(_check_times(times, n), exclusion_s)
+    sq = np.einsum("ij,ij->i", x, x)  # (N,) squared norms; inf/nan here means a non-finite row
+    if not np.all(np.isfinite(sq)):
+        raise ValueError("desc: every row must be finite (squared norm within float32 range)")
+
+    idx = np.full(n, -1, dtype=np.int64)
+    dist = np.full(n, np.inf, dtype=np.float64)
+    first = int(np.count_nonzero(k == 0))  # k is non-decreasing: queries [0, first) have no candidate
+    for a in range(first, n, chunk):
+        b = min(a + chunk, n)
+        lo, hi = int(k[a]), int(k[b - 1])  # every query of the block searches [0, lo); some also [lo, hi)
+        # |x_j|^2 - 2 q.x_j: the squared distance less |q|^2, which does not change the argmin
+        d2 = x[a:b] @ x[:hi].T  # (c, hi) float32
+        d2 *= -2.0
+        d2 += sq[None, :hi]
+        tail = d2[:, lo:hi]  # view: mask columns j >= k[i] (too recent for query i)
+        tail[np.arange(lo, hi)[None, :] >= k[a:b, None]] = np.inf
+        best = np.argmin(d2, axis=1)
+        diff = x[a:b] - x[best]  # (c, D)
+        idx[a:b] = best
+        dist[a:b] = np.sqrt(np.einsum("ij,ij->i", diff, diff, dtype=np.float64))
+    return idx, dist
+
+
+def distance_to_past(positions: np.ndarray, times: np.ndarray, exclusion_s: float,
+                     planar: bool = False) -> np.ndarray:
+    """(N,) float64 metres from each frame to its nearest searchable frame (inf when none).
+
+    positions: (N, 3) metres; distance in 3-D, or in x-y only when planar. Searchable as in
+    top1_candidates. Exact differences (no |a|^2+|b|^2-2ab) so radius boundaries are honoured;
+    blocks keep the scratch at about 32 MB whatever N.
+    """
+    p = _check_positions(positions, None, planar)
+    n = p.shape[0]
+    k = searchable_count(_check_times(times, n), exclusion_s)
+    out = np.full(n, np.inf)
+    rows = max(1, _PAIRS_PER_BLOCK // max(n, 1))
+    for a in range(int(np.count_nonzero(k == 0)), n, rows):
+        b = min(a + rows, n)
+        lo, hi = int(k[a]), int(k[b - 1])
+        d2 = np.zeros((b - a, hi))
+        for axis in range(p.shape[1]):
+            d2 += np.square(p[a:b, None, axis] - p[None, :hi, axis])
+        tail = d2[:, lo:hi]
+        tail[np.arange(lo, hi)[None, :] >= k[a:b, None]] = np.inf
+        out[a:b] = np.sqrt(d2.min(axis=1))
+    return out
+
+
+# ==== outcomes and scores ====
+
+@dataclass(frozen=True)
+class LoopClosureOutcomes:
+    """Threshold-free labels of the Q evaluated queries of one sequence; arrays are (Q,).
+
+    query: frame index; dist: top-1 descriptor distance (accepted iff dist <= threshold);
+    revisit: some searchable frame within the revisit radius; correct: top-1 within the revisit
+    radius (TP if accepted); wrong: top-1 beyond the FP radius (FP if accepted). Neither correct
+    nor wrong = grey zone. n_skipped: queries with no searchable frame, left out of every count.
+    """
+    query: np.ndarray
+    dist: np.ndarray
+    revisit: np.ndarray
+    correct: np.ndarray
+    wrong: np.ndarray
+    n_skipped: int
+
+    def __post_init__(self) -> None:
+        q = np.shape(self.query)
+        if np.ndim(self.query) != 1 or any(np.shape(a) != q for a in (self.dist, self.revisit,
+                                                                     self.correct, self.wrong)):
+            raise ValueError("LoopClosureOutcomes: query, dist, revisit, correct, wrong must share one (Q,) shape")
+        if np.any(self.correct & self.wrong) or np.any(self.correct & ~self.revisit):
+            raise ValueError("LoopClosureOutcomes: correct must exclude wrong and imply revisit")
+        if not np.all(np.isfinite(self.dist)):
+            raise ValueError("LoopClosureOutcomes: dist must be finite for evaluated queries")
+
+
+@dataclass(frozen=True)
+class Confusion:
+    """Counts at one threshold; precision, recall and f1 are 0.0 where undefined (no NaN)."""
+    tp: int
+    fp: int
+    fn: int
+    tn: int
+    ignored: int  # accepted with the top-1 in the grey zone
+
+    @property
+    def precision(self) -> float:
+        return self.tp / (self.tp + self.fp) if self.tp else 0.0
+
+    @property
+    def recall(self) -> float:
+        return self.tp / (self.tp + self.fn) if self.tp else 0.0
+
+    @property
+    def f1(self) -> float:
+        return 2 * self.tp / (2 * self.tp + self.fp + self.fn) if self.tp else 0.0
+
+
+@dataclass(frozen=True)
+class MaxF1:
+    """Best operating point: accept iff dist <= threshold. threshold = -inf (accept nothing) when no
+    threshold yields a TP, which covers sequences with no revisit; f1 is then 0.0."""
+    f1: float
+    threshold: float
+    precision: float
+    recall: float
+    counts: Confusion
+
+
+def loop_closure_outcomes(top1_idx: np.ndarray, top1_dist: np.ndarray, positions: np.ndarray,
+                          times: np.ndarray, revisit_radius_m: float, exclusion_s: float,
+                          fp_radius_m: float | None = None, planar: bool = False) -> LoopClosureOutcomes:
+    """Label every query from its top-1 (as returned by top1_candidates with the same exclusion_s).
+
+    positions: (N, 3) metres; times: (N,) seconds, sorted. Radii compare with <=: a top-1 at exactly
+    revisit_radius_m is correct, one at exactly fp_radius_m is in the grey zone. fp_radius_m=None
+    means fp_radius_m = revisit_radius_m. Raises ValueError when a top-1 is not searchable or the
+    skipped queries do not match the exclusion window.
+    """
+    idx = np.asarray(top1_idx)
+    d = np.asarray(top1_dist, dtype=np.float64)
+    n = idx.shape[0] if idx.ndim == 1 else -1
+    if idx.ndim != 1 or d.shape != idx.shape or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"top1_idx, top1_dist: expected (N,) int and (N,) float, got {idx.shape}, {d.shape}")
+    revisit_radius_m = _check_length("revisit_radius_m", revisit_radius_m, allow_zero=True)
+    fp_radius_m = revisit_radius_m if fp_radius_m is None else _check_length("fp_radius_m", fp_radius_m, True)
+    if fp_radius_m < revisit_radius_m:
+        raise ValueError(f"fp_radius_m: must be >= revisit_radius_m ({revisit_radius_m}), got {fp_radius_m}")
+    p = _check_positions(positions, n, planar)
+    k = searchable_count(_check_times(times, n), exclusion_s)
+    has = k > 0
+    if np.any((idx >= 0) != has) or np.any(idx[has] >= k[has]):
+        raise ValueError("top1_idx: must be -1 exactly where no frame is searchable and otherwise a "
+                         "searchable frame (same times and exclusion_s as top1_candidates)")
+    q = np.flatnonzero(has)
+    geo = np.linalg.norm(p[q] - p[idx[q]], axis=1)  # metres from each query to its top-1
+    near = distance_to_past(positions, times, exclusion_s, planar)[q]
+    return LoopClosureOutcomes(query=q, dist=d[q], revisit=near <= revisit_radius_m,
+                               correct=geo <= revisit_radius_m, wrong=geo > fp_radius_m,
+                               n_skipped=int(n - q.size))
+
+
+def confusion_at(outcomes: LoopClosureOutcomes, threshold: float) -> Confusion:
+    """Counts when accepting every query with dist <= threshold (rules in the module docstring)."""
+    o = outcomes
+    acc = o.dist <= threshold
+    tp = int(np.count_nonzero(acc & o.correct))
+    fp = int(np.count_nonzero(acc & o.wrong))
+    return Confusion(tp=tp, fp=fp,
+                     fn=int(np.count_nonzero(~acc & o.revisit)),
+                     tn=int(np.count_nonzero(~acc & ~o.revisit)),
+                     ignored=int(np.count_nonzero(acc)) - tp - fp)
+
+
+def threshold_sweep(outcomes: LoopClosureOutcomes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(thresholds, tp, fp, fn), each (U,), at every distinct top-1 distance, ascending.
+
+    Sort by distance and take cumulative TP, FP and accepted-revisit counts at the end of each run
+    of equal distances, so queries tied at one distance are accepted together. O(Q log Q); the
+    rows are the points of the precision-recall curve.
+    """
+    o = outcomes
+    order = np.argsort(o.dist, kind="stable")
+    d = o.dist[order]
+    ends = np.flatnonzero(np.r_[d[1:] != d[:-1], True]) if d.size else np.zeros(0, dtype=np.int64)
+    tp = np.cumsum(o.correct[order])[ends]
+    fp = np.cumsum(o.wrong[order])[ends]
+    fn = np.count_nonzero(o.revisit) - np.cumsum(o.revisit[order])[ends]  # revisits still rejected
+    return d[ends], tp, fp, fn
+
+
+def max_f1(outcomes: LoopClosureOutcomes) -> MaxF1:
+    """F1max (Eq. 18-20): the best F1 of threshold_sweep, an exact sweep with no fixed grid.
+
+    Among thresholds with the same F1 the smallest is returned.
+    """
+    thresholds, tp, fp, fn = threshold_sweep(outcomes)
+    f1 = np.where(tp > 0, 2 * tp / np.maximum(2 * tp + fp + fn, 1), 0.0)
+    threshold = float(thresholds[int(np.argmax(f1))]) if f1.size and f1.max() > 0 else -np.inf
+    counts = confusion_at(outcomes, threshold)
+    return MaxF1(f1=counts.f1, threshold=threshold, precision=counts.precision, recall=counts.recall,
+                 counts=counts)
+
+
+def recall_at_1(outcomes: LoopClosureOutcomes) -> float:
+    """Share of revisit queries whose top-1 lies within the revisit radius; 0.0 with no revisit."""
+    n_rev = int(np.count_nonzero(outcomes.revisit))
+    return int(np.count_nonzero(outcomes.correct)) / n_rev if n_rev else 0.0
+
+
+def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray, revisit_radius_m: float,
+                      exclusion_s: float, fp_radius_m: float | None = None, planar: bool = False,
+                      chunk: int = DEFAULT_CHUNK) -> dict:
+    """Loop-closure scores of one sequence as a JSON-able dict (protocol in the module docstring).
+
+    desc: (N, D) descriptors; positions: (N, 3) metres; times: (N,) seconds, sorted. Keys: max_f1,
+    recall_at_1, threshold (None when no threshold gives a TP), precision, recall, tp, fp, fn, tn,
+    ignored (at the F1max threshold), n_frames, n_queries (queries with a searchable frame),
+    n_skipped, n_revisits, and settings (the protocol parameters, echoed).
+    """
+    _check_positions(positions, np.shape(desc)[0], planar)  # fail before the expensive search
+    idx, dist = top1_candidates(desc, times, exclusion_s, chunk)
+    o = loop_closure_outcomes(idx, dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m, planar)
+    best = max_f1(o)
+    c = best.counts
+    return {
+        "max_f1": best.f1, "recall_at_1": recall_at_1(o),
+        "threshold": best.threshold if np.isfinite(best.threshold) else None,
+        "precision": best.precision, "recall": best.recall,
+        "tp": c.tp, "fp": c.fp, "fn": c.fn, "tn": c.tn, "ignored": c.ignored,
+        "n_frames": int(idx.size), "n_queries": int(o.query.size), "n_skipped": o.n_skipped,
+        "n_revisits": int(np.count_nonzero(o.revisit)),
+        "settings": {"revisit_radius_m": float(revisit_radius_m),
+                     "fp_radius_m": float(revisit_radius_m if fp_radius_m is None else fp_radius_m),
+                     "exclusion_s": float(exclusion_s), "planar": bool(planar),
+                     "distance": "l2", "sweep": "exact"},
+    }
+
+
+# ==== continual learning over the step x environment matrix ====
+
+def _check_matrix(matrix: np.ndarray, min_steps: int) -> np.ndarray:
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+        raise ValueError(f"matrix: expected a square (T, T) array, got shape {m.shape}")
+    if m.shape[0] < min_steps:
+        raise ValueError(f"matrix: needs T >= {min_steps} steps, got T = {m.shape[0]}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError("matrix: every entry must be finite (evaluate every environment at every step)")
+    return m
+
+
+def mean_f1(matrix: np.ndarray) -> float:
+    """mF1 (Eq. 21): mean over environments of the last row, i.e. the scores after the final step.
+
+    matrix[i, j] = score on environment j after training step i (row 0 = offline training on env 0).
+    """
+    return float(_check_matrix(matrix, 1)[-1].mean())
+
+
+def forgetting_per_env(matrix: np.ndarray) -> np.ndarray:
+    """(T-1,) forgetting of environments 0..T-2: f_j = max_{i in [j, T-2]} matrix[i, j] - matrix[T-1, j].
+
+    0-indexed version of Eq. 22 with L_t = {t, ..., T-1}: only rows from the step that learned
+    environment j up to the one before the last, so scores measured before j was learned are
+    ignored and f_j < 0 when the final model beats every earlier one on j. Requires T >= 2.
+    """
+    m = _check_matrix(matrix, 2)
+    t = m.shape[0]
+    before_last = np.where(np.tril(np.ones((t - 1, t - 1), dtype=bool)), m[:-1, :-1], -np.inf)  # rows i >= j
+    return before_last.max(axis=0) - m[-1, :-1]
+
+
+def forgetting(matrix: np.ndarray) -> float:
+    """F (Eq. 22): mean of forgetting_per_env over environments 0..T-2 (the last has no later step)."""
+    return float(forgetting_per_env(matrix).mean())
+
+
+def backward_transfer(matrix: np.ndarray) -> float:
+    """BWT (Lopez-Paz & Ranzato 2017): mean over j in [0, T-2] of matrix[T-1, j] - matrix[j, j]."""
+    m = _check_matrix(matrix, 2)
+    return float(np.mean(m[-1, :-1] - np.diag(m)[:-1]))

@@ -1,0 +1,279 @@
+"""metrics.py on hand-computed toy cases (loop closure, Eq. 18-20; continual metrics, Eq. 21-22)."""
+import json
+
+import numpy as np
+import pytest
+
+import metrics
+from metrics import LoopClosureOutcomes
+
+
+def _line(values):
+    """(N, 3) points on the x axis (metres) or (N, 2) descriptors on a line."""
+    v = np.asarray(values, dtype=np.float64)
+    return v, np.c_[v, np.zeros_like(v), np.zeros_like(v)]
+
+
+def _toy():
+    """7 frames, 1 s apart, exclusion 2.5 s: query i searches frames 0..i-3 (frames 0-2 are skipped).
+
+    x (m):     0, 100, 200,   1, 300, 201,   99     -> revisits: 3 (near 0), 5 (near 2), 6 (near 1)
+    desc:      0,  10,  20, 0.1, 0.2, -0.3, 10.4    -> top-1: 3->0 (0.1), 4->0 (0.2), 5->0 (0.3), 6->1 (0.4)
+    outcomes:                TP    FP    FP    TP   (4 is not a revisit, 5 matches a place 201 m away)
+    """
+    _, pos = _line([0, 100, 200, 1, 300, 201, 99])
+    d = np.array([0, 10, 20, 0.1, 0.2, -0.3, 10.4], dtype=np.float32)
+    desc = np.c_[d, np.zeros_like(d)]
+    return desc, pos, np.arange(7.0), 2.5
+
+
+def _outcomes(dist, revisit, correct, wrong):
+    return LoopClosureOutcomes(query=np.arange(len(dist)), dist=np.asarray(dist, dtype=np.float64),
+                               revisit=np.asarray(revisit), correct=np.asarray(correct),
+                               wrong=np.asarray(wrong), n_skipped=0)
+
+
+# ==== search ====
+
+def test_top1_on_toy_trajectory():
+    desc, _, times, excl = _toy()
+    idx, dist = metrics.top1_candidates(desc, times, excl)
+    np.testing.assert_array_equal(idx, [-1, -1, -1, 0, 0, 0, 1])
+    np.testing.assert_allclose(dist[3:], [0.1, 0.2, 0.3, 0.4], rtol=1e-6)
+    assert np.all(np.isinf(dist[:3]))
+
+
+@pytest.mark.parametrize("t1, expected", [(1.0, 0), (1.01, 0), (0.99, 1)])
+def test_exclusion_window_is_strict(t1, expected):
+    # Query 3 (t = 3 s, window 2 s) may only use frames with t < 1 s. Frame 1 is a perfect
+    # descriptor match at the same place, so it wins exactly when it is searchable.
+    times = np.array([0.0, t1, 2.0, 3.0])
+    desc = np.array([[5, 0], [1, 1], [1, 1], [1, 1]], dtype=np.float32)
+    _, pos = _line([50, 0, 0, 0])
+    idx, _ = metrics.top1_candidates(desc, times, 2.0)
+    assert idx[3] == expected
+    near = metrics.distance_to_past(pos, times, 2.0)
+    assert near[3] == (0.0 if expected == 1 else 50.0)
+    np.testing.assert_array_equal(metrics.searchable_count(times, 2.0), [0, 0, 0, 1 + expected])
+
+
+def _brute_top1(desc, times, excl):
+    x = desc.astype(np.float64)
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    d[~(times[None, :] < times[:, None] - excl)] = np.inf
+    idx = np.where(np.isinf(d.min(1)), -1, d.argmin(1))
+    return idx, d.min(1)
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 64, 1000])
+def test_chunked_search_matches_brute_force(chunk):
+    rng = np.random.default_rng(0)
+    n = 300
+    times = np.cumsum(rng.choice([0.0, 0.1, 0.25], size=n))  # repeated stamps included
+    desc = rng.standard_normal((n, 16)).astype(np.float32)
+    idx, dist = metrics.top1_candidates(desc, times, 3.0, chunk=chunk)
+    ref_idx, ref_dist = _brute_top1(desc, times, 3.0)
+    assert np.count_nonzero(ref_idx == -1) > 5  # the start of the stream is really skipped
+    np.testing.assert_array_equal(idx, ref_idx)
+    np.testing.assert_allclose(dist, ref_dist, rtol=1e-5)
+
+
+def test_distance_to_past_matches_brute_force():
+    rng = np.random.default_rng(1)
+    n = 250
+    pos = rng.uniform(0, 40, (n, 3))
+    times = np.arange(n) * 0.5
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    d[~(times[None, :] < times[:, None] - 4.0)] = np.inf
+    np.testing.assert_allclose(metrics.distance_to_past(pos, times, 4.0), d.min(1))
+    d2 = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=2)
+    d2[np.isinf(d)] = np.inf
+    np.testing.assert_allclose(metrics.distance_to_past(pos, times, 4.0, planar=True), d2.min(1))
+
+
+# ==== outcomes and F1max ====
+
+def test_toy_sequence_scores():
+    # Sweep: 0.1 -> TP1 FN2 (F1 1/2); 0.2 -> +FP (2/5); 0.3 -> +FP, one FN fewer (2/5); 0.4 -> TP2 FP2 FN0 (2/3).
+    desc, pos, times, excl = _toy()
+    r = metrics.evaluate_sequence(desc, pos, times, revisit_radius_m=5.0, exclusion_s=excl)
+    assert r["max_f1"] == pytest.approx(2 / 3)
+    assert r["threshold"] == pytest.approx(0.4, rel=1e-6)
+    assert (r["precision"], r["recall"]) == (pytest.approx(0.5), pytest.approx(1.0))
+    assert (r["tp"], r["fp"], r["fn"], r["tn"], r["ignored"]) == (2, 2, 0, 0, 0)
+    assert r["recall_at_1"] == pytest.approx(2 / 3)
+    assert (r["n_frames"], r["n_queries"], r["n_skipped"], r["n_revisits"]) == (7, 4, 3, 3)
+    assert r["settings"] == {"revisit_radius_m": 5.0, "fp_radius_m": 5.0, "exclusion_s": 2.5,
+                             "planar": False, "distance": "l2", "sweep": "exact"}
+    json.dumps(r, allow_nan=False)
+
+
+def test_accepted_non_revisit_is_false_positive():
+    desc, pos, times, excl = _toy()
+    idx, dist = metrics.top1_candidates(desc, times, excl)
+    o = metrics.loop_closure_outcomes(idx, dist, pos, times, 5.0, excl)
+    np.testing.assert_array_equal(o.query, [3, 4, 5, 6])
+    np.testing.assert_array_equal(o.revisit, [True, False, True, True])
+    # Query 4 (no revisit) is a TN while rejected and becomes an FP once its 0.2 is accepted.
+    assert metrics.confusion_at(o, 0.15) == metrics.Confusion(tp=1, fp=0, fn=2, tn=1, ignored=0)
+    assert metrics.confusion_at(o, 0.25) == metrics.Confusion(tp=1, fp=1, fn=2, tn=0, ignored=0)
+    # Query 5 (a revisit with a wrong top-1) is an FN while rejected, then an FP only.
+    assert metrics.confusion_at(o, 0.35) == metrics.Confusion(tp=1, fp=2, fn=1, tn=0, ignored=0)
+
+
+def _grey_case(fp_radius_m, planar=False):
+    """Frame 0 at the origin is every query's top-1 (descriptor distances 0.1..0.4).
+
+    query 1 at (5, 0, 0):     top-1 5 m    -> correct (boundary is inclusive), revisit
+    query 2 at (0, 20, 0):    top-1 20 m   -> grey zone (boundary inclusive); nearest frame 20 m
+    query 3 at (0, -20.5, 0): top-1 20.5 m -> wrong
+    query 4 at (0, 0, 12):    top-1 12 m in 3-D (grey), 0 m planar (correct, revisit)
+    """
+    pos = np.array([[0, 0, 0], [5, 0, 0], [0, 20, 0], [0, -20.5, 0], [0, 0, 12]], dtype=np.float64)
+    idx = np.array([-1, 0, 0, 0, 0])
+    dist = np.array([np.inf, 0.1, 0.2, 0.3, 0.4])
+    return metrics.loop_closure_outcomes(idx, dist, pos, np.arange(5.0), 5.0, 0.5, fp_radius_m, planar)
+
+
+def test_grey_zone_is_ignored():
+    o = _grey_case(20.0)
+    np.testing.assert_array_equal(o.correct, [True, False, False, False])
+    np.testing.assert_array_equal(o.wrong, [False, False, True, False])
+    assert metrics.confusion_at(o, 1.0) == metrics.Confusion(tp=1, fp=1, fn=0, tn=0, ignored=2)
+    # Without a grey zone the same matches are false positives.
+    assert metrics.confusion_at(_grey_case(None), 1.0) == metrics.Confusion(tp=1, fp=3, fn=0, tn=0, ignored=0)
+
+
+def test_planar_ignores_height():
+    o = _grey_case(20.0, planar=True)
+    np.testing.assert_array_equal(o.revisit, [True, False, False, True])
+    np.testing.assert_array_equal(o.correct, [True, False, False, True])
+    assert metrics.recall_at_1(o) == 1.0
+
+
+@pytest.mark.parametrize("order", [[0, 1, 2, 3, 4], [1, 0, 4, 3, 2]])
+def test_ties_are_accepted_together(order):
+    # A TP and an FP tied at 0.2 (TP1 FP1 FN1 -> 1/2), then a TP and two FPs tied at 0.9
+    # (TP2 FP3 FN0 -> 4/7). Splitting the first tie (TP1 FP0 FN1 -> 2/3) would pick 0.2.
+    cols = ([0.2, 0.2, 0.9, 0.9, 0.9], [True, False, True, False, False],
+            [True, False, True, False, False], [False, True, False, True, True])
+    o = _outcomes(*(np.asarray(c)[order] for c in cols))
+    thresholds, tp, fp, fn = metrics.threshold_sweep(o)
+    np.testing.assert_array_equal(thresholds, [0.2, 0.9])
+    np.testing.assert_array_equal(np.c_[tp, fp, fn], [[1, 1, 1], [2, 3, 0]])
+    best = metrics.max_f1(o)
+    assert best.f1 == pytest.approx(4 / 7)
+    assert best.threshold == 0.9
+    assert best.counts == metrics.Confusion(tp=2, fp=3, fn=0, tn=0, ignored=0)
+
+
+def test_exact_sweep_beats_coarse_grid():
+    # TP at 0.101, FP at 0.104: only a threshold between them reaches TP1 FP0 FN1 -> 2/3.
+    o = _outcomes([0.101, 0.104, 0.9], [True, False, True], [True, False, False], [False, True, True])
+    grid = max(metrics.confusion_at(o, tau).f1 for tau in np.linspace(0.0, 2.0, 21))
+    best = metrics.max_f1(o)
+    assert grid == pytest.approx(0.5)
+    assert best.f1 == pytest.approx(2 / 3)
+    assert best.threshold == 0.101
+    assert (best.precision, best.recall) == (1.0, 0.5)
+
+
+@pytest.mark.parametrize("seed", [2, 3, 4])
+def test_sweep_matches_confusion_at_every_threshold(seed):
+    rng = np.random.default_rng(seed)
+    q = 300
+    rev = rng.random(q) < 0.6
+    cor = rev & (rng.random(q) < 0.6)
+    wro = ~cor & (rng.random(q) < 0.7)  # the rest is grey
+    o = _outcomes(np.round(rng.random(q), 2), rev, cor, wro)  # rounding creates many ties
+    thresholds, tp, fp, fn = metrics.threshold_sweep(o)
+    np.testing.assert_array_equal(thresholds, np.unique(o.dist))
+    ref = [metrics.confusion_at(o, tau) for tau in thresholds]
+    np.testing.assert_array_equal(np.c_[tp, fp, fn], [[c.tp, c.fp, c.fn] for c in ref])
+    f1 = [c.f1 for c in ref]
+    best = metrics.max_f1(o)
+    assert best.f1 == pytest.approx(max(f1))
+    assert best.threshold == thresholds[int(np.argmax(f1))]
+
+
+def test_no_revisit_gives_zero_not_nan():
+    # Frames 100 m apart on a line: nothing is a revisit, every accepted match is an FP.
+    rng = np.random.default_rng(3)
+    _, pos = _line(np.arange(20) * 100.0)
+    desc = rng.standard_normal((20, 4)).astype(np.float32)
+    r = metrics.evaluate_sequence(desc, pos, np.arange(20.0), 5.0, 1.5)
+    assert (r["max_f1"], r["recall_at_1"], r["precision"], r["recall"]) == (0.0, 0.0, 0.0, 0.0)
+    assert r["threshold"] is None
+    assert (r["tp"], r["fp"], r["fn"], r["tn"], r["n_revisits"], r["n_queries"]) == (0, 0, 0, 18, 0, 18)
+    json.dumps(r, allow_nan=False)
+
+
+def test_every_query_skipped():
+    desc, pos, times, _ = _toy()
+    r = metrics.evaluate_sequence(desc, pos, times, 5.0, exclusion_s=10.0)
+    assert (r["n_queries"], r["n_skipped"], r["max_f1"], r["recall_at_1"]) == (0, 7, 0.0, 0.0)
+
+
+def test_revisits_without_any_correct_top1():
+    o = _outcomes([0.1, 0.2], [True, True], [False, False], [True, True])
+    best = metrics.max_f1(o)
+    assert (best.f1, best.threshold, best.counts.fn) == (0.0, -np.inf, 2)
+    assert metrics.recall_at_1(o) == 0.0
+
+
+def test_bad_inputs_raise():
+    desc, pos, times, excl = _toy()
+    with pytest.raises(ValueError, match="times"):
+        metrics.top1_candidates(desc, times[::-1], excl)
+    with pytest.raises(ValueError, match="exclusion_s"):
+        metrics.top1_candidates(desc, times, -1.0)
+    with pytest.raises(ValueError, match="desc"):
+        metrics.top1_candidates(np.where(desc == 20, np.nan, desc), times, excl)
+    with pytest.raises(ValueError, match="positions"):
+        metrics.evaluate_sequence(desc, pos[:, :2], times, 5.0, excl)
+    with pytest.raises(ValueError, match="fp_radius_m"):
+        metrics.evaluate_sequence(desc, pos, times, 5.0, excl, fp_radius_m=2.0)
+    idx, dist = metrics.top1_candidates(desc, times, excl)
+    with pytest.raises(ValueError, match="top1_idx"):  # computed with another exclusion window
+        metrics.loop_closure_outcomes(idx, dist, pos, times, 5.0, exclusion_s=0.5)
+
+
+# ==== continual metrics over the step x environment matrix ====
+
+# Row i = after step i, column j = environment j. Env 0 goes 70 -> 80 -> 75; env 1 scored 90
+# before it was learned (row 0), which the chosen L_t must ignore.
+MATRIX = np.array([[70.0, 90.0, 10.0],
+                   [80.0, 60.0, 20.0],
+                   [75.0, 50.0, 65.0]])
+
+
+def test_mean_f1_is_mean_of_last_row():
+    assert metrics.mean_f1(MATRIX) == pytest.approx((75 + 50 + 65) / 3)
+
+
+def test_forgetting_uses_rows_after_learning():
+    # env 0: max(70, 80) - 75 = 5; env 1: max(60) - 50 = 10 (the earlier 90 is ignored) -> F = 7.5
+    np.testing.assert_allclose(metrics.forgetting_per_env(MATRIX), [5.0, 10.0])
+    assert metrics.forgetting(MATRIX) == pytest.approx(7.5)
+
+
+def test_forgetting_negative_when_final_model_improves():
+    assert metrics.forgetting([[50.0, 0.0], [60.0, 70.0]]) == pytest.approx(-10.0)
+
+
+def test_backward_transfer():
+    # ((75 - 70) + (50 - 60)) / 2
+    assert metrics.backward_transfer(MATRIX) == pytest.approx(-2.5)
+
+
+@pytest.mark.parametrize("fn", [metrics.mean_f1, metrics.forgetting, metrics.backward_transfer])
+@pytest.mark.parametrize("bad", [np.zeros((2, 3)), np.zeros(3), np.array([[1.0, np.nan], [1.0, 1.0]])])
+def test_matrix_validation(fn, bad):
+    with pytest.raises(ValueError, match="matrix"):
+        fn(bad)
+
+
+def test_forgetting_needs_two_steps():
+    assert metrics.mean_f1([[42.0]]) == 42.0
+    with pytest.raises(ValueError, match="T >= 2"):
+        metrics.forgetting([[42.0]])
