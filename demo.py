@@ -1,0 +1,43 @@
+"""`make demo`: the whole online protocol on the embedded synthetic world, on a 2-core CPU.
+
+Generates the six-environment world (cached), pre-trains BEVPlace++ (CPU preset) on the first environment,
+runs the online protocol for each demo method, and prints their F1 rows, mF1 and forgetting side by side.
+Every run is a plain `run_ocl.py` call, so any row can be re-run or resumed by hand:
+
+    python run_ocl.py configs/demo.yaml method.name=oclplace run_dir=runs/demo/oclplace
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+METHODS = ['source_only', 'finetune', 'er', 'oclplace']
+CONFIG = 'configs/demo.yaml'
+OUT = Path('runs/demo')
+
+
+def main() -> None:
+    t0 = time.time()
+    for name in METHODS:
+        print(f'\n==== {name} ====', flush=True)
+        cmd = [sys.executable, 'run_ocl.py', CONFIG, f'method.name={name}', f'run_dir={OUT / name}', '--resume']
+        if subprocess.run(cmd).returncode != 0:
+            sys.exit(f'error: run_ocl.py failed for {name} (log: {OUT / name / "log.txt"})')
+    results = {m: json.loads((OUT / m / 'results.json').read_text()) for m in METHODS}
+    envs = results[METHODS[0]]['envs']
+    print('\nFinal max F1 per environment (after the last step), mF1 and forgetting F, in %:\n')
+    print('| method | ' + ' | '.join(envs) + ' | mF1 | F |')
+    print('|---' * (len(envs) + 3) + '|')
+    for m, r in results.items():
+        row = ' | '.join(f'{100 * v:.1f}' for v in r['f1'][-1])
+        print(f'| {m} | {row} | {100 * r["mf1"]:.2f} | {100 * r["forgetting"]:.2f} |')
+    src = results['source_only']['f1'][0]
+    print('\nSource-only (offline model) max F1: ' + ', '.join(f'{e} {100 * v:.1f}' for e, v in zip(envs, src)))
+    print(f'\ndemo finished in {(time.time() - t0) / 60:.1f} min; runs in {OUT}/')
+
+
+if __name__ == '__main__':
+    main()

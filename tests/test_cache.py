@@ -1,0 +1,61 @@
+"""BEV cache: built once, read back identically, keyed by every image-changing setting, causal subsampling."""
+import json
+
+import numpy as np
+
+from datasets.cache import load_or_build, subsample_by_distance
+from models.bev import density_image
+
+
+class ToySequence:
+    """A LidarSequence of random scans moving 1 m per frame along x; scan 2 is empty."""
+    name = 'toy/00'
+
+    def __init__(self, n=6):
+        rng = np.random.default_rng(0)
+        self.scans = [rng.uniform(-30, 30, (500, 4)).astype(np.float32) for _ in range(n)]
+        self.scans[2] = np.zeros((0, 4), np.float32)
+        self.poses = np.tile(np.eye(4), (n, 1, 1))
+        self.poses[:, 0, 3] = np.arange(n)
+        self.times = np.arange(n) * 0.1
+        self.reads = 0
+
+    def __len__(self):
+        return len(self.times)
+
+    def points(self, i):
+        self.reads += 1
+        return self.scans[i]
+
+
+BEV = {'kind': 'density', 'range_m': 40.0, 'z_range_m': 40.0, 'voxel_m': 0.4, 'pixel_m': 1.25,
+       'density_cap': 10, 'height_clip_m': 20.0, 'aggregate': 1, 'subsample_m': 0.0}
+
+
+def test_build_then_reuse(tmp_path):
+    seq = ToySequence()
+    a = load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
+    reads = seq.reads
+    b = load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
+    assert seq.reads == reads  # second call read no scan
+    assert len(a) == 5  # the empty scan is skipped ...
+    meta = json.loads(next(tmp_path.glob('bev/*/meta.json')).read_text())
+    assert meta['skipped_empty'] == 1  # ... and counted
+    assert np.array_equal(a.images, b.images) and np.array_equal(a.positions[:, 0], [0, 1, 3, 4, 5])
+    assert np.array_equal(a.images[0], density_image(seq.scans[0][:, :3], range_m=40.0, voxel_m=0.4,
+                                                     pixel_m=1.25, cap=10, z_range_m=40.0))
+    assert a.images.shape[1:] == (65, 65)
+
+
+def test_changed_setting_rebuilds(tmp_path):
+    seq = ToySequence()
+    load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
+    c = load_or_build(seq, {'loader': 'toy'}, {**BEV, 'pixel_m': 2.5}, tmp_path, progress=False)
+    assert c.images.shape[1:] == (33, 33) and len(list(tmp_path.glob('bev/*/meta.json'))) == 2
+    assert not list(tmp_path.glob('bev/.tmp-*'))  # no half-written entry left behind
+
+
+def test_subsample_by_distance_is_causal():
+    p = np.array([[0, 0, 0], [0.4, 0, 0], [1.1, 0, 0], [1.5, 0, 0], [2.2, 0, 0]], float)
+    assert subsample_by_distance(p, 1.0).tolist() == [0, 2, 4]
+    assert subsample_by_distance(p, 0.0).tolist() == [0, 1, 2, 3, 4]
