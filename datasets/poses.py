@@ -1,0 +1,173 @@
+"""Ground-truth pose helpers shared by the real-dataset loaders (datasets.md §4-§8).
+
+The OCLPlace protocol (paper §IV-A, Table I) labels revisits from ground-truth positions, so every loader turns
+its native pose file into `(N, 4, 4)` float64 world <- sensor matrices and matches them to scan stamps:
+
+    read_table          a numeric text table; a malformed row raises DatasetError naming file and line
+    clean_rows          rows to keep: non-finite ones dropped; strictly increasing times, non-zero quaternions
+    read_tum            a TUM trajectory `t x y z qx qy qz qw` (BotanicGarden, MARS-LVIG)
+    quaternion_poses    positions + scalar-last quaternions (qx qy qz qw; HeLiPR, TUM, Wild-Places)
+    euler_zyx_poses     positions + roll/pitch/yaw with R = Rz(yaw) Ry(pitch) Rx(roll) (NCLT "ssc")
+    match_nearest       nearest ground-truth row per scan, inside the span and within max_dt_s
+    interpolate_poses   linear position + Slerp rotation at each scan stamp, inside the span, across gaps <= max_gap_s
+    shift_origin        subtract a world origin in float64 (UTM-sized coordinates, ~1e5-1e6 m)
+
+Everything stays float64: a float32 cast of a UTM easting (~4e5 m) would quantise it to ~3 cm, so callers that
+need float32 positions must shift the origin first (and use the same origin for every sequence of a dataset).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from datasets.base import DatasetError
+
+
+def read_table(path: Path, ncols: int, *, delimiter: str | None = None, skiprows: int = 0,
+               usecols: tuple[int, ...] | None = None, dtype: type = np.float64) -> np.ndarray:
+    """The numeric rows of a text table: (R, len(usecols) or ncols) array of `dtype`.
+
+    Lines starting with '#' and blank lines are ignored, after `skiprows` header lines. Every data row must have
+    exactly `ncols` values; otherwise the DatasetError names the first bad line.
+    """
+    if not path.is_file():
+        raise DatasetError(f"{path}: ground-truth file not found")
+    try:
+        table = np.loadtxt(path, delimiter=delimiter, skiprows=skiprows, usecols=usecols, dtype=dtype, ndmin=2)
+    except ValueError:
+        raise DatasetError(_first_bad_line(path, ncols, delimiter, skiprows, dtype)) from None
+    if table.shape[0] == 0:
+        raise DatasetError(f"{path}: no data rows")
+    if usecols is None and table.shape[1] != ncols:
+        raise DatasetError(f"{path}: line {data_line(path, 0, skiprows)}: expected {ncols} columns, "
+                           f"got {table.shape[1]}")
+    return table
+
+
+def _first_bad_line(path: Path, ncols: int, delimiter: str | None, skiprows: int, dtype: type) -> str:
+    """Message for the first line that np.loadtxt rejected (this slow scan runs only on the error path)."""
+    parse = int if np.issubdtype(dtype, np.integer) else float
+    with path.open() as f:
+        for number, line in enumerate(f, start=1):
+            if number <= skiprows or not line.strip() or line.lstrip().startswith('#'):
+                continue
+            tokens = line.strip().split(delimiter)
+            if len(tokens) != ncols:
+                return f"{path}: line {number}: expected {ncols} values, got {len(tokens)}"
+            try:
+                [parse(token) for token in tokens]
+            except ValueError:
+                return f"{path}: line {number}: not a number in {line.strip()[:60]!r}"
+    return f"{path}: unreadable table"
+
+
+def data_line(path: Path, row: int, skiprows: int = 0) -> int:
+    """1-based line number in `path` of data row `row` (skipping header, comment and blank lines)."""
+    seen = -1
+    with path.open() as f:
+        for number, line in enumerate(f, start=1):
+            if number > skiprows and line.strip() and not line.lstrip().startswith('#'):
+                seen += 1
+                if seen == row:
+                    return number
+    raise IndexError(f"{path} has no data row {row}")
+
+
+def clean_rows(path: Path, times: np.ndarray, values: np.ndarray, *, skiprows: int = 0,
+               quat_cols: slice | None = None) -> np.ndarray:
+    """Indices (K,) of the rows to keep: rows with a non-finite time or value are dropped, the rest validated.
+
+    times (R,) of any numeric dtype, values (R, C) float64; `quat_cols` selects the quaternion columns, which must
+    not be zero. Kept times must be strictly increasing. Errors name the file and line (`skiprows` header lines).
+    """
+    finite = np.isfinite(values).all(axis=1) & np.isfinite(times.astype(np.float64))
+    rows = np.flatnonzero(finite)
+    times, values = times[rows], values[rows]
+    if len(times) == 0:
+        raise DatasetError(f"{path}: no finite ground-truth rows")
+    bad = np.flatnonzero(np.diff(times) <= 0)
+    if len(bad):
+        k = bad[0] + 1
+        raise DatasetError(f"{path}: line {data_line(path, int(rows[k]), skiprows)}: time {times[k]} is not after "
+                           f"the previous row's {times[k - 1]} (ground truth must be strictly increasing)")
+    if quat_cols is not None:
+        zero = np.flatnonzero(np.linalg.norm(values[:, quat_cols], axis=1) < 1e-9)
+        if len(zero):
+            raise DatasetError(f"{path}: line {data_line(path, int(rows[zero[0]]), skiprows)}: zero quaternion")
+    return rows
+
+
+def se3(rotation: Rotation, xyz: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) float64 homogeneous matrices from N rotations and (N, 3) translations in metres."""
+    poses = np.zeros((len(xyz), 4, 4))
+    poses[:, :3, :3] = rotation.as_matrix()
+    poses[:, :3, 3] = xyz
+    poses[:, 3, 3] = 1.0
+    return poses
+
+
+def quaternion_poses(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) world <- sensor from (N, 3) positions (m) and (N, 4) quaternions qx qy qz qw (normalised here)."""
+    return se3(Rotation.from_quat(quat_xyzw), xyz)  # scipy's default order is scalar-last (x, y, z, w)
+
+
+def euler_zyx_poses(xyz: np.ndarray, roll_pitch_yaw: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) from (N, 3) positions and (N, 3) roll, pitch, yaw in rad, R = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
+    # Intrinsic 'ZYX' with [yaw, pitch, roll] composes exactly Rz @ Ry @ Rx (NCLT's ssc convention).
+    return se3(Rotation.from_euler('ZYX', roll_pitch_yaw[:, ::-1]), xyz)
+
+
+def match_nearest(query_t: np.ndarray, ref_t: np.ndarray, max_dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest reference row for each query time.
+
+    query_t (Q,) s, ref_t (R,) s strictly increasing. Returns keep (Q,) bool, True where the query lies strictly
+    inside the reference span and its nearest row is at most max_dt_s away, and idx (Q,) int of that row.
+    """
+    if len(ref_t) < 2:
+        return np.zeros(len(query_t), dtype=bool), np.zeros(len(query_t), dtype=int)
+    right = np.clip(np.searchsorted(ref_t, query_t), 1, len(ref_t) - 1)
+    idx = np.where(ref_t[right] - query_t < query_t - ref_t[right - 1], right, right - 1)
+    keep = (query_t > ref_t[0]) & (query_t < ref_t[-1]) & (np.abs(ref_t[idx] - query_t) <= max_dt_s)
+    return keep, idx
+
+
+def interpolate_poses(query_t: np.ndarray, ref_t: np.ndarray, ref_xyz: np.ndarray, ref_rot: Rotation,
+                      max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at query times: linear interpolation of positions, Slerp of rotations.
+
+    query_t (Q,) s; ref_t (R,) s strictly increasing with (R, 3) positions and R rotations. Returns keep (Q,) bool
+    (inside [ref_t[0], ref_t[-1]] and the bracketing rows at most max_gap_s apart) and (K, 4, 4) poses for the
+    K kept queries.
+    """
+    if len(ref_t) < 2:
+        return np.zeros(len(query_t), dtype=bool), np.zeros((0, 4, 4))
+    right = np.clip(np.searchsorted(ref_t, query_t, side='right'), 1, len(ref_t) - 1)
+    gap = ref_t[right] - ref_t[right - 1]
+    keep = (query_t >= ref_t[0]) & (query_t <= ref_t[-1]) & (gap <= max_gap_s)
+    t = query_t[keep]
+    # Interpolate relative to the first row so that UTM-sized positions keep their float64 resolution.
+    xyz = np.stack([np.interp(t, ref_t, ref_xyz[:, k] - ref_xyz[0, k]) for k in range(3)], axis=1) + ref_xyz[0]
+    return keep, se3(Slerp(ref_t, ref_rot)(t), xyz)
+
+
+def shift_origin(poses: np.ndarray, origin_m: np.ndarray | None) -> np.ndarray:
+    """Poses (N, 4, 4) with `origin_m` (3,) subtracted from every position (float64); None keeps them."""
+    if origin_m is None:
+        return poses
+    shifted = poses.copy()
+    shifted[:, :3, 3] -= np.asarray(origin_m, dtype=np.float64)
+    return shifted
+
+
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray, Rotation, int]:
+    """A TUM trajectory `t x y z qx qy qz qw` (s, m, scalar-last; '#' comments allowed).
+
+    Returns times (R,) s strictly increasing, positions (R, 3) m, R rotations, and the number of dropped
+    non-finite rows.
+    """
+    table = read_table(path, 8)
+    rows = clean_rows(path, table[:, 0], table[:, 1:], quat_cols=slice(3, 7))
+    kept = table[rows]
+    return kept[:, 0], kept[:, 1:4], Rotation.from_quat(kept[:, 4:8]), len(table) - len(rows)
