@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from datasets.base import DatasetError
-from datasets.poses import clean_rows, euler_zyx_poses, match_nearest, read_table, shift_origin
+from datasets.poses import (clean_rows, euler_zyx_poses, match_nearest, read_records, read_table, shift_origin,
+                            stamped_files)
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +61,7 @@ class NcltSequence:
         scan_dir = _first_existing([root / date / 'velodyne_sync', root / 'velodyne_data' / date / 'velodyne_sync'])
         gt_path = _first_existing([root / 'ground_truth' / f'groundtruth_{date}.csv',
                                    root / f'groundtruth_{date}.csv', root / date / f'groundtruth_{date}.csv'])
-        utimes, self._paths, self.skipped['empty'] = _scan_files(scan_dir)
+        utimes, self._paths, self.skipped['empty'] = stamped_files(scan_dir, RECORD.itemsize, 'microsecond')
 
         table = read_table(gt_path, 7, delimiter=',')
         rows = clean_rows(gt_path, table[:, 0], table[:, 1:])
@@ -82,7 +83,7 @@ class NcltSequence:
 
     def points(self, i: int) -> np.ndarray:
         """(M, 4) float32 x, y, z (m, body frame flipped to x forward / y left / z up) and intensity (0-255)."""
-        raw = _read_records(self._paths[i])
+        raw = read_records(self._paths[i], RECORD)
         xyz = np.stack([raw['x'], raw['y'], raw['z']], axis=1) * SCALE_M + OFFSET_M  # float64, exact 5 mm steps
         xyz[:, 1:] *= -1.0  # z down -> z up, consistently with FLIP on the poses
         return np.column_stack([xyz, raw['intensity']]).astype(np.float32)
@@ -94,36 +95,3 @@ def _first_existing(candidates: list[Path]) -> Path:
             return path
     raise DatasetError(f"{candidates[0]}: not found (also looked for {', '.join(map(str, candidates[1:]))})")
 
-
-def _scan_files(folder: Path) -> tuple[np.ndarray, list[Path], int]:
-    """µs stamps (S,) int64 sorted and paths of the non-empty scans, and the number of empty ones."""
-    paths = list(folder.glob('*.bin'))
-    if not paths:
-        raise DatasetError(f"{folder}: no .bin scans")
-    bad = [p for p in paths if not p.stem.isdigit()]
-    if bad:
-        raise DatasetError(f"{bad[0]}: scan file name is not a microsecond stamp")
-    stamps = np.array([int(p.stem) for p in paths], dtype=np.int64)
-    order = np.argsort(stamps)
-    stamps, paths = stamps[order], [paths[k] for k in order]
-    if len(stamps) and (np.diff(stamps) == 0).any():
-        k = int(np.argmax(np.diff(stamps) == 0))
-        raise DatasetError(f"{paths[k + 1]}: same stamp as {paths[k].name}")
-    sizes = np.array([p.stat().st_size for p in paths], dtype=np.int64)
-    truncated = np.flatnonzero(sizes % RECORD.itemsize)
-    if len(truncated):
-        p = paths[truncated[0]]
-        raise DatasetError(f"{p}: {sizes[truncated[0]]} bytes is not a multiple of the {RECORD.itemsize}-byte record")
-    nonempty = sizes > 0
-    return stamps[nonempty], [p for p, n in zip(paths, nonempty) if n], int((~nonempty).sum())
-
-
-def _read_records(path: Path) -> np.ndarray:
-    """(M,) RECORD array of one scan file."""
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except OSError as err:
-        raise DatasetError(f"{path}: cannot read scan: {err.strerror}") from None
-    if data.size % RECORD.itemsize:
-        raise DatasetError(f"{path}: {data.size} bytes is not a multiple of the {RECORD.itemsize}-byte record")
-    return data.view(RECORD)

@@ -1,14 +1,17 @@
-"""Ground-truth pose helpers shared by the real-dataset loaders (datasets.md §4-§8).
+"""Pose and scan-stamp helpers shared by the real-dataset loaders (datasets.md §4-§8).
 
 The OCLPlace protocol (paper §IV-A, Table I) labels revisits from ground-truth positions, so every loader turns
 its native pose file into `(N, 4, 4)` float64 world <- sensor matrices and matches them to scan stamps:
+
+    stamped_files       scan files named by an integer stamp (NCLT µs, HeLiPR ns); sizes checked, empties counted
+    read_records        one fixed-record binary scan file, size checked
 
     read_table          a numeric text table; a malformed row raises DatasetError naming file and line
     clean_rows          rows to keep: non-finite ones dropped; strictly increasing times, non-zero quaternions
     read_tum            a TUM trajectory `t x y z qx qy qz qw` (BotanicGarden, MARS-LVIG)
     quaternion_poses    positions + scalar-last quaternions (qx qy qz qw; HeLiPR, TUM, Wild-Places)
     euler_zyx_poses     positions + roll/pitch/yaw with R = Rz(yaw) Ry(pitch) Rx(roll) (NCLT "ssc")
-    match_nearest       nearest ground-truth row per scan, inside the span and within max_dt_s
+    match_nearest       nearest ground-truth row per scan, inside the span and within max_dt
     interpolate_poses   linear position + Slerp rotation at each scan stamp, inside the span, across gaps <= max_gap_s
     shift_origin        subtract a world origin in float64 (UTM-sized coordinates, ~1e5-1e6 m)
 
@@ -23,6 +26,47 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from datasets.base import DatasetError
+
+
+def stamped_files(folder: Path, record_bytes: int, unit: str) -> tuple[np.ndarray, list[Path], int]:
+    """Integer stamps (S,) int64 sorted and the paths of the non-empty `<stamp>.bin` files in `folder`, plus the
+    number of zero-byte files (skipped). `unit` ('µs', 'ns') only words the errors.
+
+    Raises DatasetError for a missing or scan-less folder, a non-integer name, a repeated stamp, or a size that is
+    not a multiple of `record_bytes` (a truncated file).
+    """
+    if not folder.is_dir():
+        raise DatasetError(f"{folder}: folder not found")
+    paths = list(folder.glob('*.bin'))
+    if not paths:
+        raise DatasetError(f"{folder}: no .bin scans")
+    bad = [p for p in paths if not p.stem.isdigit()]
+    if bad:
+        raise DatasetError(f"{bad[0]}: scan file name is not a {unit} stamp")
+    stamps = np.array([int(p.stem) for p in paths], dtype=np.int64)
+    order = np.argsort(stamps)
+    stamps, paths = stamps[order], [paths[k] for k in order]
+    repeated = np.flatnonzero(np.diff(stamps) == 0)
+    if len(repeated):
+        raise DatasetError(f"{paths[repeated[0] + 1]}: same stamp as {paths[repeated[0]].name}")
+    sizes = np.array([p.stat().st_size for p in paths], dtype=np.int64)
+    truncated = np.flatnonzero(sizes % record_bytes)
+    if len(truncated):
+        k = truncated[0]
+        raise DatasetError(f"{paths[k]}: {sizes[k]} bytes is not a multiple of the {record_bytes}-byte record")
+    nonempty = sizes > 0
+    return stamps[nonempty], [p for p, n in zip(paths, nonempty) if n], int((~nonempty).sum())
+
+
+def read_records(path: Path, dtype: np.dtype) -> np.ndarray:
+    """(M,) structured records of one headerless binary scan file; a truncated file raises DatasetError."""
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as err:
+        raise DatasetError(f"{path}: cannot read scan: {err.strerror}") from None
+    if data.size % dtype.itemsize:
+        raise DatasetError(f"{path}: {data.size} bytes is not a multiple of the {dtype.itemsize}-byte record")
+    return data.view(dtype)
 
 
 def read_table(path: Path, ncols: int, *, delimiter: str | None = None, skiprows: int = 0,
@@ -119,17 +163,18 @@ def euler_zyx_poses(xyz: np.ndarray, roll_pitch_yaw: np.ndarray) -> np.ndarray:
     return se3(Rotation.from_euler('ZYX', roll_pitch_yaw[:, ::-1]), xyz)
 
 
-def match_nearest(query_t: np.ndarray, ref_t: np.ndarray, max_dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+def match_nearest(query_t: np.ndarray, ref_t: np.ndarray, max_dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Nearest reference row for each query time.
 
-    query_t (Q,) s, ref_t (R,) s strictly increasing. Returns keep (Q,) bool, True where the query lies strictly
-    inside the reference span and its nearest row is at most max_dt_s away, and idx (Q,) int of that row.
+    query_t (Q,), ref_t (R,) strictly increasing, in one time unit (s, µs or int64 ns). Returns keep (Q,) bool,
+    True where the query lies inside [ref_t[0], ref_t[-1]] and its nearest row is at most max_dt away (same unit),
+    and idx (Q,) int of that row.
     """
     if len(ref_t) < 2:
         return np.zeros(len(query_t), dtype=bool), np.zeros(len(query_t), dtype=int)
     right = np.clip(np.searchsorted(ref_t, query_t), 1, len(ref_t) - 1)
     idx = np.where(ref_t[right] - query_t < query_t - ref_t[right - 1], right, right - 1)
-    keep = (query_t > ref_t[0]) & (query_t < ref_t[-1]) & (np.abs(ref_t[idx] - query_t) <= max_dt_s)
+    keep = (query_t >= ref_t[0]) & (query_t <= ref_t[-1]) & (np.abs(ref_t[idx] - query_t) <= max_dt)
     return keep, idx
 
 
