@@ -1,0 +1,4 @@
+# Table II (Sec. VI-B): ER [29] with memory size M = 500. Deltas from configs/default.yaml only;
+# the protocol is an override (protocol=real real.data_root=/data). Run: python sweep.py configs/table2/*.yaml
+method: {name: er}
+memory: {size: 500}

@@ -1,0 +1,4 @@
+# Table II (Sec. VI-B): Fine-tuning with memory size M = 1000. Deltas from configs/default.yaml only;
+# the protocol is an override (protocol=real real.data_root=/data). Run: python sweep.py configs/table2/*.yaml
+method: {name: finetune}
+memory: {size: 1000}

@@ -1,0 +1,6 @@
+# Table III [b] (Sec. VI-C): OCLPlace ablation at M = 500, loop-aware mining on,
+# memory forgetting off, hardness-aware consolidation off.
+method: {name: oclplace}
+memory: {size: 500}
+methods:
+  oclplace: {loop_aware_mining: true, memory_forgetting: false, hardness_consolidation: false}

@@ -1,0 +1,6 @@
+# Table III [f] (Sec. VI-C): OCLPlace ablation at M = 500, loop-aware mining off,
+# memory forgetting on, hardness-aware consolidation on.
+method: {name: oclplace}
+memory: {size: 500}
+methods:
+  oclplace: {loop_aware_mining: false, memory_forgetting: true, hardness_consolidation: true}
