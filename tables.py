@@ -1,0 +1,272 @@
+"""Table II (methods x memory size M) and Table III (OCLPlace ablations) from finished runs only.
+
+Reads every results.json below the given folders whose run has a `done` file (DomainBed's collect_results,
+STYLE.md §3.9) and reports mF1 (Eq. 21) and forgetting F (Eq. 22) in percent as mean ± std over seeds (std:
+sample standard deviation, ddof = 1; the paper does not say which). The best value of each column is bold
+(highest mF1, lowest F). Rows follow the paper; one table per protocol (synthetic, real) found in the runs.
+
+    python tables.py runs/table2 runs/table3           # Markdown
+    python tables.py runs/table2 --table 2 --latex     # booktabs LaTeX
+    python tables.py runs/quick --paper                # the paper's numbers beside ours
+
+Table II takes every Table II method at every M, OCLPlace only with its three components on; Table III takes
+the OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one run per seed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+TABLE2_METHODS = {'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
+                  'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
+SWITCHES = ('loop_aware_mining', 'memory_forgetting', 'hardness_consolidation')  # methods.oclplace.*
+TABLE3_ROWS = {'[a]': (False, False, False), '[b]': (True, False, False), '[c]': (True, True, False),
+               '[d]': (True, True, True), '[e]': (True, False, True), '[f]': (False, True, True)}
+
+# The paper's numbers, typed in from its Table II and Table III: (mF1 mean, std), (F mean, std), in %.
+PAPER_TABLE2 = {
+    'finetune': {100: ((73.83, 2.79), (11.88, 3.64)), 200: ((71.53, 1.89), (13.70, 2.82)),
+                 500: ((68.67, 2.80), (17.16, 3.44)), 1000: ((70.46, 2.91), (14.40, 2.80))},
+    'lwf': {100: ((68.42, 3.72), (4.36, 2.03)), 200: ((66.88, 3.55), (4.99, 1.43)),
+            500: ((67.11, 5.75), (4.02, 2.32)), 1000: ((68.48, 3.01), (3.95, 1.04))},
+    'ewcpp': {100: ((70.48, 4.91), (3.90, 3.05)), 200: ((73.93, 4.77), (5.30, 3.65)),
+              500: ((77.00, 2.28), (2.90, 2.02)), 1000: ((79.62, 5.40), (2.92, 2.30))},
+    'agem': {100: ((74.52, 3.36), (6.14, 3.48)), 200: ((72.11, 2.10), (6.96, 3.55)),
+             500: ((74.57, 4.21), (5.50, 2.83)), 1000: ((75.43, 1.94), (5.68, 2.20))},
+    'er': {100: ((74.91, 4.39), (5.64, 1.99)), 200: ((79.38, 1.27), (2.62, 1.25)),
+           500: ((81.40, 1.92), (2.95, 0.47)), 1000: ((83.33, 1.95), (3.35, 2.34))},
+    'incloud': {100: ((76.99, 1.16), (2.24, 0.68)), 200: ((78.29, 2.22), (1.51, 0.73)),
+                500: ((81.15, 0.92), (1.19, 0.73)), 1000: ((82.07, 1.50), (1.58, 0.89))},
+    'oclplace': {100: ((79.76, 1.44), (2.35, 1.42)), 200: ((81.32, 2.72), (2.12, 1.33)),
+                 500: ((83.96, 1.89), (1.67, 1.44)), 1000: ((84.69, 1.02), (2.10, 1.81))},
+}
+PAPER_TABLE3 = {'[a]': ((81.27, 2.42), (3.06, 1.97)), '[b]': ((82.50, 0.89), (3.40, 0.91)),
+                '[c]': ((83.05, 1.49), (3.02, 1.01)), '[d]': ((83.96, 1.89), (1.67, 1.44)),
+                '[e]': ((83.77, 2.09), (2.11, 1.38)), '[f]': ((82.26, 1.64), (2.75, 2.16))}
+
+
+class RecordError(ValueError):
+    """A results.json is malformed; the message names the file."""
+
+
+@dataclass
+class Stat:
+    mean: float     # %
+    std: float      # %, 0 for a single run
+    n: int          # seeds; 0 for the paper's numbers
+
+
+@dataclass
+class Column:
+    label: str      # header text, e.g. 'mF1 (%) ↑'
+    group: str      # spanning header above it, e.g. 'M = 100' ('' for none)
+    better: str     # 'max' or 'min': which value is bold
+
+
+@dataclass
+class Table:
+    title: str
+    label_headers: list[str]                      # headers of the leading text columns
+    columns: list[Column]                         # the value columns
+    rows: list[tuple[list, list[Stat | None]]]    # (label cells: str or bool mark, value cells; None = no runs)
+
+
+# ==== records ====
+
+def load_records(roots: list[Path]) -> list[dict]:
+    """Every finished run's results.json below `roots` (sorted by path), with its folder under '_dir'."""
+    records = []
+    for path in sorted(p for root in roots for p in Path(root).rglob('results.json')):
+        if not (path.parent / 'done').is_file():
+            continue  # unfinished (or crashed) run: never reported
+        try:
+            rec = json.loads(path.read_text())
+            missing = [k for k in ('method', 'seed', 'protocol', 'memory_size', 'mf1', 'forgetting', 'f1')
+                       if k not in rec]
+        except (json.JSONDecodeError, TypeError) as e:
+            raise RecordError(f'{path}: not a results object ({e})') from None
+        if missing:
+            raise RecordError(f'{path}: missing keys {missing}')
+        records.append({**rec, '_dir': str(path.parent)})
+    return records
+
+
+def switches(rec: dict) -> tuple[bool, ...]:
+    """The run's OCLPlace components (loop-aware mining, memory forgetting, hardness consolidation)."""
+    block = rec.get('config', {}).get('methods', {}).get('oclplace', {})
+    return tuple(bool(block.get(s, True)) for s in SWITCHES)
+
+
+def one_per_seed(records: list[dict]) -> list[dict]:
+    """Keep the first run of each seed (by path); the same seed twice would count one run twice."""
+    kept: dict[int, dict] = {}
+    for rec in records:
+        if rec['seed'] in kept:
+            print(f'note: seed {rec["seed"]} twice ({kept[rec["seed"]]["_dir"]}, {rec["_dir"]}); '
+                  'keeping the first', file=sys.stderr)
+        kept.setdefault(rec['seed'], rec)
+    return list(kept.values())
+
+
+def stats(records: list[dict]) -> tuple[Stat, Stat] | None:
+    """(mF1, F) over the runs of one cell, in %; None when the cell has no run."""
+    if not records:
+        return None
+    runs, out = one_per_seed(records), []
+    for key in ('mf1', 'forgetting'):
+        v = 100.0 * np.array([r[key] for r in runs])
+        out.append(Stat(float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0, len(v)))
+    return out[0], out[1]
+
+
+def paper(pair: tuple | None) -> tuple[Stat | None, Stat | None]:
+    return (None, None) if pair is None else (Stat(*pair[0], 0), Stat(*pair[1], 0))
+
+
+# ==== the two tables ====
+
+def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None:
+    full = [r for r in records if r['method'] in TABLE2_METHODS and
+            (r['method'] != 'oclplace' or all(switches(r)))]
+    sizes = sorted({r['memory_size'] for r in full})
+    methods = [m for m in TABLE2_METHODS if any(r['method'] == m for r in full)]
+    if not methods:
+        return None
+    columns, rows = [], []
+    for m_size in sizes:
+        group = f'M = {m_size}'
+        columns += [Column('mF1 (%) ↑', group, 'max')] + [Column('paper', group, 'max')] * with_paper
+        columns += [Column('F (%) ↓', group, 'min')] + [Column('paper', group, 'min')] * with_paper
+    for method in methods:
+        cells: list[Stat | None] = []
+        for m_size in sizes:
+            ours = stats([r for r in full if r['method'] == method and r['memory_size'] == m_size]) or (None, None)
+            theirs = paper(PAPER_TABLE2[method].get(m_size))
+            cells += [ours[0], theirs[0], ours[1], theirs[1]] if with_paper else list(ours)
+        rows.append(([TABLE2_METHODS[method]], cells))
+    return Table(f'Table II: quantitative results under the OCL protocol ({protocol})', ['Method'], columns, rows)
+
+
+def table3(records: list[dict], protocol: str, with_paper: bool, memory_size: int) -> Table | None:
+    runs = [r for r in records if r['method'] == 'oclplace' and r['memory_size'] == memory_size]
+    columns = [Column('mF1 (%) ↑', '', 'max')] + [Column('paper', '', 'max')] * with_paper
+    columns += [Column('F (%) ↓', '', 'min')] + [Column('paper', '', 'min')] * with_paper
+    rows = []
+    for tag, flags in TABLE3_ROWS.items():
+        ours = stats([r for r in runs if switches(r) == flags])
+        if ours is None:
+            continue
+        theirs = paper(PAPER_TABLE3[tag])
+        rows.append(([tag, *flags], [ours[0], theirs[0], ours[1], theirs[1]] if with_paper else list(ours)))
+    if not rows:
+        return None
+    return Table(f'Table III: ablation study for dual memory, M = {memory_size} ({protocol})',
+                 ['', 'Loop-aware mining', 'Memory forgetting', 'Hardness consolidation'], columns, rows)
+
+
+# ==== rendering ====
+
+def best(table: Table) -> list[float | None]:
+    """Per value column, the best mean as displayed (2 decimals), so that ties are all bold."""
+    out = []
+    for k, col in enumerate(table.columns):
+        values = [round(cells[k].mean, 2) for _, cells in table.rows if cells[k] is not None]
+        out.append((max if col.better == 'max' else min)(values) if values else None)
+    return out
+
+
+def seeds_note(table: Table) -> str:
+    ns = sorted({c.n for _, cells in table.rows for c in cells if c is not None and c.n})
+    return f'mean ± std over {ns[0]}{f"-{ns[-1]}" if len(ns) > 1 else ""} seeds per cell; best per column in bold'
+
+
+def markdown(table: Table) -> str:
+    tops = best(table)
+
+    def cell(s: Stat | None, top: float | None) -> str:
+        if s is None:
+            return '–'
+        text = f'{s.mean:.2f} ± {s.std:.2f}' if s.n != 1 else f'{s.mean:.2f}'
+        return f'**{text}**' if round(s.mean, 2) == top else text
+
+    head = table.label_headers + [f'{c.group} {c.label}'.strip() for c in table.columns]
+    lines = [f'**{table.title}** ({seeds_note(table)})', '', '| ' + ' | '.join(head) + ' |',
+             '|' + '---|' * len(table.label_headers) + '---:|' * len(table.columns)]
+    for labels, cells in table.rows:
+        marks = [('✓' if v else '✗') if isinstance(v, bool) else v for v in labels]
+        lines.append('| ' + ' | '.join(marks + [cell(s, t) for s, t in zip(cells, tops)]) + ' |')
+    return '\n'.join(lines) + '\n'
+
+
+def latex(table: Table) -> str:
+    tops = best(table)
+
+    def cell(s: Stat | None, top: float | None) -> str:
+        if s is None:
+            return '--'
+        text = f'{s.mean:.2f} \\pm {s.std:.2f}' if s.n != 1 else f'{s.mean:.2f}'
+        return f'$\\mathbf{{{text}}}$' if round(s.mean, 2) == top else f'${text}$'
+
+    def tex(label: str) -> str:
+        text = label.replace('%', '\\%').replace('↑', '$\\uparrow$').replace('↓', '$\\downarrow$')
+        return '{' + text + '}' if text.startswith('[') else text  # `\\ [a]` would read [a] as a row skip
+
+    n_lab = len(table.label_headers)
+    lines = ['% ' + table.title + ' (' + seeds_note(table) + ')', '\\begin{tabular}{' + 'l' * n_lab +
+             'c' * len(table.columns) + '}', '\\toprule']
+    groups = list(dict.fromkeys(c.group for c in table.columns))
+    if groups != ['']:
+        spans = [sum(c.group == g for c in table.columns) for g in groups]
+        lines.append(' & ' * n_lab + ' & '.join(f'\\multicolumn{{{n}}}{{c}}{{${g.replace(" ", "")}$}}'
+                                                 for g, n in zip(groups, spans)) + ' \\\\')
+        starts = np.cumsum([n_lab + 1] + spans[:-1])
+        lines.append(' '.join(f'\\cmidrule(lr){{{s}-{s + n - 1}}}' for s, n in zip(starts, spans)))
+    lines += [' & '.join(table.label_headers + [tex(c.label) for c in table.columns]) + ' \\\\', '\\midrule']
+    for labels, cells in table.rows:
+        marks = [('\\checkmark' if v else '$\\times$') if isinstance(v, bool) else tex(v) for v in labels]
+        lines.append(' & '.join(marks + [cell(s, t) for s, t in zip(cells, tops)]) + ' \\\\')
+    return '\n'.join(lines + ['\\bottomrule', '\\end{tabular}']) + '\n'
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('roots', nargs='+', type=Path, help='folders searched recursively for finished runs, '
+                                                       'e.g. runs/table2 runs/table3 (or just runs)')
+    p.add_argument('--table', choices=('2', '3', 'all'), default='all', help='which table(s) (default: all)')
+    p.add_argument('--latex', action='store_true', help='booktabs LaTeX instead of Markdown')
+    p.add_argument('--paper', action='store_true', help="add the paper's numbers beside ours")
+    p.add_argument('--ablation-memory', type=int, default=500,
+                   help='memory size M of the Table III runs (default: 500, the paper setting)')
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = get_args_parser().parse_args(argv)
+    records = load_records(args.roots)
+    if not records:
+        raise SystemExit(f'error: no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
+    tables = []
+    for protocol in sorted({r['protocol'] for r in records}):
+        recs = [r for r in records if r['protocol'] == protocol]
+        if args.table in ('2', 'all'):
+            tables.append(table2(recs, protocol, args.paper))
+        if args.table in ('3', 'all'):
+            tables.append(table3(recs, protocol, args.paper, args.ablation_memory))
+    tables = [t for t in tables if t is not None]
+    if not tables:
+        which = {'2': 'Table II', '3': 'Table III', 'all': 'Table II or III'}[args.table]
+        raise SystemExit(f'error: none of the {len(records)} finished runs belongs to {which}')
+    print('\n'.join((latex if args.latex else markdown)(t) for t in tables), end='')
+    return 0
+
+
+if __name__ == '__main__':
+    try:
+        sys.exit(main())
+    except RecordError as e:
+        sys.exit(f'error: {e}')

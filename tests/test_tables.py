@@ -1,0 +1,83 @@
+"""tables.py on the committed fake runs in tests/fixtures/runs (hand-made F1 matrices, 2 seeds per cell)."""
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+import tables
+
+FIXTURES = Path(__file__).parent / 'fixtures'
+RUNS = FIXTURES / 'runs'
+
+
+def test_table2_markdown_matches_golden(capsys):
+    assert tables.main([str(RUNS / 'table2'), '--table', '2']) == 0
+    assert capsys.readouterr().out == (FIXTURES / 'golden_table2.md').read_text()
+
+
+def test_only_finished_runs_are_read():
+    dirs = {Path(r['_dir']).relative_to(RUNS).as_posix() for r in tables.load_records([RUNS])}
+    assert 'table2/er_m100/s1' in dirs
+    assert 'table2/er_m100/s2' not in dirs  # results.json without `done`
+    assert len(dirs) == 18  # 9 cells x 2 seeds
+
+
+def test_table2_cell_is_mean_and_sample_std_over_seeds():
+    # ER, M = 100: last rows [.80 .70 .90] and [.84 .72 .90] -> mF1 80 and 82 %; forgetting
+    # (max(.85, .82) - .80 + .75 - .70) / 2 = 5 % and (.86 - .84 + .78 - .72) / 2 = 4 %.
+    table = tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=False)
+    assert [labels[0] for labels, _ in table.rows] == ['Fine-tuning', 'ER', 'OCLPlace']  # paper order
+    assert [(c.group, c.label) for c in table.columns][:2] == [('M = 100', 'mF1 (%) ↑'), ('M = 100', 'F (%) ↓')]
+    mf1, forget = table.rows[1][1][:2]
+    assert (mf1.mean, mf1.std, mf1.n) == pytest.approx((81.0, 2 ** 0.5, 2))
+    assert (forget.mean, forget.std) == pytest.approx((4.5, 0.5 ** 0.5))
+
+
+def test_best_is_max_mf1_and_min_forgetting_with_ties():
+    table = tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=False)
+    # M = 200: ER and OCLPlace both reach 83.50 % mF1; ER forgets least (2.00 % vs 3.00 and 23.25).
+    assert tables.best(table) == [82.67, 1.5, 83.5, 2.0]
+    md = tables.markdown(table)
+    assert md.count('**83.50 ± 0.71**') == 2 and '**2.00 ± 0.71**' in md and '**3.00' not in md
+
+
+def test_paper_numbers_sit_beside_ours():
+    table = tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=True)
+    assert [c.label for c in table.columns[:4]] == ['mF1 (%) ↑', 'paper', 'F (%) ↓', 'paper']
+    er = table.rows[1][1]
+    assert (er[1].mean, er[1].std, er[3].mean, er[3].std) == (74.91, 4.39, 5.64, 1.99)  # paper, ER, M = 100
+    assert (er[5].mean, er[7].mean) == (79.38, 2.62)  # paper, ER, M = 200
+
+
+def test_table3_rows_follow_the_ablation_switches():
+    table = tables.table3(tables.load_records([RUNS]), 'synthetic', with_paper=False, memory_size=500)
+    assert [labels for labels, _ in table.rows] == [['[a]', False, False, False], ['[d]', True, True, True]]
+    # [a]: last rows [.70 .74 .88] and [.74 .76 .90] -> mF1 (77.33 + 80) / 2.
+    assert table.rows[0][1][0].mean == pytest.approx((232 / 3 + 80) / 2)
+
+
+def test_latex_is_booktabs_with_bold_best():
+    tex = tables.latex(tables.table3(tables.load_records([RUNS]), 'synthetic', False, 500))
+    lines = tex.splitlines()
+    assert lines[1] == '\\begin{tabular}{llllcc}' and lines[-2:] == ['\\bottomrule', '\\end{tabular}']
+    assert '\\toprule' in lines and '\\midrule' in lines
+    assert lines[5].startswith('{[a]} & $\\times$') and '$78.67 \\pm 1.89$' in lines[5]
+    assert lines[6].count('\\mathbf') == 2  # [d] is best in both columns
+
+
+def test_malformed_record_names_the_file(tmp_path):
+    run = tmp_path / 'x' / 's0'
+    shutil.copytree(RUNS / 'table2' / 'er_m100' / 's0', run)
+    rec = json.loads((run / 'results.json').read_text())
+    del rec['mf1']
+    (run / 'results.json').write_text(json.dumps(rec))
+    with pytest.raises(tables.RecordError, match=r'x/s0/results.json: missing keys \[.mf1.\]'):
+        tables.load_records([tmp_path])
+
+
+def test_a_seed_counts_once_per_cell(tmp_path):
+    for name in ('a', 'b'):
+        shutil.copytree(RUNS / 'table2' / 'er_m100', tmp_path / name / 'er_m100')
+    table = tables.table2(tables.load_records([tmp_path]), 'synthetic', with_paper=False)
+    assert table.rows[0][1][0].n == 2
