@@ -139,7 +139,8 @@ def custom_msg(typestore: Any, stamp_ns: int, recs: np.ndarray) -> Any:
 
 def write_bag(path: Path, topic: str, msgtype: str, messages: list[tuple[int, Any]], livox: bool = False,
               extra_topic: str | None = None) -> Path:
-    """A ROS1 bag with `messages` = [(bag time ns, message object)] on `topic` (rosbags Writer, Noetic types).
+    """A ROS1 bag with `messages` = [(bag time ns, message object or raw ROS1 bytes)] on `topic` (rosbags
+    Writer, Noetic types; raw bytes are written as they are, e.g. a deliberately truncated message).
 
     extra_topic adds one std_msgs/String message there, so tests see a bag with more than one topic.
     """
@@ -154,5 +155,6 @@ def write_bag(path: Path, topic: str, msgtype: str, messages: list[tuple[int, An
             text = typestore.types['std_msgs/msg/String'](data='hello')
             writer.write(other, messages[0][0], typestore.serialize_ros1(text, 'std_msgs/msg/String'))
         for bag_ns, msg in messages:
-            writer.write(conn, bag_ns, typestore.serialize_ros1(msg, msgtype))
+            raw = msg if isinstance(msg, bytes) else typestore.serialize_ros1(msg, msgtype)
+            writer.write(conn, bag_ns, raw)
     return path

@@ -1,0 +1,139 @@
+"""MARS-LVIG loader on real ROS1 bags with livox_ros_driver/CustomMsg: raw 19-byte parser, TUM, aggregation."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datasets.base import DatasetError, aggregate
+from datasets.mars import MarsSequence
+from tests.fixtures_native import LIVOX_POINT, custom_msg, noetic_typestore, pointcloud2, records, write_bag, write_tum
+
+SEQ = 'AMtown02'
+T0_NS = 1_690_000_000_000_000_000
+BAG_DELAY_NS = 20_000_000  # bag time lags header.stamp; using it would shift every pose by 0.2 m
+CUSTOM_MSG = 'livox_ros_driver/msg/CustomMsg'
+YAW90 = [0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)]
+
+
+def frame_records(k):
+    """Point 0 at (3, 0.5, 1) m in every frame; the others carry k so frames are told apart."""
+    return records(LIVOX_POINT, offset_time=[0, 1000 + k, 2_000_000], x=[3.0, 10.5 + k, -4.25],
+                   y=[0.5, 2.0, 7.0], z=[1.0, -30.0, 0.0], reflectivity=[255, 17, 0], tag=[0x10, 0x00, 0x22],
+                   line=[0, 3, 5])
+
+
+def write_gt(root: Path) -> Path:
+    """10 Hz TUM from T0 - 50 ms: x = 10 m/s * (t - T0), constant yaw +90 deg (sensor x along world y)."""
+    t = T0_NS * 1e-9 + np.arange(-0.05, 0.36, 0.1)
+    xyz = np.column_stack([10 * (t - T0_NS * 1e-9), np.zeros(len(t)), np.full(len(t), 120.0)])
+    return write_tum(root / 'ground_truth' / 'gt' / f'{SEQ}gt.txt', t, xyz, np.tile(YAW90, (len(t), 1)))
+
+
+def make_mars(root: Path, frames=None) -> Path:
+    """Frames at T0 + 100 ms k, k = 0..3, all inside the ground truth; another sequence's GT sits beside it."""
+    ts = noetic_typestore(livox=True)
+    frames = frames or [(T0_NS + 100_000_000 * k, custom_msg(ts, T0_NS + 100_000_000 * k, frame_records(k)))
+                        for k in range(4)]
+    write_bag(root / f'{SEQ}.bag', '/livox/lidar', CUSTOM_MSG, [(s + BAG_DELAY_NS, m) for s, m in frames],
+              livox=True, extra_topic='/livox/imu')
+    write_gt(root)
+    write_tum(root / 'ground_truth' / 'gt' / 'AMtown01gt.txt', [0.0, 1.0], np.zeros((2, 3)), [YAW90, YAW90])
+    return root
+
+
+@pytest.fixture
+def mars_root(tmp_path):
+    pytest.importorskip('rosbags')
+    return make_mars(tmp_path)
+
+
+def test_bag_looks_like_the_driver_and_raw_parser_matches_rosbags(mars_root):
+    from rosbags.highlevel import AnyReader
+
+    seq = MarsSequence(mars_root, SEQ)
+    with AnyReader([mars_root / f'{SEQ}.bag']) as reader:  # no typestore: types come from the bag itself
+        conn = next(c for c in reader.connections if c.topic == '/livox/lidar')
+        assert conn.digest == 'e4d6829bdfe657cb6c21a746c86b21a6'  # livox_ros_driver's CustomMsg MD5
+        for i, (_, _, raw) in enumerate(reader.messages([conn])):
+            msg = reader.deserialize(raw, conn.msgtype)
+            fast = seq._topic.layout.sequence(raw, 'points')
+            assert fast.dtype.itemsize == LIVOX_POINT.itemsize == 19
+            for name in LIVOX_POINT.names:
+                np.testing.assert_array_equal(fast[name], [getattr(p, name) for p in msg.points])
+            expected = np.array([[p.x, p.y, p.z, p.reflectivity] for p in msg.points], dtype=np.float32)
+            np.testing.assert_array_equal(seq.points(i), expected)
+
+
+def test_header_stamps_and_interpolated_poses(mars_root):
+    seq = MarsSequence(mars_root, SEQ)
+    assert len(seq) == 4 and seq.name == f'mars/{SEQ}'
+    np.testing.assert_allclose(seq.times, (T0_NS + 100_000_000 * np.arange(4)) * 1e-9, rtol=0, atol=1e-6)
+    # Halfway between GT rows: x = 1.0 k (bag time would give 1.0 k + 0.2). atol: float64 s resolve ~0.24 µs.
+    np.testing.assert_allclose(seq.poses[:, :3, 3], np.column_stack([np.arange(4.0), np.zeros(4), np.full(4, 120)]),
+                               atol=1e-5)
+    np.testing.assert_allclose(seq.poses[2][:3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
+
+
+def test_aggregate_moves_earlier_frames_into_the_latest(mars_root):
+    """Sensor y points to world -x and the UAV flies +1 m/frame along world x, so a point (3, 0.5, 1) seen in
+    frame j appears at (3, 0.5 + (i - j), 1) in frame i."""
+    seq = MarsSequence(mars_root, SEQ)
+    merged = aggregate(seq, 2, 10)  # only frames 0..2 exist up to i = 2: causal, no future frame
+    assert merged.shape == (9, 3)
+    np.testing.assert_allclose(merged[[0, 3, 6]], [[3.0, 2.5, 1.0], [3.0, 1.5, 1.0], [3.0, 0.5, 1.0]], atol=1e-4)
+    np.testing.assert_allclose(aggregate(seq, 3, 2)[0], [3.0, 1.5, 1.0], atol=1e-4)  # window of 2: frame 2 first
+
+
+def test_empty_frame_and_nonfinite_points(tmp_path):
+    pytest.importorskip('rosbags')
+    ts = noetic_typestore(livox=True)
+    bad = frame_records(1)
+    bad['y'][2] = np.inf
+    frames = [(T0_NS, custom_msg(ts, T0_NS, frame_records(0))),
+              (T0_NS + 100_000_000, custom_msg(ts, T0_NS + 100_000_000, bad)),
+              (T0_NS + 200_000_000, custom_msg(ts, T0_NS + 200_000_000, frame_records(2)[:0]))]
+    seq = MarsSequence(make_mars(tmp_path, frames), SEQ)
+    assert len(seq) == 2 and seq.skipped['empty'] == 1
+    assert len(seq.points(1)) == 2 and seq.nonfinite_points == 1
+
+
+@pytest.mark.parametrize('case, message', [
+    ('no_bag', 'AMtown02.bag: bag not found'),
+    ('no_gt_dir', 'ground_truth/gt: ground-truth folder not found'),
+    ('two_gt', r'several files \(AMtown02_old.txt, AMtown02gt.txt\)'),
+    ('no_topic', r'\[/livox/lidar\]: topic not in bag \(topics: /livox/imu, /livox/points\)'),
+    ('wrong_type', 'message type sensor_msgs/msg/PointCloud2, expected livox_ros_driver/msg/CustomMsg'),
+    ('truncated', r'truncated message: 3 x 19-byte livox_ros_driver/msg/CustomPoint records do not fit'),
+    ('unsorted_gt', 'AMtown02gt.txt: line 4: time'),
+])
+def test_bad_input_names_the_file(tmp_path, case, message):
+    pytest.importorskip('rosbags')
+    ts = noetic_typestore(livox=True)
+    make_mars(tmp_path)
+    bag, gt = tmp_path / f'{SEQ}.bag', tmp_path / 'ground_truth' / 'gt' / f'{SEQ}gt.txt'
+    one = custom_msg(ts, T0_NS, frame_records(0))
+    if case == 'no_bag':
+        bag.unlink()
+    elif case == 'no_gt_dir':
+        for p in gt.parent.iterdir():
+            p.unlink()
+        gt.parent.rmdir()
+    elif case == 'two_gt':
+        (gt.parent / f'{SEQ}_old.txt').write_text(gt.read_text())
+    elif case in ('no_topic', 'wrong_type', 'truncated'):
+        bag.unlink()
+        topic, msgtype, msg = {
+            'no_topic': ('/livox/points', CUSTOM_MSG, one),
+            'wrong_type': ('/livox/lidar', 'sensor_msgs/msg/PointCloud2',
+                           pointcloud2(ts, T0_NS, np.zeros(2, dtype=[(n, 'f4') for n in 'xyz']),
+                                       fields=(('x', 0, 7), ('y', 4, 7), ('z', 8, 7)), point_step=12)),
+            'truncated': ('/livox/lidar', CUSTOM_MSG, bytes(ts.serialize_ros1(one, CUSTOM_MSG))[:-5]),
+        }[case]
+        write_bag(bag, topic, msgtype, [(T0_NS, msg)], livox=True, extra_topic='/livox/imu')
+    elif case == 'unsorted_gt':
+        lines = gt.read_text().splitlines()
+        lines[2], lines[3] = lines[3], lines[2]
+        gt.write_text('\n'.join(lines) + '\n')
+    with pytest.raises(DatasetError, match=message) as err:
+        MarsSequence(tmp_path, SEQ).points(0)
+    assert '\n' not in str(err.value)
