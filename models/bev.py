@@ -13,9 +13,9 @@ Height pixel: heights are shifted so the lowest centroid is at 0 (Eq. 4), a pixe
 of its centroids divided by H_max = min(max pixel mean, height_clip_m) (Eq. 5-6), clipped to [0, 1], times 255,
 rint. Both images are uint8 (rint is round-half-to-even, as the PNG writer: 25.5 -> 26, 76.5 -> 76).
 
-Speed: no sort. Voxel keys index a dense grid of at most (2*range/voxel + 1)^2 * (2*z_range/voxel + 1) cells
-(8.1 M for the paper geometry) and np.bincount counts and sums over it; grids larger than _DENSE_MAX_CELLS
-(tall aerial crops) group with np.unique instead. Both paths give identical results.
+Speed: no sort. Voxel keys index a dense grid over the scan's bounding box (at most 8.1 M cells for the paper
+geometry) that numbers the occupied voxels, and np.bincount sums per voxel and per pixel; grids larger than
+_DENSE_MAX_CELLS (tall aerial crops) number voxels with np.unique instead. Both paths give identical results.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-_DENSE_MAX_CELLS = 1 << 24  # dense bincount grids up to 16.8 M cells (134 MB virtual per float64 array)
+_DENSE_MAX_CELLS = 1 << 24  # dense voxel tables up to 16.8 M cells (17 MB mask + 67 MB sparse int32)
 
 
 def _checked(points: np.ndarray) -> np.ndarray:
@@ -87,14 +87,20 @@ def _voxel_means(cols: np.ndarray, voxel_m: float, axes: tuple[int, ...]) -> np.
             key += idx
     key = key.astype(np.intp)
     if cells <= _DENSE_MAX_CELLS:
-        count = np.bincount(key)
-        occupied = np.flatnonzero(count > 0)  # a bool scan is ~4x faster than an int64 one
-        n_per = count[occupied]
-        # bincount adds weights in point order, i.e. Open3D's sequential per-voxel sums.
-        return np.stack([np.bincount(key, cols[a])[occupied] / n_per for a in axes])
-    _, inverse = np.unique(key, return_inverse=True)
-    n_per = np.bincount(inverse)
-    return np.stack([np.bincount(inverse, cols[a]) / n_per for a in axes])
+        # Memory traffic over the dense grid is what costs: a 1-byte occupancy mask (zeroed) and an
+        # uninitialised int32 cell -> voxel table of which only occupied cells are written and read.
+        occupied_mask = np.zeros(int(cells), bool)
+        occupied_mask[key] = True
+        occupied = np.flatnonzero(occupied_mask)  # key order
+        table = np.empty(int(cells), np.int32)
+        table[occupied] = np.arange(occupied.size, dtype=np.int32)
+        inverse = table[key]
+        n_per = np.bincount(inverse, minlength=occupied.size)
+    else:
+        _, inverse = np.unique(key, return_inverse=True)
+        n_per = np.bincount(inverse)
+    # Voxel numbers follow key order; bincount adds weights in point order, i.e. Open3D's sequential sums.
+    return np.stack([np.bincount(inverse, cols[a], minlength=n_per.size) / n_per for a in axes])
 
 
 def voxel_centroids(points: np.ndarray, voxel_m: float) -> np.ndarray:

@@ -1,0 +1,130 @@
+"""Speed of the BEV generators (models/bev.py, paper Sec. IV-A) against a straightforward np.unique pipeline.
+
+The scan is HDL-64E-like (64 rings x azimuth steps, ring-major order as a driver delivers it): ground at
+-1.73 m, building facades of random setback and height per 5-degree sector, 15 % of rays hitting clutter in
+front of the facade, rays over a facade top or through a gap returning beyond 40 m (cropped, as in KITTI).
+Both pipelines run single-threaded (numpy's elementwise ops, bincount and unique use one core); the
+reference is the obvious implementation of the same semantics, so the outputs must be identical.
+
+    python -c "import bench.bev as b; print(b.run(quick=True))"
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+
+from models.bev import density_image, height_image
+
+
+def hdl64_like_scan(n_points: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_points, 4) float32 x, y, z, intensity of a structured synthetic scan in the sensor frame (m)."""
+    rings = 64
+    n_az = -(-n_points // rings)
+    elev = np.deg2rad(np.linspace(-24.9, 2.0, rings))[:, None]                      # (64, 1)
+    az = np.linspace(-np.pi, np.pi, n_az, endpoint=False)[None, :]                 # (1, n_az)
+    sector = ((az + np.pi) / np.deg2rad(5.0)).astype(int) % 72
+    setback = rng.uniform(6.0, 60.0, 72)[sector]                                   # facade distance, m
+    top = rng.uniform(2.0, 15.0, 72)[sector]                                       # facade height, m
+    horiz_ground = np.where(elev < 0, 1.73 / np.maximum(-np.tan(elev), 1e-9), np.inf)
+    wall_z = setback * np.tan(elev)                                                # ray height at facade
+    horiz = np.where(wall_z < top, np.minimum(setback, horiz_ground), horiz_ground)
+    clutter = rng.random((rings, n_az)) < 0.15
+    horiz = np.where(clutter, horiz * rng.uniform(0.2, 1.0, (rings, n_az)), horiz)
+    horiz = np.where(np.isfinite(horiz), horiz, rng.uniform(60.0, 120.0, (rings, n_az)))
+    horiz = horiz + rng.normal(0.0, 0.02, horiz.shape)
+    x = horiz * np.cos(az)
+    y = horiz * np.sin(az)
+    z = horiz * np.tan(elev)
+    pts = np.stack([x.ravel(), y.ravel(), z.ravel(), rng.random(x.size)], axis=1)[:n_points]
+    return pts.astype(np.float32)
+
+
+def _unique_centroids(points: np.ndarray, range_m: float, voxel_m: float) -> np.ndarray:
+    """Reference crop + Open3D voxel centroids with np.unique over packed int64 keys -> (V, 3) float64."""
+    p = points[:, :3].astype(np.float64)
+    p = p[(np.abs(p) < range_m).all(axis=1)]
+    idx = np.floor((p - (p.min(axis=0) - 0.5 * voxel_m)) / voxel_m).astype(np.int64)
+    dims = idx.max(axis=0) + 1
+    key = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
+    _, inverse, count = np.unique(key, return_inverse=True, return_counts=True)
+    return np.stack([np.bincount(inverse, p[:, a]) for a in range(3)], axis=1) / count[:, None]
+
+
+def _unique_pixels(cent: np.ndarray, range_m: float, pixel_m: float) -> tuple[np.ndarray, int]:
+    c = int(round(range_m / pixel_m))
+    size = 2 * c + 1
+    rows = c - np.floor(cent[:, 0] / pixel_m).astype(np.int64)
+    cols = c - np.floor(cent[:, 1] / pixel_m).astype(np.int64)
+    return rows * size + cols, size
+
+
+def reference_density(points: np.ndarray, range_m: float = 40., voxel_m: float = 0.4, pixel_m: float = 0.4,
+                      cap: int = 10) -> np.ndarray:
+    pix, size = _unique_pixels(_unique_centroids(points, range_m, voxel_m), range_m, pixel_m)
+    pixels, n = np.unique(pix, return_counts=True)
+    n = np.minimum(n, cap)
+    img = np.zeros(size * size, np.uint8)
+    img[pixels] = np.rint(255.0 * n / n.max())
+    return img.reshape(size, size)
+
+
+def reference_height(points: np.ndarray, range_m: float = 40., voxel_m: float = 0.4, pixel_m: float = 0.4,
+                     height_clip_m: float = 20.) -> np.ndarray:
+    cent = _unique_centroids(points, range_m, voxel_m)
+    pix, size = _unique_pixels(cent, range_m, pixel_m)
+    pixels, inverse, n = np.unique(pix, return_inverse=True, return_counts=True)
+    mean = np.bincount(inverse, cent[:, 2] - cent[:, 2].min()) / n
+    img = np.zeros(size * size, np.uint8)
+    img[pixels] = np.rint(255.0 * np.clip(mean / min(mean.max(), height_clip_m), 0.0, 1.0))
+    return img.reshape(size, size)
+
+
+def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm-up: first-touch page faults and lazy imports
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def run(quick: bool = False) -> dict:
+    """ms per scan (median) of fast vs reference density/height images at 120 000 points, and scaling."""
+    repeats = 5 if quick else 30
+    rng = np.random.default_rng(0)
+    scans = {n: hdl64_like_scan(n, rng) for n in (30_000, 60_000, 120_000, 240_000)}
+    pairs = {'density': (density_image, reference_density), 'height': (height_image, reference_height)}
+    identical = all(np.array_equal(fast(scan), ref(scan))
+                    for scan in scans.values() for fast, ref in pairs.values())
+    scaling = []
+    for n, scan in scans.items():
+        row = {'points': n}
+        for kind, (fast, ref) in pairs.items():
+            row[f'{kind}_fast_ms'] = round(_median_ms(lambda: fast(scan), repeats), 3)
+            row[f'{kind}_reference_ms'] = round(_median_ms(lambda: ref(scan), repeats), 3)
+        scaling.append(row)
+    main = next(r for r in scaling if r['points'] == 120_000)
+    scan = scans[120_000]
+    kept = scan[(np.abs(scan[:, :3]) < 40.0).all(axis=1), :3].astype(np.float64)
+    # Worst case of the dense voxel grid: two returns at z = +-39.9 m make it span the whole 80 m crop height.
+    tall = scan.copy()
+    tall[:2, :3] = [[0.0, 0.0, 39.9], [0.0, 0.0, -39.9]]
+    return {
+        'scan_points': 120_000,
+        'kept_points': len(kept),
+        'voxel_grid_cells': int(np.prod(np.floor((np.ptp(kept, axis=0) + 0.2) / 0.4) + 1)),
+        'target_density_ms': 5.0,
+        'density_ms': main['density_fast_ms'],
+        'density_reference_ms': main['density_reference_ms'],
+        'density_speedup': round(main['density_reference_ms'] / main['density_fast_ms'], 2),
+        'height_ms': main['height_fast_ms'],
+        'height_reference_ms': main['height_reference_ms'],
+        'height_speedup': round(main['height_reference_ms'] / main['height_fast_ms'], 2),
+        'density_ms_full_height_grid': round(_median_ms(lambda: density_image(tall), repeats), 3),
+        'identical_to_reference': bool(identical and np.array_equal(density_image(tall), reference_density(tall))),
+        'repeats': repeats,
+        'scaling': scaling,
+    }
