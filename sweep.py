@@ -1,0 +1,229 @@
+"""Run a list of configs x seeds through run_ocl.py: locally with N worker processes, or on SLURM (submitit).
+
+Each (config, seed) is one run in runs/<sweep>/<config stem>/s<seed>/ (DomainBed's sweep.py, STYLE.md §3.10):
+run_ocl.py writes its resolved config, log, checkpoints, results.json and finally `done` there. A relaunch
+skips every run that has `done` and resumes the others from their last checkpoint; `--clean` deletes the
+incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI), hence 5 seeds by default.
+
+    python sweep.py configs/table2/*.yaml --workers 2 --preset configs/cpu.yaml
+    python sweep.py configs/table3/*.yaml --slurm --slurm-partition gpu
+    python sweep.py --quick              # Table II at M = 200 + source-only, 2 seeds, CPU preset (REPRODUCE.md)
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from utils.config import ConfigError, load_config
+
+REPO = Path(__file__).resolve().parent
+QUICK_CONFIGS = ['configs/table2/*_m200.yaml', 'configs/table2/source_only.yaml']
+QUICK_PRESET = 'configs/cpu.yaml'
+RESERVED = ('seed', 'run_dir')  # set by the sweep for every run; an override would break the layout
+
+
+@dataclass
+class Job:
+    run_dir: Path        # runs/<sweep>/<config stem>/s<seed>, absolute
+    seed: int
+    configs: list[str]   # preset files, then the cell's config file (absolute paths)
+    sets: list[str]      # the user's dotted key=value overrides, applied last
+
+    @property
+    def done(self) -> bool:
+        return (self.run_dir / 'done').is_file()
+
+    def command(self, threads: int) -> list[str]:
+        # num_threads comes before the user's overrides so that --set num_threads=... wins.
+        return [sys.executable, str(REPO / 'run_ocl.py'), '--resume', *self.configs, f'seed={self.seed}',
+                f'run_dir={self.run_dir}', 'progress=false', f'num_threads={threads}', *self.sets]
+
+    def identity(self) -> dict:
+        """What makes this run this run; stored as sweep.json and compared when a finished run is skipped."""
+        return {'configs': [os.path.relpath(c, REPO) for c in self.configs], 'sets': self.sets}
+
+    def stale(self) -> bool:
+        """Finished by another sweep of the same name with other configs or overrides."""
+        path = self.run_dir / 'sweep.json'
+        return path.is_file() and json.loads(path.read_text()) != self.identity()
+
+
+def expand(patterns: list[str]) -> list[Path]:
+    """Config globs -> files in sorted order; a pattern that matches nothing is an error."""
+    files = []
+    for pattern in patterns:
+        found = sorted(glob.glob(pattern)) or sorted(glob.glob(str(REPO / pattern)))
+        if not found:
+            raise SystemExit(f'error: config pattern {pattern!r} matches no file')
+        files += [Path(f).resolve() for f in found if Path(f).resolve() not in files]
+    stems = [f.stem for f in files]
+    if len(set(stems)) != len(stems):
+        raise SystemExit(f'error: two configs share a file name (run folders are named by it): {stems}')
+    return files
+
+
+def plan(configs: list[Path], seeds: int, root: Path, presets: list[str], sets: list[str]) -> list[Job]:
+    """Every (config, seed) run of the sweep, config-major, as jobs (nothing is checked or started)."""
+    for item in sets:
+        if item.split('=', 1)[0].strip() in RESERVED:
+            raise SystemExit(f'error: --set {item!r}: the sweep sets {" and ".join(RESERVED)} itself')
+    presets = [str(Path(p).resolve()) for p in presets]
+    return [Job(run_dir=(root / cfg.stem / f's{seed}').resolve(), seed=seed, configs=[*presets, str(cfg)],
+                sets=list(sets)) for cfg in configs for seed in range(seeds)]
+
+
+def check_configs(jobs: list[Job]) -> None:
+    """Resolve every job's config now, so a typo fails the sweep before anything starts."""
+    for job in jobs:
+        try:
+            load_config(job.configs, [f'seed={job.seed}', *job.sets])
+        except ConfigError as e:
+            raise SystemExit(f'error: {job.run_dir}: {e}') from None
+
+
+def launch(job: Job, threads: int) -> int:
+    """Run one job to completion in a subprocess; stderr (warnings, tracebacks) goes to <run_dir>/stderr.txt.
+
+    stdout is discarded because run_ocl.py tees it into <run_dir>/log.txt itself.
+    """
+    job.run_dir.mkdir(parents=True, exist_ok=True)
+    (job.run_dir / 'sweep.json').write_text(json.dumps(job.identity(), indent=2) + '\n')
+    with open(job.run_dir / 'stderr.txt', 'a') as err:
+        return subprocess.run(job.command(threads), cwd=REPO, stdout=subprocess.DEVNULL, stderr=err).returncode
+
+
+def waves(jobs: list[Job]) -> list[list[Job]]:
+    """Split the jobs so that no two concurrent runs build the same cache entry (the caches have no locks).
+
+    Wave 1: the first job alone (it generates the synthetic world and the BEV caches, shared by every run).
+    Wave 2: the first job of every other seed (each trains the offline model of its seed, shared by the
+    methods). Wave 3: the rest. Assumes the cells share data and offline settings, as the table configs do.
+    """
+    firsts = [next(j for j in jobs if j.seed == seed) for seed in dict.fromkeys(j.seed for j in jobs)]
+    rest = [j for j in jobs if j not in firsts]
+    return [w for w in (firsts[:1], firsts[1:], rest) if w]
+
+
+def run_local(jobs: list[Job], workers: int) -> list[Job]:
+    """Run the jobs wave by wave, `workers` at a time, torch threads split evenly; return the failed jobs."""
+    failed = []
+    for wave in waves(jobs):
+        threads = max(1, (os.cpu_count() or 1) // min(workers, len(wave)))
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            codes = list(pool.map(lambda j: launch(j, threads), wave))
+        for job, code in zip(wave, codes):
+            print(f'{"ok" if code == 0 else f"FAILED (exit {code})":>16}  {job.run_dir}', flush=True)
+        failed += [j for j, c in zip(wave, codes) if c != 0]
+    return failed
+
+
+def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> None:
+    """Submit each wave as a SLURM job array (through submitit, an optional dependency imported only here),
+    each array starting after the previous one has ended."""
+    try:
+        import submitit
+    except ImportError:
+        raise SystemExit('error: --slurm needs submitit: pip install submitit (see requirements-extra.txt)') from None
+    executor = submitit.AutoExecutor(folder=folder)
+    previous = ''
+    for wave in waves(jobs):
+        executor.update_parameters(
+            timeout_min=args.slurm_time_min, cpus_per_task=args.slurm_cpus, gpus_per_node=args.slurm_gpus,
+            slurm_array_parallelism=args.slurm_parallel,
+            slurm_additional_parameters={'dependency': f'afterany:{previous}'} if previous else {},
+            **({'slurm_partition': args.slurm_partition} if args.slurm_partition else {}))
+        with executor.batch():
+            submitted = [executor.submit(launch, job, args.slurm_cpus) for job in wave]
+        previous = submitted[0].job_id.split('_')[0]
+        print(f'submitted {len(wave)} runs as SLURM job array {previous}; logs in {folder}')
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('configs', nargs='*', help='cell config files or globs, e.g. "configs/table2/*_m100.yaml"')
+    p.add_argument('--name', help='sweep name, i.e. the folder under --root (default: the folder of the first '
+                                  'config, e.g. table2; "quick" with --quick)')
+    p.add_argument('--root', default='runs', help='parent of the sweep folders (default: runs)')
+    p.add_argument('--seeds', type=int, help='runs per config with seeds 0..N-1 (default: 5, as in the paper)')
+    p.add_argument('--preset', action='append', default=[], metavar='FILE',
+                   help='config file applied before each cell config, e.g. configs/cpu.yaml (repeatable)')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE', dest='sets',
+                   help='override applied after the configs, e.g. --set protocol=real --set '
+                        'real.data_root=/data (repeatable; seed and run_dir are set by the sweep)')
+    p.add_argument('--workers', type=int, help='local runs at a time; each gets cores/N torch threads '
+                                               '(default: 1; 2 with --quick)')
+    p.add_argument('--dry-run', action='store_true', help='list what would run (or be removed) and stop')
+    p.add_argument('--clean', action='store_true', help='delete the incomplete run folders (no `done`) of this '
+                                                        'sweep and stop; never while the sweep is running')
+    p.add_argument('--quick', action='store_true',
+                   help=f'the CPU quick mode: {" ".join(QUICK_CONFIGS)}, 2 seeds, --preset {QUICK_PRESET}')
+    p.add_argument('--slurm', action='store_true', help='submit to SLURM through submitit instead of running here')
+    p.add_argument('--slurm-partition', default='', help='SLURM partition (default: the cluster default)')
+    p.add_argument('--slurm-time-min', type=int, default=240, help='time limit per run in minutes (default: 240)')
+    p.add_argument('--slurm-cpus', type=int, default=8, help='CPUs per run, also its torch threads (default: 8)')
+    p.add_argument('--slurm-gpus', type=int, default=1, help='GPUs per run (default: 1; 0 for CPU nodes)')
+    p.add_argument('--slurm-parallel', type=int, default=64, help='most runs at once in the array (default: 64)')
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = get_args_parser().parse_args(argv)
+    if args.quick:
+        if args.configs:
+            raise SystemExit('error: --quick chooses its own configs; drop the config arguments')
+        args.configs, args.name = QUICK_CONFIGS, args.name or 'quick'
+        args.seeds, args.workers = args.seeds or 2, args.workers or 2
+        args.preset = [QUICK_PRESET, *args.preset]
+    if not args.configs:
+        raise SystemExit('error: give config files (e.g. configs/table2/*.yaml) or --quick')
+    seeds, workers = args.seeds or 5, args.workers or 1
+    if seeds < 1 or workers < 1:
+        raise SystemExit('error: --seeds and --workers must be >= 1')
+    for preset in args.preset:
+        if not Path(preset).is_file():
+            raise SystemExit(f'error: --preset {preset}: file not found')
+
+    configs = expand(args.configs)
+    root = Path(args.root) / (args.name or configs[0].parent.name)
+    jobs = plan(configs, seeds, root, args.preset, args.sets)
+    check_configs(jobs)
+
+    if args.clean:
+        incomplete = [j for j in jobs if j.run_dir.exists() and not j.done]
+        for job in incomplete:
+            print(f'{"would remove" if args.dry_run else "removed"}  {job.run_dir}')
+            if not args.dry_run:
+                shutil.rmtree(job.run_dir)
+        print(f'{len(incomplete)} incomplete runs')
+        return 0
+
+    finished = [j for j in jobs if j.done]
+    for job in (j for j in finished if j.stale()):
+        print(f'warning: {job.run_dir} finished with other configs/overrides (see its sweep.json); '
+              'it is kept and skipped, use another --name for a different sweep', file=sys.stderr)
+    todo = [j for j in jobs if not j.done]
+    print(f'sweep {root}: {len(jobs)} runs, {len(finished)} finished (skipped), {len(todo)} to run')
+    if args.dry_run or not todo:
+        for k, wave in enumerate(waves(todo), 1):
+            threads = max(1, (os.cpu_count() or 1) // min(workers, len(wave)))
+            print(f'wave {k}:\n' + '\n'.join('  ' + ' '.join(job.command(threads)[1:]) for job in wave))
+        return 0
+    if args.slurm:
+        run_slurm(todo, root / '_slurm', args)
+        return 0
+    failed = run_local(todo, workers)
+    if failed:
+        print(f'{len(failed)} runs failed; see stderr.txt and log.txt in their folders', file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

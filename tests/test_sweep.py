@@ -1,0 +1,121 @@
+"""sweep.py with a fake runner (no training), and the committed Table II / III cell configs."""
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+import sweep
+from utils.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+CELLS = ['configs/table3/a_none.yaml', 'configs/table3/d_all.yaml']
+
+
+@pytest.fixture
+def fake_launch(monkeypatch):
+    """Replace the run_ocl.py subprocess: record the call and finish the run (results.json + done)."""
+    calls = []
+
+    def launch(job, threads):
+        calls.append((job, threads))
+        job.run_dir.mkdir(parents=True, exist_ok=True)
+        (job.run_dir / 'results.json').write_text('{}')
+        (job.run_dir / 'done').write_text('ok\n')
+        return 0
+
+    monkeypatch.setattr(sweep, 'launch', launch)
+    return calls
+
+
+def test_second_launch_of_a_finished_sweep_runs_nothing(tmp_path, fake_launch):
+    args = [*CELLS, '--seeds', '2', '--workers', '2', '--root', str(tmp_path)]
+    assert sweep.main(args) == 0
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.glob('*/*/*/done')) == [
+        'table3/a_none/s0/done', 'table3/a_none/s1/done', 'table3/d_all/s0/done', 'table3/d_all/s1/done']
+    assert len(fake_launch) == 4
+    assert sweep.main(args) == 0
+    assert len(fake_launch) == 4
+
+
+def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch):
+    args = [*CELLS, '--seeds', '2', '--root', str(tmp_path)]
+    sweep.main(args)
+    crashed = tmp_path / 'table3' / 'd_all' / 's1'
+    (crashed / 'done').unlink()
+    sweep.main(args + ['--dry-run'])
+    assert len(fake_launch) == 4
+    sweep.main(args + ['--clean', '--dry-run'])
+    assert crashed.is_dir()
+    sweep.main(args + ['--clean'])
+    assert not crashed.exists() and (tmp_path / 'table3' / 'd_all' / 's0' / 'done').is_file()
+    sweep.main(args)
+    assert [job.run_dir for job, _ in fake_launch[4:]] == [crashed]
+
+
+def test_waves_keep_shared_caches_single_writer():
+    jobs = sweep.plan([Path(c) for c in CELLS], 3, Path('runs/t'), [], [])
+    names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
+    assert names == [['a_none/s0'], ['a_none/s1', 'a_none/s2'], ['d_all/s0', 'd_all/s1', 'd_all/s2']]
+
+
+def test_command_applies_preset_then_cell_then_overrides(tmp_path):
+    preset = REPO / 'configs' / 'cpu.yaml'
+    job = sweep.plan([REPO / CELLS[0]], 1, tmp_path, [str(preset)], ['ocl.lr=2e-4'])[0]
+    cmd = job.command(threads=3)
+    assert cmd[1:4] == [str(REPO / 'run_ocl.py'), '--resume', str(preset)]
+    assert cmd[4:] == [str(REPO / CELLS[0]), 'seed=0', f'run_dir={tmp_path / "a_none" / "s0"}',
+                       'progress=false', 'num_threads=3', 'ocl.lr=2e-4']
+
+
+def test_bad_arguments_fail_before_anything_runs(tmp_path, fake_launch):
+    with pytest.raises(SystemExit, match='sets seed and run_dir'):
+        sweep.main([CELLS[0], '--set', 'seed=3', '--root', str(tmp_path)])
+    with pytest.raises(SystemExit, match="unknown key 'ocl.lrr'"):
+        sweep.main([CELLS[0], '--set', 'ocl.lrr=1', '--root', str(tmp_path)])
+    with pytest.raises(SystemExit, match='matches no file'):
+        sweep.main(['configs/table9/*.yaml', '--root', str(tmp_path)])
+    assert fake_launch == []
+
+
+def test_finished_run_of_another_sweep_is_reported(tmp_path, fake_launch, capsys):
+    job = sweep.plan([REPO / CELLS[0]], 1, tmp_path / 'table3', [], ['ocl.lr=2e-4'])[0]
+    job.run_dir.mkdir(parents=True)
+    (job.run_dir / 'sweep.json').write_text('{"configs": ["other.yaml"], "sets": []}')
+    (job.run_dir / 'done').write_text('ok\n')
+    sweep.main([CELLS[0], '--seeds', '1', '--set', 'ocl.lr=2e-4', '--root', str(tmp_path)])
+    assert 'finished with other configs' in capsys.readouterr().err and fake_launch == []
+
+
+TABLE3 = {'a_none': (False, False, False), 'b_loop': (True, False, False), 'c_loop_forget': (True, True, False),
+          'd_all': (True, True, True), 'e_loop_consol': (True, False, True), 'f_forget_consol': (False, True, True)}
+
+
+def test_cell_configs_hold_their_cell():
+    table2 = sorted((REPO / 'configs' / 'table2').glob('*_m*.yaml'))
+    assert len(table2) == 28
+    for path in table2:
+        method, size = path.stem.rsplit('_m', 1)
+        cfg = load_config([path])
+        assert (cfg['method']['name'], cfg['memory']['size']) == (method, int(size)), path.name
+    for stem, flags in TABLE3.items():
+        cfg = load_config([REPO / 'configs' / 'table3' / f'{stem}.yaml'])
+        block = cfg['methods']['oclplace']
+        got = (block['loop_aware_mining'], block['memory_forgetting'], block['hardness_consolidation'])
+        assert (cfg['method']['name'], cfg['memory']['size'], got) == ('oclplace', 500, flags), stem
+    # One override switches the protocol of any cell.
+    assert load_config([table2[0]], ['protocol=real'])['protocol'] == 'real'
+
+
+def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch):
+    # A stand-in for run_ocl.py: writes `done` for seed 0, fails with a message on stderr for seed 1.
+    script = ('import sys, pathlib; d = pathlib.Path(sys.argv[1])\n'
+              'if d.name == "s1": sys.exit("boom")\n'
+              '(d / "done").write_text("ok")')
+    monkeypatch.setattr(sweep.Job, 'command', lambda self, threads: [sys.executable, '-c', script, str(self.run_dir)])
+    jobs = sweep.plan([REPO / CELLS[0]], 2, tmp_path, [], [])
+    failed = sweep.run_local(jobs, workers=2)
+    assert failed == [jobs[1]] and jobs[0].done
+    assert (jobs[1].run_dir / 'stderr.txt').read_text().strip() == 'boom'
+    assert json.loads((jobs[0].run_dir / 'sweep.json').read_text()) == {
+        'configs': ['configs/table3/a_none.yaml'], 'sets': []}
