@@ -27,6 +27,7 @@ import torch
 
 from datasets.stream import Frame
 from memory.mining import mine_negatives, select_positives
+from memory.short_term import Frame as MemFrame
 from memory.short_term import PairFormer, ShortTermMemory
 from models.bev import to_network_input
 from models.losses import lazy_triplet_loss
@@ -72,6 +73,7 @@ def pool_triplets(pool: Pool, anchors: np.ndarray, tau_pos_m: float, tau_neg_m: 
     if len(anchors) == 0:
         return None
     neg, valid = mine_negatives(anchors, pos, pool.desc, pool.positions, pool.env, tau_neg_m, k)
+    neg = np.where(valid, neg, anchors[:, None])  # padding points at the anchor; the loss masks it out
     used, inverse = np.unique(np.concatenate([anchors, pos, neg.ravel()]), return_inverse=True)
     b = len(anchors)
     return TripletBatch(images=pool.images[used], anchor=inverse[:b], positive=inverse[b:2 * b],
@@ -110,8 +112,8 @@ class Method:
 
     # ---- hooks ----
     def begin_env(self, env: int) -> None:
+        # The PairFormer never pairs frames of different environments, so it needs no reset here.
         self.env = env
-        self.pairs.reset()
         self.recent.clear()
 
     def end_env(self, env: int) -> None:
@@ -128,6 +130,7 @@ class Method:
         self.frames_seen += len(frames)
         if self.frames_seen // self.mem['refresh_every'] > before // self.mem['refresh_every']:
             self.refresh()
+        self.maintain(before, self.frames_seen)
         logs = {}
         for _ in range(self.ocl['steps_per_batch']):
             batch = self.make_batch()
@@ -138,12 +141,15 @@ class Method:
 
     def insert(self, frame: Frame, desc: np.ndarray) -> None:
         """Form a pair with an earlier frame of this environment (if any) and offer it to the STM."""
-        item = {'image': frame.image, 'position': frame.position, 'time': frame.time, 'env': frame.env,
-                'desc': desc}
+        item = MemFrame(image=frame.image, position=frame.position, time=frame.time, env=frame.env, desc=desc)
         partner = self.pairs.push(item)
         if partner is not None:
             self.recent.append((item, partner))
             self.stm.add_pair(item, partner)
+
+    def maintain(self, before: int, after: int) -> None:
+        """Periodic memory work after insertion and before training (OCLPlace's forgetting pass);
+        `before`/`after` are the frame counts around this stream batch."""
 
     def refresh(self) -> None:
         """Feature refreshing (Sec. IV-B3): cached descriptors follow the drifting network."""
@@ -175,11 +181,10 @@ class Method:
         if not self.recent:
             return None
         items = [it for pair in self.recent for it in pair]
-        return Pool(images=np.stack([it['image'] for it in items]),
-                    positions=np.stack([it['position'] for it in items]),
-                    times=np.array([it['time'] for it in items], dtype=np.float64),
-                    env=np.array([it['env'] for it in items]),
-                    desc=np.stack([it['desc'] for it in items]).astype(np.float32),
+        return Pool(images=np.stack([it.image for it in items]), positions=np.stack([it.position for it in items]),
+                    times=np.array([it.time for it in items], dtype=np.float64),
+                    env=np.array([it.env for it in items]),
+                    desc=np.stack([it.desc for it in items]).astype(np.float32),
                     partner=np.arange(len(items)) ^ 1)
 
     def forward(self, images: np.ndarray) -> torch.Tensor:
@@ -220,18 +225,18 @@ class Method:
     # ---- checkpointing ----
     def state_dict(self) -> dict:
         return {'model': self.model.state_dict(), 'optimizer': self.opt.state_dict(),
-                'stm': self.stm.state_dict(), 'pairs': self.pairs.state_dict(),
-                'recent': [list(p) for p in self.recent], 'env': self.env,
+                'stm': self.stm.state_dict(), 'pairs': [_frame_state(f) for f in self.pairs._recent],
+                'recent': [[_frame_state(f) for f in p] for p in self.recent], 'env': self.env,
                 'frames_seen': self.frames_seen, 'steps': self.steps, 'extra': self.extra_state()}
 
     def load_state_dict(self, sd: dict) -> None:
         self.model.load_state_dict(sd['model'])
         self.opt.load_state_dict(sd['optimizer'])
-        self.stm.load_state_dict(sd['stm'])
-        self.pairs.load_state_dict(sd['pairs'])
+        self.stm.load_state_dict(numpy_tree(sd['stm']))
+        self.pairs._recent.clear()
+        self.pairs._recent.extend(_frame_from_state(f) for f in sd['pairs'])
         self.recent.clear()
-        self.recent.extend(tuple({k: np.asarray(v) if hasattr(v, 'numpy') else v for k, v in it.items()}
-                                 for it in p) for p in sd['recent'])
+        self.recent.extend(tuple(_frame_from_state(f) for f in p) for p in sd['recent'])
         self.env, self.frames_seen, self.steps = sd['env'], sd['frames_seen'], sd['steps']
         self.load_extra_state(sd['extra'])
 
@@ -240,3 +245,20 @@ class Method:
 
     def load_extra_state(self, sd: dict) -> None:
         pass
+
+
+def numpy_tree(obj):
+    """Checkpoints hold tensors (utils.io, for torch.load(weights_only=True)); memories want numpy."""
+    if isinstance(obj, dict):
+        return {k: numpy_tree(v) for k, v in obj.items()}
+    return obj.numpy() if hasattr(obj, 'numpy') else obj
+
+
+def _frame_state(f: MemFrame) -> dict:
+    return f._asdict()
+
+
+def _frame_from_state(d: dict) -> MemFrame:
+    arr = numpy_tree(d)
+    return MemFrame(image=arr['image'], position=arr['position'], time=float(arr['time']), env=int(arr['env']),
+                    desc=arr['desc'])
