@@ -1,0 +1,227 @@
+"""The paper's figures from finished runs (Fig. 3, F1 heatmaps) and from the aerial scans (Fig. 2), as PNG + PDF.
+
+    python plots.py fig3 runs/table2 --memory-size 500 --out figures   # Fig. 3 top and bottom
+    python plots.py heatmaps runs/table2 --out figures                 # the F1 matrix of every method
+    python plots.py fig2 configs/cpu.yaml --out figures                # Fig. 2 on the synthetic aerial env
+
+fig3 and heatmaps read only results.json files of runs with `done` (the F1 matrix F1[i][j]: after step i, on
+environment j; row 0 = the offline model) and show mean ± std over seeds, in %. fig2 takes run_ocl.py's
+config arguments and draws, for a few scans of the aerial environment (the one with height BEV images), the
+density image (Eq. 3) above the height image (Eq. 4-6) of the same aggregated scans. Figures are drawn on
+matplotlib's Agg canvas (matplotlib.figure.Figure, no pyplot state), so no display is needed.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from tables import SWITCHES, TABLE3_ROWS, load_records, switches
+
+FIG3_METHODS = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'oclplace': 'OCLPlace'}
+
+
+def save(fig: Figure, out: Path, stem: str) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / f'{stem}.{ext}' for ext in ('png', 'pdf')]
+    for path in paths:
+        fig.savefig(path, dpi=150, bbox_inches='tight')
+    return paths
+
+
+def matrices(records: list[dict]) -> tuple[np.ndarray, list[str]]:
+    """F1 matrices of runs on the same environments -> (n_runs, T, T) in %, and the environment names."""
+    envs = records[0]['envs']
+    for rec in records:
+        if rec['envs'] != envs:
+            raise SystemExit(f'error: {rec["_dir"]} has environments {rec["envs"]}, others {envs}')
+    return 100.0 * np.array([r['f1'] for r in records], dtype=np.float64), envs
+
+
+def variant(rec: dict) -> str:
+    """File-name key of a run's method: e.g. er_m200, oclplace_m500, oclplace_m500_a (Table III row [a])."""
+    name = f'{rec["method"]}_m{rec["memory_size"]}'
+    flags = switches(rec)
+    if rec['method'] != 'oclplace' or all(flags):
+        return name
+    tag = next((t.strip('[]') for t, f in TABLE3_ROWS.items() if f == flags), None)
+    return f'{name}_{tag or "-".join(f"no_{s}" for s, on in zip(SWITCHES, flags) if not on)}'
+
+
+def mean_std(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and sample std (ddof = 1, as tables.py; 0 for one run) over axis 0 (the seeds)."""
+    std = values.std(0, ddof=1) if len(values) > 1 else np.zeros(values.shape[1:])
+    return values.mean(0), std
+
+
+# ==== Fig. 3 ====
+
+def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
+    """Top: F1 on environment `env` after each step; bottom: final F1 on each environment (grouped bars).
+
+    Source-only, fine-tuning and OCLPlace (all components on) at memory size `memory_size` (source-only
+    stores nothing, so any of its runs counts).
+    """
+    groups = {m: [r for r in records if r['method'] == m and (m == 'source_only' or (
+        r['memory_size'] == memory_size and all(switches(r))))] for m in FIG3_METHODS}
+    groups = {m: rs for m, rs in groups.items() if rs}
+    if not groups:
+        raise SystemExit(f'error: no finished {", ".join(FIG3_METHODS)} runs at M = {memory_size}')
+    mats, envs = matrices([r for rs in groups.values() for r in rs])
+    if not 0 <= env < len(envs):
+        raise SystemExit(f'error: --env {env} is not in [0, {len(envs) - 1}] ({", ".join(envs)})')
+    fig = Figure(figsize=(7.0, 6.5), layout='constrained')
+    top, bottom = fig.subplots(2, 1)
+    steps = np.arange(len(envs))
+    width = 0.8 / len(groups)
+    start = 0
+    for k, (method, runs) in enumerate(groups.items()):
+        m = mats[start:start + len(runs)]  # (n_seeds, T, T)
+        start += len(runs)
+        mean, std = mean_std(m[:, :, env])
+        top.plot(steps, mean, marker='o', label=FIG3_METHODS[method])
+        top.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        mean, std = mean_std(m[:, -1])
+        bottom.bar(steps + (k - (len(groups) - 1) / 2) * width, mean, width, yerr=std, capsize=2,
+                   label=FIG3_METHODS[method])
+    top.set(xticks=steps, xticklabels=envs, xlabel='after training on', ylabel=f'max F1 on {envs[env]} (%)',
+            title=f'F1 on {envs[env]} after each training step (M = {memory_size})')
+    bottom.set(xticks=steps, xticklabels=envs, xlabel='evaluated on', ylabel='max F1 (%)',
+               title='F1 on each environment after the final step')
+    bottom.set_ylim(0, 118)  # headroom for the legend above the bars
+    top.legend()
+    bottom.legend(ncols=len(groups), loc='upper center')
+    for ax in (top, bottom):
+        ax.grid(alpha=0.3)
+    return fig
+
+
+# ==== F1 heatmaps ====
+
+def heatmap(records: list[dict], title: str) -> Figure:
+    """Mean (± std) F1 matrix of one method over its seeds: rows = after step i, columns = environment j."""
+    mats, envs = matrices(records)
+    mean, std = mean_std(mats)
+    fig = Figure(figsize=(1.1 * len(envs) + 2.0, 1.0 * len(envs) + 1.2), layout='constrained')
+    ax = fig.subplots()
+    image = ax.imshow(mean, cmap='viridis', vmin=0.0, vmax=100.0)
+    for i, j in np.ndindex(mean.shape):
+        ax.text(j, i, f'{mean[i, j]:.1f}\n±{std[i, j]:.1f}', ha='center', va='center', fontsize=7,
+                color='white' if mean[i, j] < 60 else 'black')
+    ax.set(xticks=range(len(envs)), xticklabels=envs, yticks=range(len(envs)), yticklabels=envs,
+           xlabel='evaluated on', ylabel='after training on', title=f'{title}: max F1 (%), {len(records)} seeds')
+    fig.colorbar(image, ax=ax, shrink=0.8)
+    return fig
+
+
+# ==== Fig. 2 ====
+
+def open_aerial(cfg: dict):
+    """The training sequence of the protocol's aerial environment (the one with height BEV images)."""
+    from datasets.protocol import bev_settings
+    from utils.config import config_hash
+    block = cfg[cfg['protocol']]
+    name = next((n for n in block['order'] if block['environments'][n]['bev'] == 'height'), None)
+    if name is None:
+        raise SystemExit(f'error: {cfg["protocol"]}.environments has no environment with bev: height')
+    env_cfg = block['environments'][name]
+    if cfg['protocol'] == 'synthetic':
+        from datasets.kitti import KittiSequence
+        from datasets.synthetic import generate_world
+        world = {k: v for k, v in block['world'].items() if k != 'workers'}
+        # The same cache folder as datasets.protocol.load_environments, so the world is generated once.
+        layout = generate_world(Path(cfg['cache_dir']) / 'synthetic' / config_hash(world), world, envs=(name,),
+                                progress=cfg['progress'], workers=block['world']['workers'])
+        seq = KittiSequence(layout[name]['root'], layout[name]['train'])
+    else:
+        from datasets.protocol import _open_real
+        seq = _open_real(env_cfg['loader'], Path(block['data_root']) / env_cfg['path'], env_cfg['train'])
+    return seq, bev_settings(cfg, env_cfg)
+
+
+def bev_pairs(seq, indices: list[int], bev: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Density and height images (K, S, S) uint8 of scans `indices`, each aggregated over its latest
+    bev['aggregate'] scans (causal, datasets.base.aggregate) and cropped/voxelised with the `bev` geometry."""
+    from datasets.base import aggregate
+    from models.bev import density_image, height_image
+    geometry = {k: bev[k] for k in ('range_m', 'voxel_m', 'pixel_m', 'z_range_m')}
+    density, height = [], []
+    for i in indices:
+        points = aggregate(seq, i, bev['aggregate'])
+        density.append(density_image(points, cap=bev['density_cap'], **geometry))
+        height.append(height_image(points, height_clip_m=bev['height_clip_m'], **geometry))
+    return np.stack(density), np.stack(height)
+
+
+def fig2(density: np.ndarray, height: np.ndarray, indices: list[int], name: str) -> Figure:
+    """Top row: density BEV images; bottom row: height BEV images of the same scans (paper Fig. 2)."""
+    fig = Figure(figsize=(2.2 * len(indices), 4.6), layout='constrained')
+    axes = fig.subplots(2, len(indices), squeeze=False)
+    for k, i in enumerate(indices):
+        for row, (images, kind) in enumerate(((density, 'density'), (height, 'height'))):
+            ax = axes[row, k]
+            ax.imshow(images[k], cmap='gray', vmin=0, vmax=255)
+            ax.set(xticks=[], yticks=[], title=f'{kind}, scan {i}')
+    fig.suptitle(f'Density-based (top) vs height-based (bottom) BEV images, {name}')
+    return fig
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest='figure', required=True)
+    for name, text in (('fig3', 'Fig. 3: F1 on one environment after each step, and final F1 per environment'),
+                       ('heatmaps', 'the mean F1 matrix of every method (and M) found, one figure each')):
+        s = sub.add_parser(name, help=text, description=text)
+        s.add_argument('roots', nargs='+', type=Path, help='folders searched for finished runs, e.g. runs/table2')
+        s.add_argument('--protocol', help='synthetic or real (default: the only one found in the runs)')
+        s.add_argument('--out', type=Path, default=Path('figures'), help='output folder (default: figures)')
+    sub.choices['fig3'].add_argument('--memory-size', type=int, default=500,
+                                     help='M of the fine-tuning and OCLPlace runs (default: 500, Sec. V-F)')
+    sub.choices['fig3'].add_argument('--env', type=int, default=0,
+                                     help='environment of the top plot (default: 0, the offline one as in the paper)')
+    s = sub.add_parser('fig2', help='Fig. 2: density vs height BEV images of the same aerial scans')
+    s.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value',
+                   help='run_ocl.py config arguments, e.g. configs/cpu.yaml (or protocol=real real.data_root=/data)')
+    s.add_argument('--frames', type=int, default=4, help='scans shown, evenly spaced over the sequence (default: 4)')
+    s.add_argument('--out', type=Path, default=Path('figures'), help='output folder (default: figures)')
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = get_args_parser().parse_args(argv)
+    written = []
+    if args.figure == 'fig2':
+        from utils.config import load_config, split_args
+        cfg = load_config(*split_args(args.args))
+        seq, bev = open_aerial(cfg)
+        if not 1 <= args.frames <= len(seq):
+            raise SystemExit(f'error: --frames must be in [1, {len(seq)}] (scans in {seq.name})')
+        # Evenly spaced scans, starting where a full aggregation window exists.
+        indices = np.linspace(min(bev['aggregate'] - 1, len(seq) - 1), len(seq) - 1, args.frames).round()
+        indices = [int(i) for i in indices]
+        written += save(fig2(*bev_pairs(seq, indices, bev), indices, seq.name), args.out, f'fig2_{cfg["protocol"]}')
+    else:
+        records = load_records(args.roots)
+        protocols = sorted({r['protocol'] for r in records})
+        protocol = args.protocol or (protocols[0] if len(protocols) == 1 else None)
+        if protocol is None:
+            raise SystemExit(f'error: runs of several protocols ({", ".join(protocols)}): choose one with --protocol')
+        records = [r for r in records if r['protocol'] == protocol]
+        if not records:
+            raise SystemExit(f'error: no finished {protocol} runs under {", ".join(map(str, args.roots))}')
+        if args.figure == 'fig3':
+            written += save(fig3(records, args.memory_size, args.env), args.out,
+                            f'fig3_{protocol}_m{args.memory_size}')
+        else:
+            for key in sorted({variant(r) for r in records}):
+                runs = [r for r in records if variant(r) == key]
+                written += save(heatmap(runs, key), args.out, f'heatmap_{protocol}_{key}')
+    print('\n'.join(map(str, written)))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""plots.py on the committed fake runs (hand-made F1 matrices) and on a small in-memory aerial sequence."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import plots
+from tables import load_records
+
+RUNS = Path(__file__).parent / 'fixtures' / 'runs'
+
+
+def test_fig3_has_one_line_band_and_bar_group_per_method():
+    fig = plots.fig3(load_records([RUNS]), memory_size=100)
+    top, bottom = fig.axes
+    assert [line.get_label() for line in top.get_lines()] == ['Source-only', 'Fine-tuning', 'OCLPlace']
+    assert [t.get_text() for t in top.get_legend().get_texts()] == ['Source-only', 'Fine-tuning', 'OCLPlace']
+    # Fine-tuning on env 0: seeds [.80 .60 .50] and [.82 .66 .56] -> mean per step, in %.
+    np.testing.assert_allclose(top.get_lines()[1].get_ydata(), [81.0, 63.0, 53.0])
+    assert len(top.collections) == 3  # the mean ± std bands
+    bars = [p.get_height() for p in bottom.patches]
+    assert len(bars) == 9  # 3 methods x 3 environments
+    # OCLPlace final rows [.79 .79 .88] and [.80 .80 .90].
+    np.testing.assert_allclose(bars[6:], [79.5, 79.5, 89.0])
+    assert [t.get_text() for t in bottom.get_xticklabels()] == ['roads', 'campus', 'city']
+
+
+def test_fig3_without_runs_at_that_memory_size_keeps_source_only():
+    fig = plots.fig3(load_records([RUNS]), memory_size=1000)
+    assert [line.get_label() for line in fig.axes[0].get_lines()] == ['Source-only']
+
+
+def test_heatmap_shows_the_mean_matrix():
+    runs = [r for r in load_records([RUNS]) if plots.variant(r) == 'er_m100']
+    image = plots.heatmap(runs, 'er_m100').axes[0].get_images()[0]
+    np.testing.assert_allclose(image.get_array()[0], [85.5, 41.0, 30.5])  # first rows .85 .40 .30 / .86 .42 .31
+
+
+def test_variant_names_the_ablation_row():
+    names = {plots.variant(r) for r in load_records([RUNS / 'table3'])}
+    assert names == {'oclplace_m500_a', 'oclplace_m500'}
+
+
+def test_main_writes_png_and_pdf(tmp_path):
+    assert plots.main(['fig3', str(RUNS), '--memory-size', '200', '--out', str(tmp_path)]) == 0
+    assert plots.main(['heatmaps', str(RUNS / 'table3'), '--out', str(tmp_path)]) == 0
+    written = sorted(p.name for p in tmp_path.iterdir())
+    assert written == ['fig3_synthetic_m200.pdf', 'fig3_synthetic_m200.png',
+                       'heatmap_synthetic_oclplace_m500.pdf', 'heatmap_synthetic_oclplace_m500.png',
+                       'heatmap_synthetic_oclplace_m500_a.pdf', 'heatmap_synthetic_oclplace_m500_a.png']
+    assert (tmp_path / 'fig3_synthetic_m200.png').read_bytes()[:4] == b'\x89PNG'
+    assert (tmp_path / 'fig3_synthetic_m200.pdf').read_bytes()[:4] == b'%PDF'
+
+
+class TinyAerialSequence:
+    """Three downward-looking scans over flat ground with one 10 m block, 1 m apart along x."""
+    name = 'tiny'
+
+    def __init__(self):
+        self.times = np.arange(3.0)
+        self.poses = np.tile(np.eye(4), (3, 1, 1))
+        self.poses[:, 0, 3] = np.arange(3.0)
+        g = np.stack(np.meshgrid(np.arange(-20.0, 20.0, 0.5), np.arange(-20.0, 20.0, 0.5)), -1).reshape(-1, 2)
+        z = np.where((np.abs(g[:, 0]) < 5) & (np.abs(g[:, 1]) < 5), 10.0, 0.0) - 30.0  # sensor 30 m up
+        self.world = np.column_stack([g, z])
+
+    def __len__(self):
+        return 3
+
+    def points(self, i):
+        return (self.world - self.poses[i, :3, 3]).astype(np.float32)  # identity rotation
+
+
+def test_fig2_images_density_over_height_of_the_same_scans():
+    bev = {'range_m': 20.0, 'voxel_m': 1.0, 'pixel_m': 1.0, 'z_range_m': 50.0, 'density_cap': 10,
+           'height_clip_m': 20.0, 'aggregate': 2}
+    density, height = plots.bev_pairs(TinyAerialSequence(), [1, 2], bev)
+    assert density.shape == height.shape == (2, 41, 41) and density.dtype == np.uint8
+    # Height: the block (10 m above the ground) is the tallest mean, so it maps to 255 and the ground to 0.
+    assert height[0, 20, 20] == 255 and height[0, 20, 35] == 0
+    # Density cannot tell the block from the ground: both are one flat layer of points.
+    assert density[0, 20, 20] == density[0, 20, 35] > 0
+    fig = plots.fig2(density, height, [1, 2], 'tiny')
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles == ['density, scan 1', 'density, scan 2', 'height, scan 1', 'height, scan 2']
+    np.testing.assert_array_equal(fig.axes[3].get_images()[0].get_array(), height[1])
+
+
+def test_fig2_on_the_synthetic_world(tmp_path):
+    pytest.importorskip('datasets.synthetic', reason='datasets.synthetic is not written yet')
+    from datasets import synthetic
+    if not hasattr(synthetic, 'generate_world'):
+        pytest.skip('datasets.synthetic.generate_world is not written yet')
+    args = ['configs/cpu.yaml', f'cache_dir={tmp_path / "cache"}', 'synthetic.world.length_scale=0.1',
+            'progress=false']
+    assert plots.main(['fig2', *args, '--frames', '2', '--out', str(tmp_path)]) == 0
+    assert (tmp_path / 'fig2_synthetic.png').is_file() and (tmp_path / 'fig2_synthetic.pdf').is_file()
