@@ -85,7 +85,8 @@ class MarsSequence:
     def points(self, i: int) -> np.ndarray:
         """(M, 4) float32 x, y, z (m, Avia frame) and reflectivity (0-255) of frame i; non-finite points dropped."""
         k = int(self._messages[i])
-        recs = self._topic.layout.sequence(self._topic.raw(k), 'points')
+        raw = self._topic.raw(k)  # (re)opens the bag, so the layout below exists
+        recs = self._topic.layout.sequence(raw, 'points')
         if not {'x', 'y', 'z', 'reflectivity'} <= set(recs.dtype.names):
             raise DatasetError(f"{self._topic.where}: CustomPoint lacks x/y/z/reflectivity "
                                f"(fields: {', '.join(recs.dtype.names)})")

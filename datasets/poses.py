@@ -5,7 +5,6 @@ its native pose file into `(N, 4, 4)` float64 world <- sensor matrices and match
 
     stamped_files       scan files named by an integer stamp (NCLT µs, HeLiPR ns); sizes checked, empties counted
     read_records        one fixed-record binary scan file, size checked
-
     read_table          a numeric text table; a malformed row raises DatasetError naming file and line
     clean_rows          rows to keep: non-finite ones dropped; strictly increasing times, non-zero quaternions
     read_tum            a TUM trajectory `t x y z qx qy qz qw` (BotanicGarden, MARS-LVIG)
@@ -93,7 +92,7 @@ def read_table(path: Path, ncols: int, *, delimiter: str | None = None, skiprows
 def _first_bad_line(path: Path, ncols: int, delimiter: str | None, skiprows: int, dtype: type) -> str:
     """Message for the first line that np.loadtxt rejected (this slow scan runs only on the error path)."""
     parse = int if np.issubdtype(dtype, np.integer) else float
-    with path.open() as f:
+    with path.open(errors='replace') as f:
         for number, line in enumerate(f, start=1):
             if number <= skiprows or not line.strip() or line.lstrip().startswith('#'):
                 continue
@@ -110,7 +109,7 @@ def _first_bad_line(path: Path, ncols: int, delimiter: str | None, skiprows: int
 def data_line(path: Path, row: int, skiprows: int = 0) -> int:
     """1-based line number in `path` of data row `row` (skipping header, comment and blank lines)."""
     seen = -1
-    with path.open() as f:
+    with path.open(errors='replace') as f:
         for number, line in enumerate(f, start=1):
             if number > skiprows and line.strip() and not line.lstrip().startswith('#'):
                 seen += 1
@@ -192,8 +191,7 @@ def interpolate_poses(query_t: np.ndarray, ref_t: np.ndarray, ref_xyz: np.ndarra
     gap = ref_t[right] - ref_t[right - 1]
     keep = (query_t >= ref_t[0]) & (query_t <= ref_t[-1]) & (gap <= max_gap_s)
     t = query_t[keep]
-    # Interpolate relative to the first row so that UTM-sized positions keep their float64 resolution.
-    xyz = np.stack([np.interp(t, ref_t, ref_xyz[:, k] - ref_xyz[0, k]) for k in range(3)], axis=1) + ref_xyz[0]
+    xyz = np.stack([np.interp(t, ref_t, ref_xyz[:, k]) for k in range(3)], axis=1)
     return keep, se3(Slerp(ref_t, ref_rot)(t), xyz)
 
 

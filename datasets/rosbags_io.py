@@ -122,20 +122,22 @@ class RawLayout:
     def count(self, raw: bytes, name: str) -> int:
         """A top-level field as a count: an integer scalar's value, or a sequence's uint32 length prefix."""
         kind, detail = self._desc(name)
+        integer = kind == _BASE and detail[0] in _PRIMITIVES and np.dtype(_PRIMITIVES[detail[0]]).kind in 'iu'
+        if kind != _SEQUENCE and not integer:
+            raise DatasetError(f"{self.where}: field {name!r} is not an integer or a sequence")
         pos = self._offset(raw, name)
         if kind == _SEQUENCE:
             return self._unpack('<I', raw, pos)[0]
         dtype = np.dtype(_PRIMITIVES[detail[0]])
-        if kind != _BASE or dtype.kind not in 'iu':
-            raise DatasetError(f"{self.where}: field {name!r} is not an integer or a sequence")
         if pos + dtype.itemsize > len(raw):
             raise DatasetError(f"{self.where}: truncated message ({len(raw)} bytes)")
         return int(np.frombuffer(raw, dtype=dtype, count=1, offset=pos)[0])
 
     def sequence(self, raw: bytes, name: str) -> np.ndarray:
         """(n,) structured view of a top-level sequence of sub-messages made only of fixed-size primitives."""
-        kind, (elem, _) = self._desc(name)
-        fields = self.typestore.fielddefs[elem[1]][1] if kind == _SEQUENCE and elem[0] == _NAME else []
+        kind, detail = self._desc(name)
+        elem = detail[0] if kind == _SEQUENCE else (None, None)
+        fields = self.typestore.fielddefs[elem[1]][1] if elem[0] == _NAME else []
         if not fields or any(fdesc[0] != _BASE or fdesc[1][0] not in _PRIMITIVES for _, fdesc in fields):
             raise DatasetError(f"{self.where}: field {name!r} is not a sequence of fixed-size records")
         dtype = np.dtype([(fname, _PRIMITIVES[fdesc[1][0]]) for fname, fdesc in fields])  # packed, no padding
@@ -220,26 +222,36 @@ class BagTopic:
         self._pid = os.getpid()
         self._stream: Any = None  # running generator over the topic, and the stream ordinal it yields next
         self._next = 0
-        reader = self._open()
-        self.connections = [c for c in reader.connections if c.topic == topic]
-        if not self.connections:
-            raise DatasetError(f"{self.where}: topic not in bag (topics: {', '.join(sorted(reader.topics))})")
-        found = {c.msgtype for c in self.connections}
-        if found != {msgtype}:
-            raise DatasetError(f"{self.where}: message type {', '.join(sorted(found))}, expected {msgtype}")
-        self.layout = RawLayout(reader.typestore, msgtype, self.where)
-        self._index(size_fields)
+        self._open()
+        try:
+            self._index(size_fields)
+        except DatasetError:
+            self.close()
+            raise
 
     def _open(self) -> Any:
-        """The open AnyReader of this process (reopened after a fork so workers never share a file offset)."""
+        """The open AnyReader of this process, with the topic's connections and layout.
+
+        Reopened after a fork (workers must not share a file offset) or unpickling (readers do not pickle).
+        """
         if self._reader is None or self._pid != os.getpid():
             highlevel = _rosbags()
             try:
-                self._reader = highlevel.AnyReader(self.bags)
-                self._reader.open()
+                reader = highlevel.AnyReader(self.bags)
+                reader.open()
             except highlevel.AnyReaderError as err:
                 raise DatasetError(f"{self.where}: cannot read bag: {err}") from None
-            self._pid, self._stream = os.getpid(), None
+            self._reader, self._pid, self._stream = reader, os.getpid(), None
+            self.connections = [c for c in reader.connections if c.topic == self.topic]
+            found = {c.msgtype for c in self.connections}
+            if not found:
+                topics = ', '.join(sorted(reader.topics))
+                self.close()
+                raise DatasetError(f"{self.where}: topic not in bag (topics: {topics})")
+            if found != {self.msgtype}:
+                self.close()
+                raise DatasetError(f"{self.where}: message type {', '.join(sorted(found))}, expected {self.msgtype}")
+            self.layout = RawLayout(reader.typestore, self.msgtype, self.where)
         return self._reader
 
     def _messages(self, start: int | None = None) -> Any:
@@ -273,7 +285,7 @@ class BagTopic:
     def raw(self, k: int) -> bytes:
         """Raw ROS1 bytes of kept message k."""
         target = int(self._ordinal[k])
-        self._open()  # (re)opening after a fork drops the stream
+        self._open()  # (re)opening after a fork or unpickling drops the stream
         if self._stream is None or self._next > target:  # random access: restart the read at k's bag time
             start = int(self._all_bag_ns[target])
             self._stream, self._next = self._messages(start), int(np.searchsorted(self._all_bag_ns, start))
@@ -300,5 +312,6 @@ class BagTopic:
         self._reader, self._stream = None, None
 
     def __getstate__(self) -> dict:
-        # An open reader and a running generator cannot be pickled (spawned DataLoader workers); reopen lazily.
-        return {**self.__dict__, '_reader': None, '_stream': None}
+        # The reader, its connections, typestore-backed layout and a running generator do not pickle (spawned
+        # DataLoader workers); _open rebuilds them on first use.
+        return {**self.__dict__, '_reader': None, '_stream': None, 'connections': [], 'layout': None}

@@ -1,4 +1,5 @@
 """BotanicGarden loader on real ROS1 bags written with rosbags: PointCloud2 fields, header stamps, TUM GT."""
+import pickle
 import sys
 from pathlib import Path
 
@@ -25,6 +26,11 @@ def cloud_records(k, n=4):
     recs['ring'] = [0, 8, 1, 9][:n]
     recs['time'] = -0.1 + 0.025 * np.arange(n)  # relative to the scan END stamp
     return recs
+
+
+def expected_points(k):
+    recs = cloud_records(k)
+    return np.column_stack([recs['x'], recs['y'], recs['z'], recs['intensity']])
 
 
 def write_gt(root: Path, name: str = f'{SEQ}_gt_output.txt') -> Path:
@@ -59,11 +65,12 @@ def bag_root(tmp_path):
 def test_points_read_back_from_fields(bag_root):
     seq = BotanicSequence(bag_root, SEQ)
     for i in range(len(seq)):
-        recs = cloud_records(i)
-        expected = np.column_stack([recs['x'], recs['y'], recs['z'], recs['intensity']])
-        np.testing.assert_array_equal(seq.points(i), expected)
-    np.testing.assert_array_equal(seq.points(1), seq.points(1))  # random access after a sequential pass
+        np.testing.assert_array_equal(seq.points(i), expected_points(i))
+    np.testing.assert_array_equal(seq.points(1), expected_points(1))  # random access after a sequential pass
+    copy = pickle.loads(pickle.dumps(seq))  # as a spawned DataLoader worker gets it: the bag reopens lazily
+    np.testing.assert_array_equal(copy.points(2), expected_points(2))
     seq.close()
+    copy.close()
 
 
 def test_header_stamp_end_of_scan_and_interpolated_poses(bag_root):
@@ -84,9 +91,7 @@ def test_big_endian_padded_multirow_cloud(tmp_path):
                                                    point_step=32, height=2, row_pad=6, big_endian=True))
               for k in range(4)]
     seq = BotanicSequence(make_botanic(tmp_path, clouds), SEQ)
-    recs = cloud_records(2)
-    np.testing.assert_array_equal(seq.points(2), np.column_stack([recs['x'], recs['y'], recs['z'],
-                                                                  recs['intensity']]))
+    np.testing.assert_array_equal(seq.points(2), expected_points(2))
 
 
 def test_empty_duplicate_unsorted_and_nonfinite(tmp_path):
@@ -112,6 +117,7 @@ def test_empty_duplicate_unsorted_and_nonfinite(tmp_path):
     ('no_bag', r'no file matching 1008_03\(_\\d\+\)\?\\.bag'),
     ('no_gt', 'no file matching 1008_03_gt_output'),
     ('short_data', 'PointCloud2 data has 87 bytes'),
+    ('not_a_bag', r'1008_03.bag \[/velodyne_points\]: cannot read bag'),
 ])
 def test_bad_input_names_the_file(tmp_path, case, message):
     pytest.importorskip('rosbags')
@@ -130,6 +136,8 @@ def test_bad_input_names_the_file(tmp_path, case, message):
         msg.data = msg.data[:-1]
         bag.unlink()
         write_bag(bag, '/velodyne_points', PC2, [(T0_NS, msg)])
+    elif case == 'not_a_bag':
+        bag.write_bytes(b'#ROSBAG V2.0\n' + bytes(64))
     with pytest.raises(DatasetError, match=message) as err:
         BotanicSequence(tmp_path, SEQ).points(0)
     assert '\n' not in str(err.value)

@@ -1,4 +1,5 @@
 """MARS-LVIG loader on real ROS1 bags with livox_ros_driver/CustomMsg: raw 19-byte parser, TUM, aggregation."""
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,8 @@ def test_bag_looks_like_the_driver_and_raw_parser_matches_rosbags(mars_root):
                 np.testing.assert_array_equal(fast[name], [getattr(p, name) for p in msg.points])
             expected = np.array([[p.x, p.y, p.z, p.reflectivity] for p in msg.points], dtype=np.float32)
             np.testing.assert_array_equal(seq.points(i), expected)
+    copy = pickle.loads(pickle.dumps(seq))  # spawned workers: bag, connections and layout rebuilt lazily
+    np.testing.assert_array_equal(copy.points(3), seq.points(3))
 
 
 def test_header_stamps_and_interpolated_poses(mars_root):
