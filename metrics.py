@@ -69,7 +69,7 @@ def _check_chunk(chunk: int) -> int:
 # ==== search: top-1 among frames older than the exclusion window ====
 
 def searchable_count(times: np.ndarray, exclusion_s: float) -> np.ndarray:
-    """(N,) int k with: frame j is searchable for query i  <=>  j < k[i]  <=>  times[j] < times[i] - exclusion_s.
+    """(N,) int k such that frame j is searchable for query i  <=>  times[j] < times[i] - exclusion_s  <=>  j < k[i].
 
     Sorted times make the searchable set a prefix, and k is non-decreasing. Raises ValueError on
     unsorted or non-finite times or a negative exclusion_s (seconds).
@@ -89,9 +89,9 @@ def top1_candidates(desc: np.ndarray, times: np.ndarray, exclusion_s: float,
     For query i the candidates are frames j with times[j] < times[i] - exclusion_s; idx[i] is the
     one with the smallest plain L2 distance and dist[i] that distance.
 
-    Ranking uses |x|^2 - 2 q.x (|q - x|^2 less the constant |q|^2) from float32 matrix products over blocks of `chunk`
-    queries against their searchable prefix only (causality halves the work); dist is then
-    recomputed directly as |q - x| for the chosen frame, so it carries no cancellation error.
+    Ranking uses |x|^2 - 2 q.x (|q - x|^2 less the constant |q|^2) from float32 matrix products
+    over blocks of `chunk` queries against their searchable prefix only (causality halves the
+    work); dist is then recomputed directly as |q - x| for the chosen frame, so it carries no cancellation error.
     (Near-ties closer than ~1e-6 |x|^2 in squared distance may resolve to either frame.)
     Memory: the (N, D) float32 copy of desc (none if already float32 and contiguous) plus
     O(chunk * N) scratch.
@@ -172,7 +172,7 @@ class LoopClosureOutcomes:
         q = np.shape(self.query)
         if np.ndim(self.query) != 1 or any(np.shape(a) != q for a in (self.dist, self.revisit,
                                                                      self.correct, self.wrong)):
-            raise ValueError("LoopClosureOutcomes: query, dist, revisit, correct, wrong must share one (Q,) shape")
+            raise ValueError("LoopClosureOutcomes: query, dist, revisit, correct, wrong need one (Q,) shape")
         if np.any(self.correct & self.wrong) or np.any(self.correct & ~self.revisit):
             raise ValueError("LoopClosureOutcomes: correct must exclude wrong and imply revisit")
         if not np.all(np.isfinite(self.dist)):
