@@ -50,7 +50,7 @@ class HeliprSequence:
 
     root: dataset folder holding the sequence folders; sequence: e.g. 'KAIST04'; gt: 'global' (cross-sequence
     frame) or 'local'; max_dt_s: largest scan-to-ground-truth gap for non-exact matches; origin_m: optional (3,)
-    world origin in metres subtracted from every position.
+    world origin in metres subtracted from every position. `exact_matches` counts scans whose stem is a GT stamp.
     """
 
     def __init__(self, root: str | Path, sequence: str, *, gt: str = 'global', max_dt_s: float = 0.05,
@@ -76,8 +76,6 @@ class HeliprSequence:
         self.exact_matches = int((gt_ns[idx[keep]] == stamps_ns[keep]).sum())
         self._paths = [p for p, k in zip(self._paths, keep) if k]
         self.times = stamps_ns[keep] * 1e-9
-        if (np.diff(self.times) <= 0).any():  # stamps closer than float64's ~0.2 µs at 1.7e9 s
-            raise DatasetError(f"{scan_dir}: scan stamps collide when converted to seconds")
         self.poses = shift_origin(quaternion_poses(values[idx[keep], :3], values[idx[keep], 3:7]), origin_m)
         log.info("%s: %d scans (%d exact stamp matches), skipped %s", self.name, len(self), self.exact_matches,
                  dict(self.skipped))

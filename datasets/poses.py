@@ -36,14 +36,14 @@ def stamped_files(folder: Path, record_bytes: int, unit: str) -> tuple[np.ndarra
     """
     if not folder.is_dir():
         raise DatasetError(f"{folder}: folder not found")
-    paths = list(folder.glob('*.bin'))
+    paths = sorted(folder.glob('*.bin'))
     if not paths:
         raise DatasetError(f"{folder}: no .bin scans")
     bad = [p for p in paths if not p.stem.isdigit()]
     if bad:
         raise DatasetError(f"{bad[0]}: scan file name is not a {unit} stamp")
     stamps = np.array([int(p.stem) for p in paths], dtype=np.int64)
-    order = np.argsort(stamps)
+    order = np.argsort(stamps, kind='stable')
     stamps, paths = stamps[order], [paths[k] for k in order]
     repeated = np.flatnonzero(np.diff(stamps) == 0)
     if len(repeated):

@@ -131,7 +131,7 @@ def _read_pose_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]
     of dropped non-finite rows."""
     if not path.is_file():
         raise DatasetError(f"{path}: pose file not found")
-    with path.open() as f:
+    with path.open(errors='replace') as f:
         header = [name.strip() for name in f.readline().split(',')]
     time_col = next((header.index(name) for name in TIME_COLUMNS if name in header), None)
     missing = [name for name in POSE_COLUMNS if name not in header]

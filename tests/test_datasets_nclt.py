@@ -108,6 +108,7 @@ def test_empty_scan_is_skipped(tmp_path):
     ('no_gt', f'groundtruth_{DATE}.csv: not found'),
     ('truncated', '9 bytes is not a multiple of the 8-byte record'),
     ('bad_name', 'scan.bin: scan file name is not a microsecond stamp'),
+    ('same_stamp', f'{BASE_US + 103_000}.bin: same stamp as 0{BASE_US + 103_000}.bin'),  # name order
     ('short_row', 'line 3: expected 7 values, got 6'),
     ('unsorted', 'line 5: time'),
     ('no_overlap', 'no scan lies within the ground-truth span'),
@@ -126,6 +127,8 @@ def test_bad_input_names_the_file(tmp_path, case, message):
         (scans / f'{BASE_US + 150_000}.bin').write_bytes(bytes(9))
     elif case == 'bad_name':
         (scans / 'scan.bin').write_bytes(bytes(8))
+    elif case == 'same_stamp':
+        (scans / f'0{BASE_US + 103_000}.bin').write_bytes(bytes(8))
     elif case == 'short_row':
         lines[2] = lines[2].rsplit(',', 1)[0]
         gt.write_text('\n'.join(lines))
