@@ -68,8 +68,8 @@ class WildPlacesSequence:
         candidates = [root / sequence] + ([root / FORESTS[sequence[0]] / sequence] if sequence[:1] in FORESTS else [])
         folder = next((c for c in candidates if c.is_dir()), None)
         if folder is None:
-            raise DatasetError(f"{candidates[0]}: sequence folder not found "
-                               f"(also looked for {', '.join(map(str, candidates[1:])) or 'nothing else'})")
+            raise DatasetError(f"{candidates[0]}: sequence folder not found (looked for "
+                               f"{', '.join(map(str, candidates))})")
         clouds = _cloud_files(folder / 'Clouds_downsampled')
         csv_path = folder / poses_file if poses_file else next(
             (folder / name for name in POSE_FILES if (folder / name).is_file()), folder / POSE_FILES[0])
@@ -82,13 +82,7 @@ class WildPlacesSequence:
         cloud_idx, row_idx = cloud_idx[order], row_idx[order]
         paths = [clouds[k] for k in cloud_idx]
         if clouds[0].suffix == '.bin':
-            sizes = np.array([p.stat().st_size for p in paths], dtype=np.int64)
-            truncated = np.flatnonzero(sizes % RECORD.itemsize)
-            if len(truncated):
-                k = truncated[0]
-                raise DatasetError(f"{paths[k]}: {sizes[k]} bytes is not a multiple of the "
-                                   f"{RECORD.itemsize}-byte record")
-            nonempty = sizes > 0
+            nonempty = _nonempty_bins(paths)
             self.skipped['empty'] = int((~nonempty).sum())
             paths, row_idx = [p for p, n in zip(paths, nonempty) if n], row_idx[nonempty]
         if not paths:
@@ -124,6 +118,16 @@ def _cloud_files(folder: Path) -> list[Path]:
     if clouds[0].suffix == '.pcd':
         _pypcd4()
     return clouds
+
+
+def _nonempty_bins(paths: list[Path]) -> np.ndarray:
+    """(S,) bool: which .bin clouds hold points; a size that is not a multiple of the record raises."""
+    sizes = np.array([p.stat().st_size for p in paths], dtype=np.int64)
+    truncated = np.flatnonzero(sizes % RECORD.itemsize)
+    if len(truncated):
+        k = truncated[0]
+        raise DatasetError(f"{paths[k]}: {sizes[k]} bytes is not a multiple of the {RECORD.itemsize}-byte record")
+    return sizes > 0
 
 
 def _read_pose_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
