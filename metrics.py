@@ -227,7 +227,7 @@ def loop_closure_outcomes(top1_idx: np.ndarray, top1_dist: np.ndarray, positions
     n = idx.shape[0] if idx.ndim == 1 else -1
     if idx.ndim != 1 or d.shape != idx.shape or not np.issubdtype(idx.dtype, np.integer):
         raise ValueError(f"top1_idx, top1_dist: expected (N,) int and (N,) float, got {idx.shape}, {d.shape}")
-    revisit_radius_m = _check_length("revisit_radius_m", revisit_radius_m, allow_zero=True)
+    revisit_radius_m = _check_length("revisit_radius_m", revisit_radius_m, allow_zero=False)
     fp_radius_m = revisit_radius_m if fp_radius_m is None else _check_length("fp_radius_m", fp_radius_m, True)
     if fp_radius_m < revisit_radius_m:
         raise ValueError(f"fp_radius_m: must be >= revisit_radius_m ({revisit_radius_m}), got {fp_radius_m}")
@@ -239,9 +239,11 @@ def loop_closure_outcomes(top1_idx: np.ndarray, top1_dist: np.ndarray, positions
                          "searchable frame (same times and exclusion_s as top1_candidates)")
     q = np.flatnonzero(has)
     geo = np.linalg.norm(p[q] - p[idx[q]], axis=1)  # metres from each query to its top-1
-    near = distance_to_past(positions, times, exclusion_s, planar)[q]
-    return LoopClosureOutcomes(query=q, dist=d[q], revisit=near <= revisit_radius_m,
-                               correct=geo <= revisit_radius_m, wrong=geo > fp_radius_m,
+    correct = geo <= revisit_radius_m
+    # A correct top-1 is itself a searchable frame within the radius; or-ing it in keeps that true
+    # when the two distance computations differ in the last bit at the boundary.
+    revisit = (distance_to_past(positions, times, exclusion_s, planar)[q] <= revisit_radius_m) | correct
+    return LoopClosureOutcomes(query=q, dist=d[q], revisit=revisit, correct=correct, wrong=geo > fp_radius_m,
                                n_skipped=int(n - q.size))
 
 

@@ -231,6 +231,8 @@ def test_bad_inputs_raise():
         metrics.top1_candidates(np.where(desc == 20, np.nan, desc), times, excl)
     with pytest.raises(ValueError, match="positions"):
         metrics.evaluate_sequence(desc, pos[:, :2], times, 5.0, excl)
+    with pytest.raises(ValueError, match="revisit_radius_m"):
+        metrics.evaluate_sequence(desc, pos, times, 0.0, excl)
     with pytest.raises(ValueError, match="fp_radius_m"):
         metrics.evaluate_sequence(desc, pos, times, 5.0, excl, fp_radius_m=2.0)
     idx, dist = metrics.top1_candidates(desc, times, excl)
