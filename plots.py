@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from tables import SWITCHES, TABLE3_ROWS, load_records, switches
+from tables import SWITCHES, TABLE3_ROWS, load_records, one_per_seed, switches
 
 FIG3_METHODS = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'oclplace': 'OCLPlace'}
 
@@ -65,8 +65,8 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     Source-only, fine-tuning and OCLPlace (all components on) at memory size `memory_size` (source-only
     stores nothing, so any of its runs counts).
     """
-    groups = {m: [r for r in records if r['method'] == m and (m == 'source_only' or (
-        r['memory_size'] == memory_size and all(switches(r))))] for m in FIG3_METHODS}
+    groups = {m: one_per_seed([r for r in records if r['method'] == m and (m == 'source_only' or (
+        r['memory_size'] == memory_size and all(switches(r))))]) for m in FIG3_METHODS}
     groups = {m: rs for m, rs in groups.items() if rs}
     if not groups:
         raise SystemExit(f'error: no finished {", ".join(FIG3_METHODS)} runs at M = {memory_size}')
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                             f'fig3_{protocol}_m{args.memory_size}')
         else:
             for key in sorted({variant(r) for r in records}):
-                runs = [r for r in records if variant(r) == key]
+                runs = one_per_seed([r for r in records if variant(r) == key])
                 written += save(heatmap(runs, key), args.out, f'heatmap_{protocol}_{key}')
     print('\n'.join(map(str, written)))
     return 0

@@ -26,7 +26,7 @@ from utils.config import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parent
 QUICK_CONFIGS = ['configs/table2/*_m200.yaml', 'configs/table2/source_only.yaml']
-QUICK_PRESET = 'configs/cpu.yaml'
+QUICK_PRESET = str(REPO / 'configs' / 'cpu.yaml')
 RESERVED = ('seed', 'run_dir')  # set by the sweep for every run; an override would break the layout
 
 
@@ -164,7 +164,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--clean', action='store_true', help='delete the incomplete run folders (no `done`) of this '
                                                         'sweep and stop; never while the sweep is running')
     p.add_argument('--quick', action='store_true',
-                   help=f'the CPU quick mode: {" ".join(QUICK_CONFIGS)}, 2 seeds, --preset {QUICK_PRESET}')
+                   help=f'the CPU quick mode: {" ".join(QUICK_CONFIGS)}, 2 seeds, 2 workers, '
+                        '--preset configs/cpu.yaml, sweep name "quick" (under one hour on 2 cores)')
     p.add_argument('--slurm', action='store_true', help='submit to SLURM through submitit instead of running here')
     p.add_argument('--slurm-partition', default='', help='SLURM partition (default: the cluster default)')
     p.add_argument('--slurm-time-min', type=int, default=240, help='time limit per run in minutes (default: 240)')
@@ -180,11 +181,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.configs:
             raise SystemExit('error: --quick chooses its own configs; drop the config arguments')
         args.configs, args.name = QUICK_CONFIGS, args.name or 'quick'
-        args.seeds, args.workers = args.seeds or 2, args.workers or 2
+        args.seeds = 2 if args.seeds is None else args.seeds
+        args.workers = 2 if args.workers is None else args.workers
         args.preset = [QUICK_PRESET, *args.preset]
     if not args.configs:
         raise SystemExit('error: give config files (e.g. configs/table2/*.yaml) or --quick')
-    seeds, workers = args.seeds or 5, args.workers or 1
+    seeds = 5 if args.seeds is None else args.seeds
+    workers = 1 if args.workers is None else args.workers
     if seeds < 1 or workers < 1:
         raise SystemExit('error: --seeds and --workers must be >= 1')
     for preset in args.preset:

@@ -119,3 +119,13 @@ def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch
     assert (jobs[1].run_dir / 'stderr.txt').read_text().strip() == 'boom'
     assert json.loads((jobs[0].run_dir / 'sweep.json').read_text()) == {
         'configs': ['configs/table3/a_none.yaml'], 'sets': []}
+
+
+def test_quick_mode_is_table2_at_m200_with_source_only_2_seeds_cpu_preset(tmp_path, fake_launch, capsys):
+    assert sweep.main(['--quick', '--dry-run', '--root', str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f'sweep {tmp_path / "quick"}: 16 runs' in out and fake_launch == []
+    cells = {line.split()[3].rsplit('/', 1)[1] for line in out.splitlines() if 'run_ocl.py' in line}
+    assert cells == {f'{m}_m200.yaml' for m in ('finetune', 'lwf', 'ewcpp', 'agem', 'er', 'incloud', 'oclplace')} | {
+        'source_only.yaml'}
+    assert all(line.split()[2].endswith('configs/cpu.yaml') for line in out.splitlines() if 'run_ocl.py' in line)
