@@ -17,6 +17,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+import scipy.linalg
+from scipy.spatial.distance import cdist
 
 
 def pca_project(z: np.ndarray, d_out: int, rng: np.random.Generator, oversample: int = 10,
@@ -44,15 +46,18 @@ def pca_project(z: np.ndarray, d_out: int, rng: np.random.Generator, oversample:
     def zc_times(x: np.ndarray) -> np.ndarray:  # Zc @ x: (n, D) @ (D, l) -> (n, l)
         return z @ x - (mean @ x)[None, :]
 
-    def zct_times(y: np.ndarray) -> np.ndarray:  # Zc.T @ y: (D, n) @ (n, l) -> (D, l)
-        return z.T @ y - np.outer(mean, y.sum(axis=0))
+    def yt_zc(y: np.ndarray) -> np.ndarray:  # y.T @ Zc: (l, n) @ (n, D) -> (l, D)
+        return y.T @ z - np.outer(y.sum(axis=0), mean)
 
-    q = np.linalg.qr(zc_times(rng.standard_normal((dim, n_probe), dtype=np.float32)))[0]  # (n, l)
+    def orthonormal_basis(y: np.ndarray) -> np.ndarray:  # (n, l); LAPACK is 2x faster on Fortran order
+        return scipy.linalg.qr(np.asfortranarray(y), mode="economic", overwrite_a=True, check_finite=False)[0]
+
+    q = orthonormal_basis(zc_times(rng.standard_normal((dim, n_probe), dtype=np.float32)))  # (n, l)
     for _ in range(power_iters):
         # Re-orthonormalise only on the short side: a QR of the (D, l) factor would cost as much as a pass.
-        q = np.linalg.qr(zc_times(zct_times(q)))[0]
-    b_t = zct_times(q)  # (D, l) = (Q^T Zc)^T, so Zc ~= Q B
-    eigval, eigvec = np.linalg.eigh((b_t.T @ b_t).astype(np.float64))  # B B^T = U S^2 U^T, ascending
+        q = orthonormal_basis(zc_times(yt_zc(q).T))
+    b = yt_zc(q)  # (l, D) = Q^T Zc, so Zc ~= Q B
+    eigval, eigvec = np.linalg.eigh((b @ b.T).astype(np.float64))  # B B^T = U S^2 U^T, ascending
     sing = np.sqrt(np.maximum(eigval[::-1], 0.0))
     eigvec = eigvec[:, ::-1]
     rank = int(np.count_nonzero(sing > rtol * float(np.linalg.norm(z))))
@@ -77,14 +82,12 @@ def position_sq_dists(pos_a: np.ndarray, env_a: np.ndarray, pos_b: np.ndarray,
                       env_b: np.ndarray) -> np.ndarray:
     """Squared distances float64 (n, m) m^2 between positions (n, 3) and (m, 3); +inf across environments.
 
-    Computed coordinate by coordinate from differences (no |p|^2 expansion), so large map coordinates
-    (UTM, ~1e6 m) lose no precision and no (n, m, 3) temporary is built.
+    Computed from coordinate differences (scipy cdist, no |p|^2 expansion), so large map coordinates
+    (UTM, ~1e6 m) lose no precision.
     """
-    pos_a = np.asarray(pos_a, dtype=np.float64)
-    pos_b = np.asarray(pos_b, dtype=np.float64)
-    d = np.zeros((len(pos_a), len(pos_b)), dtype=np.float64)
-    for axis in range(3):
-        d += np.subtract.outer(pos_a[:, axis], pos_b[:, axis]) ** 2
+    pos_a = np.asarray(pos_a, dtype=np.float64).reshape(-1, 3)
+    pos_b = np.asarray(pos_b, dtype=np.float64).reshape(-1, 3)
+    d = cdist(pos_a, pos_b, "sqeuclidean")
     d[np.not_equal.outer(np.asarray(env_a), np.asarray(env_b))] = np.inf
     return d
 
@@ -149,7 +152,7 @@ def forgetting_step(desc: np.ndarray, positions: np.ndarray, env: np.ndarray, rn
     desc (2N, D) cached STM descriptors, positions (2N, 3) m, env (2N,). A pair is pruned when its hardness
     is finite and <= 0 (line 12). A pair whose items have no valid negative (h = -inf for both) cannot be
     judged and is kept; a pair with one judged item is judged by that item alone. Hard triplets are
-    (i, i ^ 1, j*_i) for every item with h_i > tau_hard (line 13; h_i > tau_hard >= 0 implies its pair is kept).
+    (i, i ^ 1, j*_i) for every item with h_i > tau_hard (line 13; with tau_hard >= 0 their pairs are kept).
     Copy the triplets out of the STM (`ShortTermMemory.frames`) before `remove_pairs`, which re-indexes.
     """
     projected = pca_project(desc, pca_dim, rng, power_iters=power_iters)

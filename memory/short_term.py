@@ -9,9 +9,10 @@ scores from `memory.hardness`), and `refresh` re-embeds the stored images with t
 Reservoir counter and forgetting. `n_offered` counts every pair ever offered to `add_pair`, stored or not.
 While the STM holds fewer than k = M/2 pairs (at the start, or after forgetting freed slots) a new pair is
 written to the first free slot without a draw; `n_offered` still advances. Once full again, the n-th offer
-replaces a uniformly drawn pair with probability k/n, as in the paper. Without forgetting every offered pair is
-stored with probability exactly k/n; after forgetting, pairs arriving while slots are free are always stored,
-which is the point of freeing them (room for new, harder pairs), so uniformity over the stream no longer holds.
+replaces a uniformly drawn pair with probability k/n, as in the paper. Without forgetting every offered pair
+is stored with probability exactly k/n; after forgetting, pairs arriving while slots are free are always
+stored, which is the point of freeing them (room for new, harder pairs), so the sample is no longer uniform
+over the stream.
 
 Pair formation (`PairFormer`) is causal: a new frame pairs with an earlier frame of the same environment,
 never with a future one.
@@ -256,7 +257,8 @@ class PairFormer:
         """Partner of `frame` among the earlier frames (or None), then remember `frame` for later ones."""
         if self._recent and self._recent[-1].env == frame.env and frame.time < self._recent[-1].time:
             raise ValueError(f"PairFormer.push: time {frame.time} s precedes the previous frame's "
-                             f"{self._recent[-1].time} s in environment {frame.env}; the stream must be causal")
+                             f"{self._recent[-1].time} s in environment {frame.env}; "
+                             "the stream must be causal")
         partner = None
         if self._recent:
             positions = np.stack([f.position for f in self._recent])  # (W, 3), oldest first

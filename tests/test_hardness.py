@@ -10,7 +10,7 @@ POSITIONS = np.array([[0, 0, 0], [2, 0, 0], [8, 0, 0], [11, 0, 0], [0, 0, 0], [3
 ENV = np.array([0, 0, 0, 0, 1, 1])
 Z = np.array([[0, 0], [1, 0], [0, 1], [3, 0], [0, 2], [2, 3]], dtype=np.float64)
 MARGIN, TAU_NEG, TAU_HARD = 0.5, 10.0, 2.0
-# D_p (m^2): 0-2 64 and 1-2 36, 1-3 81 are within tau_neg^2 = 100 (masked); 0-3 is 121 (valid); env 0 vs 1 inf.
+# D_p (m^2): 0-2 64, 1-2 36, 1-3 81 are within tau_neg^2 = 100 (masked); 0-3 is 121 (valid); env 0 vs 1: inf.
 # Valid negatives: 0 {3,4,5}, 1 {4,5}, 2 {4,5}, 3 {0,4,5}, 4 {0,1,2,3}, 5 {0,1,2,3}.
 # D_f: 0-1 1, 0-3 9, 0-4 4, 0-5 13 | 1-4 5, 1-5 10 | 2-3 10, 2-4 1, 2-5 8 | 3-0 9, 3-4 13, 3-5 10 |
 #      4-5 5, 4-0 4, 4-1 5, 4-2 1, 4-3 13 | 5-0 13, 5-1 10, 5-2 8, 5-3 10.
@@ -59,7 +59,8 @@ def test_pair_without_valid_negatives_is_kept_and_produces_no_nan():
     assert np.all(h == -np.inf) and np.all(hardest == -1)
     # Every item within tau_neg of every other: same outcome for all three pairs.
     out = forgetting_step(Z.astype(np.float32), np.zeros((6, 3)), np.zeros(6, dtype=int),
-                          np.random.default_rng(0), margin=MARGIN, tau_neg_m=TAU_NEG, tau_hard=TAU_HARD, pca_dim=2)
+                          np.random.default_rng(0), margin=MARGIN, tau_neg_m=TAU_NEG, tau_hard=TAU_HARD,
+                          pca_dim=2)
     assert out.prune_pairs.size == 0 and out.anchors.size == 0
     assert not np.isnan(out.item_hardness).any()
 

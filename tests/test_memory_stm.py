@@ -116,7 +116,7 @@ class TinyNet(torch.nn.Module):
 
     def embed(self, images: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            return self(torch.from_numpy(images).float()[:, None] / 255.0).numpy()
+            return self(torch.tensor(images).float()[:, None] / 255.0).numpy()  # copies: views are read-only
 
 
 def test_refresh_recomputes_descriptors_after_a_weight_update():
@@ -127,13 +127,14 @@ def test_refresh_recomputes_descriptors_after_a_weight_update():
     for p in range(5):
         images = rng.integers(0, 256, size=(2, 6, 6), dtype=np.uint8)
         desc = net.embed(images)
-        stm.add_pair(Frame(images[0], np.zeros(3), p, 0, desc[0]), Frame(images[1], np.zeros(3), p, 0, desc[1]))
+        query, positive = (Frame(images[r], np.zeros(3), p, 0, desc[r]) for r in (0, 1))
+        stm.add_pair(query, positive)
     before = stm.desc.copy()
     stm.refresh(net.embed, chunk_size=3)
     np.testing.assert_allclose(stm.desc, before, rtol=1e-5, atol=1e-6)  # same weights, same descriptors
 
     opt = torch.optim.SGD(net.parameters(), lr=0.5)
-    loss = net(torch.from_numpy(stm.images.copy()).float()[:, None] / 255.0).pow(2).sum()
+    loss = net(torch.tensor(stm.images).float()[:, None] / 255.0).pow(2).sum()
     opt.zero_grad()
     loss.backward()
     opt.step()
