@@ -19,9 +19,17 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from tables import SWITCHES, TABLE3_ROWS, load_records, one_per_seed, switches
+from datasets.base import DatasetError, aggregate
+from datasets.protocol import bev_settings
+from models.bev import density_image, height_image
+from tables import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
+from utils.config import ConfigError, config_hash, load_config, split_args
 
 FIG3_METHODS = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'oclplace': 'OCLPlace'}
+
+
+class PlotError(ValueError):
+    """The runs or arguments cannot make the requested figure; the message says which."""
 
 
 def save(fig: Figure, out: Path, stem: str) -> list[Path]:
@@ -37,7 +45,7 @@ def matrices(records: list[dict]) -> tuple[np.ndarray, list[str]]:
     envs = records[0]['envs']
     for rec in records:
         if rec['envs'] != envs:
-            raise SystemExit(f'error: {rec["_dir"]} has environments {rec["envs"]}, others {envs}')
+            raise PlotError(f'{rec["_dir"]} has environments {rec["envs"]}, others {envs}')
     return 100.0 * np.array([r['f1'] for r in records], dtype=np.float64), envs
 
 
@@ -69,10 +77,10 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
         r['memory_size'] == memory_size and all(switches(r))))]) for m in FIG3_METHODS}
     groups = {m: rs for m, rs in groups.items() if rs}
     if not groups:
-        raise SystemExit(f'error: no finished {", ".join(FIG3_METHODS)} runs at M = {memory_size}')
+        raise PlotError(f'no finished {", ".join(FIG3_METHODS)} runs at M = {memory_size}')
     mats, envs = matrices([r for rs in groups.values() for r in rs])
     if not 0 <= env < len(envs):
-        raise SystemExit(f'error: --env {env} is not in [0, {len(envs) - 1}] ({", ".join(envs)})')
+        raise PlotError(f'--env {env} is not in [0, {len(envs) - 1}] ({", ".join(envs)})')
     fig = Figure(figsize=(7.0, 6.5), layout='constrained')
     top, bottom = fig.subplots(2, 1)
     steps = np.arange(len(envs))
@@ -121,12 +129,10 @@ def heatmap(records: list[dict], title: str) -> Figure:
 
 def open_aerial(cfg: dict):
     """The training sequence of the protocol's aerial environment (the one with height BEV images)."""
-    from datasets.protocol import bev_settings
-    from utils.config import config_hash
     block = cfg[cfg['protocol']]
     name = next((n for n in block['order'] if block['environments'][n]['bev'] == 'height'), None)
     if name is None:
-        raise SystemExit(f'error: {cfg["protocol"]}.environments has no environment with bev: height')
+        raise PlotError(f'{cfg["protocol"]}.environments has no environment with bev: height')
     env_cfg = block['environments'][name]
     if cfg['protocol'] == 'synthetic':
         from datasets.kitti import KittiSequence
@@ -145,8 +151,6 @@ def open_aerial(cfg: dict):
 def bev_pairs(seq, indices: list[int], bev: dict) -> tuple[np.ndarray, np.ndarray]:
     """Density and height images (K, S, S) uint8 of scans `indices`, each aggregated over its latest
     bev['aggregate'] scans (causal, datasets.base.aggregate) and cropped/voxelised with the `bev` geometry."""
-    from datasets.base import aggregate
-    from models.bev import density_image, height_image
     geometry = {k: bev[k] for k in ('range_m', 'voxel_m', 'pixel_m', 'z_range_m')}
     density, height = [], []
     for i in indices:
@@ -194,11 +198,10 @@ def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
     written = []
     if args.figure == 'fig2':
-        from utils.config import load_config, split_args
         cfg = load_config(*split_args(args.args))
         seq, bev = open_aerial(cfg)
         if not 1 <= args.frames <= len(seq):
-            raise SystemExit(f'error: --frames must be in [1, {len(seq)}] (scans in {seq.name})')
+            raise PlotError(f'--frames must be in [1, {len(seq)}] (scans in {seq.name})')
         # Evenly spaced scans, starting where a full aggregation window exists.
         indices = np.linspace(min(bev['aggregate'] - 1, len(seq) - 1), len(seq) - 1, args.frames).round()
         indices = [int(i) for i in indices]
@@ -208,10 +211,10 @@ def main(argv: list[str] | None = None) -> int:
         protocols = sorted({r['protocol'] for r in records})
         protocol = args.protocol or (protocols[0] if len(protocols) == 1 else None)
         if protocol is None:
-            raise SystemExit(f'error: runs of several protocols ({", ".join(protocols)}): choose one with --protocol')
+            raise PlotError(f'runs of several protocols ({", ".join(protocols)}): choose one with --protocol')
         records = [r for r in records if r['protocol'] == protocol]
         if not records:
-            raise SystemExit(f'error: no finished {protocol} runs under {", ".join(map(str, args.roots))}')
+            raise PlotError(f'no finished {protocol} runs under {", ".join(map(str, args.roots))}')
         if args.figure == 'fig3':
             written += save(fig3(records, args.memory_size, args.env), args.out,
                             f'fig3_{protocol}_m{args.memory_size}')
@@ -224,4 +227,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except (PlotError, RecordError, ConfigError, DatasetError) as e:
+        sys.exit(f'error: {e}')

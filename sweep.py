@@ -30,6 +30,10 @@ QUICK_PRESET = str(REPO / 'configs' / 'cpu.yaml')
 RESERVED = ('seed', 'run_dir')  # set by the sweep for every run; an override would break the layout
 
 
+class SweepError(ValueError):
+    """A sweep argument is invalid; the message names the argument or file."""
+
+
 @dataclass
 class Job:
     run_dir: Path        # runs/<sweep>/<config stem>/s<seed>, absolute
@@ -62,11 +66,11 @@ def expand(patterns: list[str]) -> list[Path]:
     for pattern in patterns:
         found = sorted(glob.glob(pattern)) or sorted(glob.glob(str(REPO / pattern)))
         if not found:
-            raise SystemExit(f'error: config pattern {pattern!r} matches no file')
+            raise SweepError(f'config pattern {pattern!r} matches no file')
         files += [Path(f).resolve() for f in found if Path(f).resolve() not in files]
     stems = [f.stem for f in files]
     if len(set(stems)) != len(stems):
-        raise SystemExit(f'error: two configs share a file name (run folders are named by it): {stems}')
+        raise SweepError(f'two configs share a file name (run folders are named by it): {stems}')
     return files
 
 
@@ -74,19 +78,16 @@ def plan(configs: list[Path], seeds: int, root: Path, presets: list[str], sets: 
     """Every (config, seed) run of the sweep, config-major, as jobs (nothing is checked or started)."""
     for item in sets:
         if item.split('=', 1)[0].strip() in RESERVED:
-            raise SystemExit(f'error: --set {item!r}: the sweep sets {" and ".join(RESERVED)} itself')
+            raise SweepError(f'--set {item!r}: the sweep sets {" and ".join(RESERVED)} itself')
     presets = [str(Path(p).resolve()) for p in presets]
     return [Job(run_dir=(root / cfg.stem / f's{seed}').resolve(), seed=seed, configs=[*presets, str(cfg)],
                 sets=list(sets)) for cfg in configs for seed in range(seeds)]
 
 
 def check_configs(jobs: list[Job]) -> None:
-    """Resolve every job's config now, so a typo fails the sweep before anything starts."""
+    """Resolve every job's config now, so a typo fails the sweep (ConfigError) before anything starts."""
     for job in jobs:
-        try:
-            load_config(job.configs, [f'seed={job.seed}', *job.sets])
-        except ConfigError as e:
-            raise SystemExit(f'error: {job.run_dir}: {e}') from None
+        load_config(job.configs, [f'seed={job.seed}', *job.sets])
 
 
 def launch(job: Job, threads: int) -> int:
@@ -131,7 +132,7 @@ def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> None:
     try:
         import submitit
     except ImportError:
-        raise SystemExit('error: --slurm needs submitit: pip install submitit (see requirements-extra.txt)') from None
+        raise SweepError('--slurm needs submitit: pip install submitit (see requirements-extra.txt)') from None
     executor = submitit.AutoExecutor(folder=folder)
     previous = ''
     for wave in waves(jobs):
@@ -179,20 +180,20 @@ def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
     if args.quick:
         if args.configs:
-            raise SystemExit('error: --quick chooses its own configs; drop the config arguments')
+            raise SweepError('--quick chooses its own configs; drop the config arguments')
         args.configs, args.name = QUICK_CONFIGS, args.name or 'quick'
         args.seeds = 2 if args.seeds is None else args.seeds
         args.workers = 2 if args.workers is None else args.workers
         args.preset = [QUICK_PRESET, *args.preset]
     if not args.configs:
-        raise SystemExit('error: give config files (e.g. configs/table2/*.yaml) or --quick')
+        raise SweepError('give config files (e.g. configs/table2/*.yaml) or --quick')
     seeds = 5 if args.seeds is None else args.seeds
     workers = 1 if args.workers is None else args.workers
     if seeds < 1 or workers < 1:
-        raise SystemExit('error: --seeds and --workers must be >= 1')
+        raise SweepError('--seeds and --workers must be >= 1')
     for preset in args.preset:
         if not Path(preset).is_file():
-            raise SystemExit(f'error: --preset {preset}: file not found')
+            raise SweepError(f'--preset {preset}: file not found')
 
     configs = expand(args.configs)
     root = Path(args.root) / (args.name or configs[0].parent.name)
@@ -229,4 +230,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except (SweepError, ConfigError) as e:
+        sys.exit(f'error: {e}')

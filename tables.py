@@ -51,7 +51,7 @@ PAPER_TABLE3 = {'[a]': ((81.27, 2.42), (3.06, 1.97)), '[b]': ((82.50, 0.89), (3.
 
 
 class RecordError(ValueError):
-    """A results.json is malformed; the message names the file."""
+    """The runs cannot make a table: a malformed results.json (the message names it), or no run at all."""
 
 
 @dataclass
@@ -249,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
     records = load_records(args.roots)
     if not records:
-        raise SystemExit(f'error: no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
+        raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
     tables = []
     for protocol in sorted({r['protocol'] for r in records}):
         recs = [r for r in records if r['protocol'] == protocol]
@@ -260,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     tables = [t for t in tables if t is not None]
     if not tables:
         which = {'2': 'Table II', '3': 'Table III', 'all': 'Table II or III'}[args.table]
-        raise SystemExit(f'error: none of the {len(records)} finished runs belongs to {which}')
+        raise RecordError(f'none of the {len(records)} finished runs belongs to {which}')
     print('\n'.join((latex if args.latex else markdown)(t) for t in tables), end='')
     return 0
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 import sweep
-from utils.config import load_config
+from utils.config import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 CELLS = ['configs/table3/a_none.yaml', 'configs/table3/d_all.yaml']
@@ -69,11 +69,11 @@ def test_command_applies_preset_then_cell_then_overrides(tmp_path):
 
 
 def test_bad_arguments_fail_before_anything_runs(tmp_path, fake_launch):
-    with pytest.raises(SystemExit, match='sets seed and run_dir'):
+    with pytest.raises(sweep.SweepError, match='sets seed and run_dir'):
         sweep.main([CELLS[0], '--set', 'seed=3', '--root', str(tmp_path)])
-    with pytest.raises(SystemExit, match="unknown key 'ocl.lrr'"):
+    with pytest.raises(ConfigError, match="unknown key 'ocl.lrr'"):
         sweep.main([CELLS[0], '--set', 'ocl.lrr=1', '--root', str(tmp_path)])
-    with pytest.raises(SystemExit, match='matches no file'):
+    with pytest.raises(sweep.SweepError, match='matches no file'):
         sweep.main(['configs/table9/*.yaml', '--root', str(tmp_path)])
     assert fake_launch == []
 
