@@ -1,0 +1,97 @@
+"""Loop-aware positives (Eq. 14-16) and hard-negative mining on hand-built item pools."""
+import numpy as np
+import pytest
+
+from memory.mining import (BRANCH_LOOP, BRANCH_NEAREST, BRANCH_NONE, BRANCH_PARTNER, mine_negatives,
+                           select_positives)
+
+# x position (m), time (s), env, partner. tau_pos = 5 m, gamma = 50 s.
+POOL = np.array([
+    # x,   t,  env, partner
+    [0, 0, 0, 1],  # 0: C+ {1, 2, 3}; L {2, 3} -> loop, nearest in L is 2
+    [1, 1, 0, 0],  # 1
+    [2, 100, 0, 3],  # 2: revisit of the place of 0 and 1; L {0, 1} -> loop 1 (1 m) beats 0 (2 m)
+    [3, 101, 0, 2],  # 3
+    [100, 10, 0, 5],  # 4: C+ {5 (3 m), 6 (1 m)}, no loop -> its partner 5, although 6 is nearer
+    [103, 11, 0, 4],  # 5
+    [101, 12, 0, -1],  # 6: no partner -> nearest 4
+    [300, 20, 0, 8],  # 7: partner 8 is 9 m away (outside C+) -> nearest 9
+    [309, 21, 0, 7],  # 8
+    [302, 22, 0, -1],  # 9
+    [0, 500, 1, -1],  # 10: same numbers as item 0 but environment 1: alone there -> none
+], dtype=np.float64)
+POSITIONS = np.c_[POOL[:, 0], np.zeros((len(POOL), 2))]
+TIMES, ENV, PARTNER = POOL[:, 1], POOL[:, 2].astype(int), POOL[:, 3].astype(int)
+
+
+def test_each_branch_of_loop_aware_selection():
+    anchors = np.array([0, 2, 4, 6, 7, 10])
+    pos, branch = select_positives(anchors, POSITIONS, TIMES, ENV, PARTNER, tau_pos_m=5.0, gamma_s=50.0)
+    np.testing.assert_array_equal(pos, [2, 1, 5, 4, 9, -1])
+    np.testing.assert_array_equal(branch, [BRANCH_LOOP, BRANCH_LOOP, BRANCH_PARTNER, BRANCH_NEAREST,
+                                           BRANCH_NEAREST, BRANCH_NONE])
+
+
+def test_other_environments_are_never_positives():
+    # Item 10 sits at item 0's coordinates, 500 s later: ignoring env would make it 0's loop positive.
+    pos, _ = select_positives(np.array([0, 10]), POSITIONS, TIMES, ENV, PARTNER, tau_pos_m=5.0, gamma_s=50.0)
+    assert pos[0] == 2 and pos[1] == -1
+    pos, branch = select_positives(np.array([0]), POSITIONS, TIMES, ENV, PARTNER, tau_pos_m=5.0,
+                                   gamma_s=400.0)
+    assert pos[0] == 1 and branch[0] == BRANCH_PARTNER  # no same-env item is 400 s away
+
+
+def test_plain_pair_replay_without_loop_awareness():
+    pos, branch = select_positives(np.array([0, 6, 7]), POSITIONS, TIMES, ENV, PARTNER, tau_pos_m=5.0,
+                                   gamma_s=50.0, loop_aware=False)
+    np.testing.assert_array_equal(pos, [1, -1, 8])
+    np.testing.assert_array_equal(branch, [BRANCH_PARTNER, BRANCH_NONE, BRANCH_PARTNER])
+
+
+# Negatives: anchor 0 at x = 0 with positive 1; tau_neg = 10 m.
+NEG_X = np.array([0.0, 1.0, 5.0, 20.0, 0.0, 50.0])
+NEG_ENV = np.array([0, 0, 0, 0, 1, 0])
+NEG_POS = np.c_[NEG_X, np.zeros((6, 2))]
+NEG_DESC = np.array([[0.0, 0], [0.1, 0], [0.2, 0], [1.0, 0], [0.5, 0], [3.0, 0]], dtype=np.float32)
+
+
+def test_negatives_exclude_anchor_positive_and_near_items_and_are_sorted():
+    # Anchor 0: 1 is its positive, 2 lies 5 m away; valid are 3 (D_f 1), 4 (other env, 0.25), 5 (9).
+    # Anchor 3 (x = 20, no positive): nothing within 10 m but itself; order 4, 2, 1, 0, 5.
+    neg, valid = mine_negatives(np.array([0, 3]), np.array([1, -1]), NEG_DESC, NEG_POS, NEG_ENV,
+                                tau_neg_m=10.0, k=5)
+    np.testing.assert_array_equal(neg, [[4, 3, 5, -1, -1], [4, 2, 1, 0, 5]])
+    np.testing.assert_array_equal(valid, [[True, True, True, False, False], [True] * 5])
+
+
+def test_negatives_take_the_k_closest_and_pad_beyond_the_pool():
+    neg, valid = mine_negatives(np.array([0]), np.array([1]), NEG_DESC, NEG_POS, NEG_ENV, tau_neg_m=10.0, k=2)
+    np.testing.assert_array_equal(neg, [[4, 3]])
+    assert valid.all()
+    neg, valid = mine_negatives(np.array([0]), np.array([1]), NEG_DESC, NEG_POS, NEG_ENV, tau_neg_m=10.0, k=9)
+    np.testing.assert_array_equal(neg, [[4, 3, 5] + [-1] * 6])
+    assert valid.sum() == 3 and not valid[0, 3:].any()
+
+
+def test_no_valid_negatives_gives_an_all_padding_row():
+    neg, valid = mine_negatives(np.array([0]), np.array([1]), NEG_DESC[:3], NEG_POS[:3], NEG_ENV[:3],
+                                tau_neg_m=10.0, k=3)
+    assert (neg == -1).all() and not valid.any()
+
+
+def test_empty_batches_and_bad_arguments():
+    pos, branch = select_positives(np.zeros(0, int), POSITIONS, TIMES, ENV, PARTNER, 5.0, 50.0)
+    assert pos.shape == branch.shape == (0,)
+    neg, valid = mine_negatives(np.zeros(0, int), np.zeros(0, int), NEG_DESC, NEG_POS, NEG_ENV, 10.0, 3)
+    assert neg.shape == valid.shape == (0, 3)
+    with pytest.raises(ValueError, match="k must be"):
+        mine_negatives(np.array([0]), np.array([1]), NEG_DESC, NEG_POS, NEG_ENV, 10.0, 0)
+    with pytest.raises(ValueError, match="anchor_idx"):
+        select_positives(np.array([11]), POSITIONS, TIMES, ENV, PARTNER, 5.0, 50.0)
+
+
+def test_the_positive_is_excluded_even_beyond_tau_neg():
+    # tau_neg = 0.5 m: item 1 (1 m away, the closest descriptor) is only excluded because it is the positive.
+    neg, valid = mine_negatives(np.array([0]), np.array([1]), NEG_DESC, NEG_POS, NEG_ENV, tau_neg_m=0.5, k=3)
+    np.testing.assert_array_equal(neg, [[2, 4, 3]])
+    assert valid.all()
