@@ -7,10 +7,12 @@ never within a radius, always valid negatives.
 PCA route (Eq. 7). The exact projection needs the 2N x 2N Gram matrix of the centred descriptors plus its
 eigendecomposition: at 2N = 1000, D = 8192 that is 16 GFLOP, about 270 ms on the project's 2-core CPU.
 `pca_project` instead uses the randomized range finder with subspace iteration (Halko, Martinsson & Tropp
-2011, Alg. 4.3/4.4): l = D' + oversample Gaussian probes drawn from the injected rng, `power_iters` extra
-passes, then an exact eigendecomposition of the small l x l matrix. Each pass over the data is one
-(2N x D) @ (D x l) product; with one power iteration that is four passes (about 2.4 GFLOP). The result is
-exact whenever D' + oversample >= min(2N, D), which covers every small case (and the tests).
+2011, Alg. 4.4, re-orthonormalising only the short side): l = D' + oversample Gaussian probes drawn from the
+injected rng, `power_iters` subspace iterations, then an exact eigendecomposition of an l x l matrix. Each
+pass over the data is one (2N x D) x (D x l) product; one power iteration makes four passes (2.4 GFLOP).
+The result is exact whenever D' + oversample >= min(2N, D), which covers every small case (and the tests).
+Fewer power iterations are faster but capture less of the top-D' variance, and the forgetting decisions
+(signs of h) are sensitive to that; see `power_iters` in `forgetting_step`.
 """
 from __future__ import annotations
 
@@ -56,8 +58,8 @@ def pca_project(z: np.ndarray, d_out: int, rng: np.random.Generator, oversample:
     for _ in range(power_iters):
         # Re-orthonormalise only on the short side: a QR of the (D, l) factor would cost as much as a pass.
         q = orthonormal_basis(zc_times(yt_zc(q).T))
-    b = yt_zc(q)  # (l, D) = Q^T Zc, so Zc ~= Q B
-    eigval, eigvec = np.linalg.eigh((b @ b.T).astype(np.float64))  # B B^T = U S^2 U^T, ascending
+    b = yt_zc(q).astype(np.float64)  # (l, D) = Q^T Zc, so Zc ~= Q B
+    eigval, eigvec = np.linalg.eigh(b @ b.T)  # B B^T = U S^2 U^T, ascending; float64 keeps small S^2
     sing = np.sqrt(np.maximum(eigval[::-1], 0.0))
     eigvec = eigvec[:, ::-1]
     rank = int(np.count_nonzero(sing > rtol * float(np.linalg.norm(z))))
@@ -104,9 +106,9 @@ def hardness(z: np.ndarray, positions: np.ndarray, env: np.ndarray, margin: floa
     """
     z = np.asarray(z)
     n = len(z)
-    if n % 2 or positions.shape != (n, 3) or np.shape(env) != (n,):
+    if n % 2 or np.shape(positions) != (n, 3) or np.shape(env) != (n,):
         raise ValueError(f"hardness: need an even number of items with z (2N, D'), positions (2N, 3), "
-                         f"env (2N,), got {z.shape}, {positions.shape}, {np.shape(env)}")
+                         f"env (2N,), got {z.shape}, {np.shape(positions)}, {np.shape(env)}")
     if tau_neg_m < 0:
         raise ValueError(f"hardness: tau_neg_m must be >= 0, got {tau_neg_m}")
     items = np.arange(n)

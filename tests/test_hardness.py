@@ -108,8 +108,9 @@ def test_randomized_pca_captures_the_top_subspace_of_a_large_matrix():
     signal = rng.standard_normal((300, 20)) @ rng.standard_normal((20, 2000))
     z = (signal + 0.01 * rng.standard_normal((300, 2000))).astype(np.float32)
     y = pca_project(z, 16, np.random.default_rng(3))
-    sing = np.linalg.svd(z.astype(np.float64) - z.mean(axis=0), compute_uv=False)
-    captured = (y.astype(np.float64) ** 2).sum() / (sing[:16] ** 2).sum()
+    zc = z.astype(np.float64) - z.mean(axis=0)
+    top_variance = np.linalg.eigvalsh(zc @ zc.T)[-16:].sum()  # exact: sum of the 16 largest S^2
+    captured = (y.astype(np.float64) ** 2).sum() / top_variance
     assert y.shape == (300, 16) and 0.999 < captured <= 1.0 + 1e-6
 
 

@@ -149,3 +149,30 @@ def test_bad_arguments_raise_clear_errors():
         ltm.add(anchor, positive, negative, hardness=[1.0, np.inf])
     with pytest.raises(ValueError, match="unit_capacity"):
         LongTermMemory(0, (1, 1), 1, np.random.default_rng(0))
+
+
+def test_forgetting_moves_hard_triplets_from_the_stm_into_the_ltm():
+    """The call order the method uses: score, copy triplets out, then prune (which re-indexes the STM)."""
+    from memory.hardness import forgetting_step
+    from memory.short_term import Frame, ShortTermMemory
+
+    # The six-item example of tests/test_hardness.py: pair 0 is easy, items 2 and 4 are hard.
+    x = np.array([0.0, 2, 8, 11, 0, 3])
+    env = np.array([0, 0, 0, 0, 1, 1])
+    z = np.array([[0, 0], [1, 0], [0, 1], [3, 0], [0, 2], [2, 3]], dtype=np.float32)
+    rng = np.random.default_rng(0)
+    stm = ShortTermMemory(6, (1, 1), 2, rng)
+    for p in range(3):
+        query, positive = (Frame(np.full((1, 1), 10 * i, np.uint8), np.array([x[i], 0, 0]), float(i), env[i],
+                                 z[i]) for i in (2 * p, 2 * p + 1))
+        stm.add_pair(query, positive)
+    out = forgetting_step(stm.desc, stm.positions, stm.env, rng, margin=0.5, tau_neg_m=10.0, tau_hard=2.0,
+                          pca_dim=2)
+    ltm = LongTermMemory(4, (1, 1), 2, rng)
+    ltm.add(stm.frames(out.anchors), stm.frames(out.positives), stm.frames(out.negatives),
+            out.triplet_hardness)
+    stm.remove_pairs(out.prune_pairs)
+
+    np.testing.assert_array_equal(ltm.images[:, :, 0, 0], [[20, 30, 40], [40, 50, 20]])
+    np.testing.assert_array_equal(ltm.unit_sizes()[1], [1, 1])  # units of env 0 and env 1
+    np.testing.assert_array_equal(stm.times, [2, 3, 4, 5])  # pair 0 forgotten, the rest moved down
