@@ -13,14 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from memory.short_term import EmbedFn, Frames, embed_in_chunks
+from memory.short_term import EmbedFn, Frames, embed_in_chunks, read_only
 
 ANCHOR, POSITIVE, NEGATIVE = 0, 1, 2  # position of each frame within a triplet
-
-
-def _read_only(view: np.ndarray) -> np.ndarray:
-    view.flags.writeable = False
-    return view
 
 
 def budget_keep(unit: np.ndarray, hardness: np.ndarray, n_units: int, budget: int) -> np.ndarray:
@@ -80,32 +75,32 @@ class LongTermMemory:
     @property
     def images(self) -> np.ndarray:
         """Read-only view uint8 (T, 3, H, W): anchor, positive, negative images."""
-        return _read_only(self._images[:self._n])
+        return read_only(self._images[:self._n])
 
     @property
     def positions(self) -> np.ndarray:
         """Read-only view float64 (T, 3, 3) m, each in its own environment's frame."""
-        return _read_only(self._positions[:self._n])
+        return read_only(self._positions[:self._n])
 
     @property
     def times(self) -> np.ndarray:
         """Read-only view float64 (T, 3) s."""
-        return _read_only(self._times[:self._n])
+        return read_only(self._times[:self._n])
 
     @property
     def env(self) -> np.ndarray:
         """Read-only view int64 (T, 3); env[:, 0] is each triplet's unit."""
-        return _read_only(self._env[:self._n])
+        return read_only(self._env[:self._n])
 
     @property
     def desc(self) -> np.ndarray:
         """Read-only view float32 (T, 3, D) of the cached descriptors."""
-        return _read_only(self._desc[:self._n])
+        return read_only(self._desc[:self._n])
 
     @property
     def hardness(self) -> np.ndarray:
         """Read-only view float64 (T,): score at insertion (PCA space), or after the last consolidation."""
-        return _read_only(self._hardness[:self._n])
+        return read_only(self._hardness[:self._n])
 
     def unit_sizes(self) -> tuple[np.ndarray, np.ndarray]:
         """(units (U,), triplets per unit (U,)), units in ascending environment id."""
@@ -119,10 +114,10 @@ class LongTermMemory:
         other's partner; a negative has none (-1). The Frames are read-only views, not copies.
         """
         n, (h, w) = self._n, self.image_shape
-        frames = Frames(_read_only(self._images[:n].reshape(3 * n, h, w)),
-                        _read_only(self._positions[:n].reshape(3 * n, 3)),
-                        _read_only(self._times[:n].reshape(3 * n)), _read_only(self._env[:n].reshape(3 * n)),
-                        _read_only(self._desc[:n].reshape(3 * n, self.desc_dim)))
+        frames = Frames(read_only(self._images[:n].reshape(3 * n, h, w)),
+                        read_only(self._positions[:n].reshape(3 * n, 3)),
+                        read_only(self._times[:n].reshape(3 * n)), read_only(self._env[:n].reshape(3 * n)),
+                        read_only(self._desc[:n].reshape(3 * n, self.desc_dim)))
         partner = np.full(3 * n, -1, dtype=np.int64)
         partner[ANCHOR::3] = 3 * np.arange(n) + POSITIVE
         partner[POSITIVE::3] = 3 * np.arange(n) + ANCHOR

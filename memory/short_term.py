@@ -67,7 +67,9 @@ def embed_in_chunks(embed_fn: EmbedFn, images: np.ndarray, desc_dim: int, chunk_
     return out
 
 
-def _read_only(view: np.ndarray) -> np.ndarray:
+def read_only(view: np.ndarray) -> np.ndarray:
+    """`view` marked read-only, so callers cannot write into a memory's storage through it.
+    (torch.from_numpy warns on such arrays; use torch.tensor, which copies.)"""
     view.flags.writeable = False
     return view
 
@@ -111,27 +113,27 @@ class ShortTermMemory:
     @property
     def images(self) -> np.ndarray:
         """Read-only view uint8 (len, H, W)."""
-        return _read_only(self._images[:self._n_items])
+        return read_only(self._images[:self._n_items])
 
     @property
     def positions(self) -> np.ndarray:
         """Read-only view float64 (len, 3), metres in each item's environment frame."""
-        return _read_only(self._positions[:self._n_items])
+        return read_only(self._positions[:self._n_items])
 
     @property
     def times(self) -> np.ndarray:
         """Read-only view float64 (len,), seconds."""
-        return _read_only(self._times[:self._n_items])
+        return read_only(self._times[:self._n_items])
 
     @property
     def env(self) -> np.ndarray:
         """Read-only view int64 (len,), environment ids."""
-        return _read_only(self._env[:self._n_items])
+        return read_only(self._env[:self._n_items])
 
     @property
     def desc(self) -> np.ndarray:
         """Read-only view float32 (len, D) of the cached descriptors (as fresh as the last refresh)."""
-        return _read_only(self._desc[:self._n_items])
+        return read_only(self._desc[:self._n_items])
 
     @property
     def partner(self) -> np.ndarray:
