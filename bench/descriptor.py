@@ -1,0 +1,136 @@
+"""Descriptor throughput of BEVPlace++ (models/bevplace.py) against a faithful copy of the official forward.
+
+`official_forward` re-implements `REIN.py` as released (reference/bevplace.md §2): a Python loop over the
+rotations (warp + trunk + back-rotation per rotation, float32 angles from torch.arange), the dense 201 x 201
+`out2` always computed, NetVLAD residuals accumulated in a loop over clusters. It runs on the same module, so
+both forwards share weights; their global descriptors must agree to 1e-4.
+
+Measured: images/s at batch 1 and 32 (fp32, eval mode, no grad) for the paper preset (201 x 201, 8 rotations)
+and the CPU preset (65 x 65, 4 rotations); on CUDA also bf16 autocast and channels_last for the fast model.
+
+    python -c "import bench.descriptor as b; print(b.run(quick=True))"
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+import torch.nn.functional as F
+
+from models.bevplace import PRESETS, BEVPlace, NetVLAD
+
+IMAGE_SIZE = {'paper': 201, 'cpu': 65}
+
+
+def _official_netvlad(pool: NetVLAD, x: torch.Tensor) -> torch.Tensor:
+    n, c = x.shape[:2]
+    soft_assign = F.softmax(pool.conv(x).view(n, pool.num_clusters, -1), dim=1)
+    x_flatten = x.view(n, c, -1)
+    vlad = torch.zeros(n, pool.num_clusters, c, dtype=x.dtype, device=x.device)
+    for k in range(pool.num_clusters):
+        residual = x_flatten.unsqueeze(0).permute(1, 0, 2, 3) - \
+            pool.centroids[k:k + 1, :].expand(x_flatten.size(-1), -1, -1).permute(1, 2, 0).unsqueeze(0)
+        residual = residual * soft_assign[:, k:k + 1, :].unsqueeze(2)
+        vlad[:, k:k + 1, :] = residual.sum(dim=-1)
+    vlad = F.normalize(vlad, p=2, dim=2)
+    return F.normalize(vlad.view(n, -1), p=2, dim=1)
+
+
+def _official_affine(angle: torch.Tensor, batch: int, ref: torch.Tensor) -> torch.Tensor:
+    aff = torch.zeros(batch, 2, 3, device=ref.device, dtype=ref.dtype)
+    aff[:, 0, 0] = torch.cos(angle)
+    aff[:, 0, 1] = torch.sin(angle)
+    aff[:, 1, 0] = -torch.sin(angle)
+    aff[:, 1, 1] = torch.cos(angle)
+    return aff
+
+
+def official_forward(model: BEVPlace, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(out1, out2, global descriptor) exactly as the official REIN forward computes them."""
+    rem = model.rem
+    b, _, h, w = x.shape
+    angles = (-torch.arange(0, 359.00001, 360.0 / rem.rotations) / 180 * math.pi).to(x.device)
+    equ_features = []
+    for angle in angles:
+        grid = F.affine_grid(_official_affine(-angle, b, x), x.size(), align_corners=True).type_as(x)
+        out = rem.encoder(F.grid_sample(x, grid, align_corners=True, mode='bicubic'))
+        if not equ_features:
+            feat_size = out.size()
+        grid = F.affine_grid(_official_affine(angle, b, x), feat_size, align_corners=True).type_as(x)
+        equ_features.append(F.grid_sample(out, grid, align_corners=True, mode='bicubic').unsqueeze(-1))
+    equ = torch.max(torch.cat(equ_features, dim=-1), dim=-1)[0]
+    aff = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], device=x.device, dtype=x.dtype).unsqueeze(0).repeat(b, 1, 1)
+    c = equ.shape[1]
+    out1 = F.grid_sample(equ, F.affine_grid(aff, torch.Size((b, c, h // 4, w // 4)), align_corners=True),
+                         align_corners=True, mode='bicubic')
+    out2 = F.grid_sample(equ, F.affine_grid(aff, torch.Size((b, c, h, w)), align_corners=True),
+                         align_corners=True, mode='bicubic')
+    out1, out2 = F.normalize(out1, dim=1), F.normalize(out2, dim=1)
+    return out1, out2, _official_netvlad(model.pooling, out1)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == 'cuda':
+        torch.cuda.synchronize()
+
+
+@torch.no_grad()
+def _images_per_s(fn, x: torch.Tensor, iters: int, warmup: bool = True) -> float:
+    if warmup:  # allocator, oneDNN / cuDNN algorithm choice for this shape
+        fn(x)
+    _sync(x.device)
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        fn(x)
+    _sync(x.device)
+    return round(iters * x.shape[0] / (time.perf_counter() - t0), 2)
+
+
+def _plan(preset: str, cpu: bool, quick: bool) -> list[tuple[int, int]]:
+    """(batch, timed iterations) per measurement. The paper net costs ~11 GMAC per image (8 rotations), about
+    0.3 s per image on 2 CPU cores, so quick CPU runs time it at batch 4 instead of 32."""
+    if cpu and preset == 'paper':
+        return [(1, 1), (4, 1)] if quick else [(1, 5), (32, 2)]
+    if cpu:
+        return [(1, 5), (32, 2)] if quick else [(1, 50), (32, 10)]
+    return [(1, 10), (32, 3)] if quick else [(1, 100), (32, 20)]
+
+
+def run(quick: bool = False) -> dict:
+    """images/s of fast vs official forward per preset and batch size, speedup and max |descriptor diff|."""
+    device = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    cpu = device.type == 'cpu'
+    gen = torch.Generator().manual_seed(0)
+    results = {'device': 'cpu' if cpu else torch.cuda.get_device_name(0), 'torch_threads': torch.get_num_threads(),
+               'presets': {}}
+    for name, preset in PRESETS.items():
+        model = BEVPlace(**preset, generator=gen).to(device).eval()
+        size = IMAGE_SIZE[name]
+        entry = {'image': size, **preset, 'descriptor_dim': model.descriptor_dim}
+        for batch, iters in _plan(name, cpu, quick):
+            x = torch.rand(batch, 3, size, size, generator=gen).to(device)
+            with torch.no_grad():  # also the warm-up of both fp32 forwards at this shape
+                desc = model(x)
+                diff = float((desc - official_forward(model, x)[2]).abs().max())
+            fast = _images_per_s(model, x, iters, warmup=False)
+            official = _images_per_s(lambda t: official_forward(model, t)[2], x, iters, warmup=False)
+            row = {'fast_img_s': fast, 'official_img_s': official, 'speedup': round(fast / official, 2),
+                   'max_abs_diff': diff, 'iters': iters}
+            if not cpu:
+                with torch.autocast('cuda', dtype=torch.bfloat16):
+                    row['fast_bf16_img_s'] = _images_per_s(model, x, iters)
+                    with torch.no_grad():
+                        row['bf16_max_abs_diff'] = float((model(x).float() - desc).abs().max())
+                model.to(memory_format=torch.channels_last)
+                x_cl = x.contiguous(memory_format=torch.channels_last)
+                row['fast_channels_last_img_s'] = _images_per_s(model, x_cl, iters)
+                with torch.autocast('cuda', dtype=torch.bfloat16):
+                    row['fast_bf16_channels_last_img_s'] = _images_per_s(model, x_cl, iters)
+                model.to(memory_format=torch.contiguous_format)
+            entry[f'batch_{batch}'] = row
+        results['presets'][name] = entry
+    diffs = [r['max_abs_diff'] for p in results['presets'].values() for k, r in p.items() if k.startswith('batch_')]
+    results['max_abs_diff'] = max(diffs)
+    results['within_1e-4'] = results['max_abs_diff'] <= 1e-4
+    return results
