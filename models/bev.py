@@ -48,10 +48,11 @@ def _crop(points: np.ndarray, range_m: float, z_range_m: float | None) -> np.nda
     z_lim = range_m if z_range_m is None else z_range_m
     if not (range_m > 0 and z_lim > 0):
         raise ValueError(f'range_m and z_range_m must be > 0, got {range_m} and {z_range_m}')
-    # Comparisons run in the input dtype (float32 -> float64 is exact, so they match a float64 crop);
-    # NaN and inf coordinates fail every comparison and are dropped.
-    keep = np.abs(pts[:, 0]) < range_m
-    keep &= np.abs(pts[:, 1]) < range_m
+    # np.float64 limits make the comparison float64 also for float32 points (a Python float would be cast to
+    # float32, moving a limit such as 40.1 m); NaN and inf coordinates fail it and are dropped.
+    lim, z_lim = np.float64(range_m), np.float64(z_lim)
+    keep = np.abs(pts[:, 0]) < lim
+    keep &= np.abs(pts[:, 1]) < lim
     keep &= np.abs(pts[:, 2]) < z_lim
     return _columns(pts, keep)
 

@@ -89,6 +89,12 @@ def test_density_crop_is_strict_and_z_range_widens_it():
     assert density_image(pts2, z_range_m=50.)[151, 100] == 85  # 1 of 3 -> 85
 
 
+def test_crop_compares_float32_points_in_float64():
+    edge = np.float32(40.1)  # 40.09999847 < 40.1, although float32(40.1) == edge
+    img = density_image(np.array([(edge, 0.0, 0.0)], np.float32), range_m=40.1, pixel_m=0.1)
+    assert img.shape == (803, 803) and img[1, 401] == 255
+
+
 def test_row0_col0_stay_empty(rng=np.random.default_rng(3)):
     pts = rng.uniform(-40, 40, (20000, 3))
     pts[:100, :2] = np.nextafter(40.0, 0.0)  # closest representable points to the crop edge
