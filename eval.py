@@ -30,7 +30,7 @@ def parse_args(argv=None):
                    help='delta YAML files (applied in order on configs/default.yaml), then dotted overrides, e.g. synthetic.order=[roads,city]')
     p.add_argument('--checkpoint', required=True, help="this repo's .pth or the official model_best.pth.tar")
     p.add_argument('--out', default=None, help='results JSON (default: next to the checkpoint)')
-    return p.parse_args(argv)
+    return p.parse_intermixed_args(argv)
 
 
 def format_table(rows: list[dict]) -> str:

@@ -43,7 +43,7 @@ def parse_args(argv=None):
                    help='delta YAML files (applied in order on configs/default.yaml), then dotted overrides, '
                         'e.g. method.name=er memory.size=200 seed=1')
     p.add_argument('--resume', action='store_true', help='continue from <run_dir>/checkpoints/last.pth')
-    return p.parse_args(argv)
+    return p.parse_intermixed_args(argv)
 
 
 def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> Path:

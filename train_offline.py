@@ -44,7 +44,7 @@ def parse_args(argv=None):
     p.add_argument('--seq', default=None, help="KITTI training sequence (default '00')")
     p.add_argument('--init', default=None, help='start from this checkpoint (ours or official model_best.pth.tar)')
     p.add_argument('--resume', action='store_true', help='continue from <run_dir>/checkpoint.pth')
-    return p.parse_args(argv)
+    return p.parse_intermixed_args(argv)
 
 
 def random_rotate(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
