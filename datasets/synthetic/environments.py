@@ -1,0 +1,343 @@
+"""The six synthetic environments, mirroring the paper's protocol (Sec. V-A, Table I), in protocol order.
+
+| env    | stands for              | sensor       | platform, motion                       | scene                              |
+|--------|-------------------------|--------------|----------------------------------------|------------------------------------|
+| roads  | KITTI 00 / 02 / 08      | HDL-64E      | car, 8 m/s, 1.73 m                     | villages, country roads, highway   |
+| campus | NCLT, across a year     | HDL-32E      | Segway, 1.5 m/s, pitch wobble          | large buildings, lawns, parking    |
+| city   | HeLiPR KAIST 04 / 06    | VLP-16       | car, stop-and-go, 1.9 m                | street canyons, parked cars        |
+| garden | BotanicGarden           | VLP-16       | robot, 1 m/s, 1.0 m                    | dense shrubs, riverside, lawns     |
+| forest | Wild-Places Venman      | VLP-16       | handheld walk, roll/pitch/yaw jitter   | dense trunks, understory, hills    |
+| aerial | MARS-LVIG AMtown        | Livox Avia   | UAV at ~45 m, looking down             | town and fields seen from above    |
+
+Each environment has a train session (sequence 00) and one or two test sessions (as many as Table I), each a
+different recording: parked cars re-drawn, foliage density changed (seasons), some structures added or
+removed, and the route driven in another direction / lane / start. The static layout (terrain, buildings,
+trees) comes from the environment's own random stream, so it is identical in every session.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from datasets.synthetic import objects
+from datasets.synthetic.layout import Layout, Terrain
+from datasets.synthetic.route import Leg, Motion, RouteShape, SessionPlan
+from datasets.synthetic.scene import SceneBuilder
+from datasets.synthetic.sensors import HDL32E, HDL64E, LIVOX_AVIA, VLP16, Sensor
+
+# populate(layout, builder, static_rng, session, foliage, session_rng) adds the objects of one session.
+Populate = Callable[[Layout, SceneBuilder, np.random.Generator, int, float, np.random.Generator], None]
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    name: str
+    sensor: Sensor
+    shape: RouteShape
+    terrain: Terrain
+    motion: Motion
+    sessions: tuple[SessionPlan, ...]  # [0] = train (sequence 00), then the test sequences 01, 02
+    foliage: tuple[float, ...]         # crown / shrub density factor per session
+    sections: tuple[str, ...]          # section types cycled along the loop
+    section_len_m: tuple[float, float]
+    margin_m: float                    # world extent beyond the route's bounding box, m
+    populate: Populate
+
+
+def _mutable(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, xy: np.ndarray,
+             yaw: np.ndarray, radius: float, make: Callable[..., None], max_sessions: int = 3) -> None:
+    """Structures that exist in some sessions only (construction sites, kiosks, sheds, tents).
+
+    Presence per (structure, session) is drawn from the static stream, and every test session differs from
+    the train one in at least one structure. Each structure has its own generator, so its shape is the same
+    in every session where it stands.
+    """
+    kept = lay.claim(xy, radius, static)
+    xy, yaw = xy[kept], yaw[kept]
+    presence = static.random((len(xy), max_sessions)) < 0.5
+    seeds = static.integers(0, 2 ** 63, len(xy))
+    for s in range(1, max_sessions):
+        if len(xy) and np.array_equal(presence[:, s], presence[:, 0]):
+            presence[s % len(xy), s] = not presence[s % len(xy), 0]
+    for k in np.flatnonzero(presence[:, session]):
+        make(b, xy[k:k + 1], yaw[k:k + 1], np.random.default_rng(seeds[k]))
+
+
+def _cars_in_slots(lay: Layout, b: SceneBuilder, static: np.random.Generator, rng: np.random.Generator,
+                   spacing_m: float, offset_m: tuple[float, float], sections: tuple[str, ...] | None,
+                   occupancy: float, perpendicular: bool = False) -> None:
+    """Parking slots fixed by the layout; which slots hold a car, and which car, changes per session."""
+    xy, yaw = lay.along(static, spacing_m, offset_m, sections, jitter=0.0)
+    kept = lay.claim(xy, 1.3 if perpendicular else 0.95, static)
+    xy, yaw = xy[kept], yaw[kept] + (np.pi / 2 if perpendicular else 0.0)
+    here = rng.random(len(xy)) < occupancy
+    k = int(here.sum())
+    shift = rng.uniform(-0.4, 0.4, k)[:, None] * np.stack([np.cos(yaw[here]), np.sin(yaw[here])], 1)
+    objects.cars(b, xy[here] + shift, yaw[here] + rng.normal(0, 0.03, k) + np.pi * (rng.random(k) < 0.5), rng)
+
+
+def _side_streets(lay: Layout, static: np.random.Generator, spacing_m: float, half_width_m: float,
+                  sections: tuple[str, ...]) -> None:
+    """Keep cross streets (junctions, one or both sides) free of objects by claiming their strips first."""
+    per = lay.loop.perimeter
+    n = max(1, int(round(per / spacing_m)))
+    s = (np.arange(n) + static.uniform(-0.3, 0.3, n)) * per / n
+    side = static.choice([-1.0, 1.0, 0.0], n)  # -1 right, +1 left of the route, 0 both (a crossing)
+    inside = np.isin(lay.section_of(s), sections)
+    s, side = s[inside], side[inside]
+    offsets = np.arange(half_width_m + 2.0, 45.0, half_width_m)
+    angle = lay.loop.heading(s)
+    normal = np.stack([-np.sin(angle), np.cos(angle)], 1)
+    strips = [lay.loop.point(s)[:, None] + (sign * offsets)[None, :, None] * normal[:, None]
+              for sign in (-1.0, 1.0)]
+    use = np.stack([side <= 0, side >= 0])  # (2, n): is the right / left strip open
+    pts = np.concatenate([strips[k][use[k]].reshape(-1, 2) for k in range(2)])
+    lay.claim(pts, half_width_m, static)
+
+
+def _subset(xy: np.ndarray, share: float, rng: np.random.Generator) -> np.ndarray:
+    return xy[rng.random(len(xy)) < share]
+
+
+def _roads(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
+           rng: np.random.Generator) -> None:
+    village, country, highway = ('village',), ('country',), ('highway',)
+    # Villages (KITTI 00 residential): side streets, houses set back from the road, low garden fences and
+    # hedges, front-garden trees and shrubs, cars parked along the kerb.
+    _side_streets(lay, static, 45.0, 4.0, village)
+    xy, yaw = lay.along(static, 21.0, (14.0, 24.0), village)
+    keep = lay.claim(xy, 7.0, static)
+    objects.buildings(b, xy[keep], yaw[keep] + static.normal(0, 0.05, keep.sum()), static, (8, 14), (7, 11),
+                      (4, 7.5))
+    xy, yaw = lay.along(static, 9.0, (8.5, 9.2), village)
+    keep = lay.claim(xy, 1.0, static)
+    fence = static.random(len(xy)) < 0.45
+    objects.walls(b, xy[keep & fence], yaw[keep & fence], static, (5, 8), (0.6, 1.3), 0.2)
+    objects.bushes(b, xy[keep & ~fence], static, (0.5, 0.8), (1.2, 2.2), 3.0, foliage, (5, 7), yaw[keep & ~fence])
+    xy, _ = lay.along(static, 10.0, (10.0, 12.0), village)
+    objects.trees(b, xy[lay.claim(xy, 1.5, static)], static, (6, 12), (2, 3.5), (0.12, 0.3), (0.2, 0.4), 0.9,
+                  foliage)
+    xy = lay.scatter(static, 0.008, (10.0, 30.0), village)
+    objects.bushes(b, xy[lay.claim(xy, 1.0, static)], static, (0.6, 1.6), (1.0, 2.5), 1.5, foliage)
+    _cars_in_slots(lay, b, static, rng, 6.5, (5.6, 5.9), village, 0.55)
+    # Country roads: tree rows, hedgerows, farm buildings in the fields.
+    xy = _subset(lay.along(static, 9.0, (6.0, 8.0), country)[0], 0.8, static)
+    objects.trees(b, xy[lay.claim(xy, 1.2, static)], static, (8, 16), (2.5, 4), (0.15, 0.4), (0.3, 0.45), 0.8,
+                  foliage)
+    xy, yaw = lay.along(static, 14.0, (8.5, 11.0), country)
+    keep = lay.claim(xy, 2.0, static)
+    objects.bushes(b, xy[keep], static, (0.8, 1.3), (1.5, 2.6), 2.0, foliage, (3, 5), yaw[keep])
+    xy, yaw = lay.along(static, 55.0, (20.0, 32.0), country)
+    keep = lay.claim(xy, 11.0, static)
+    objects.buildings(b, xy[keep], yaw[keep], static, (14, 24), (10, 15), (5, 9), roof_prob=0.8)
+    # Highway: continuous guard rails, noise barriers on one side, tall lamp posts.
+    xy, yaw = lay.along(static, 4.0, (4.6, 4.6), highway, jitter=0.0)
+    objects.walls(b, xy, yaw, static, (4.2, 4.2), (0.35, 0.35), 0.1, clearance_m=0.45, refl=(0.6, 0.7))
+    xy, yaw = lay.along(static, 6.0, (10.0, 10.5), highway, sides=(1,), jitter=0.0)
+    keep = lay.claim(xy, 0.5, static) & (static.random(len(xy)) < 0.85)
+    objects.walls(b, xy[keep], yaw[keep], static, (6.3, 6.3), (3.0, 4.0), 0.3)
+    xy, _ = lay.along(static, 35.0, (5.8, 6.0), highway)
+    objects.poles(b, xy[lay.claim(xy, 0.3, static)], static, (8, 10))
+    xy, _ = lay.along(static, 30.0, (5.6, 5.8), village + country)
+    objects.poles(b, xy[lay.claim(xy, 0.3, static)], static, (5, 7), 0.1)
+    # Everywhere: scattered trees, shrubs and a few buildings beyond the roadside.
+    xy = lay.scatter(static, 0.002, (12.0, 90.0))
+    objects.trees(b, xy[lay.claim(xy, 2.0, static)], static, (7, 18), (2, 4), (0.15, 0.4), (0.3, 0.5), 0.8, foliage)
+    xy = lay.scatter(static, 0.002, (7.0, 60.0))
+    objects.bushes(b, xy[lay.claim(xy, 1.2, static)], static, (0.6, 1.5), (0.8, 2.0), 2.0, foliage)
+    xy = lay.scatter(static, 0.00025, (25.0, 90.0))
+    xy = xy[lay.claim(xy, 9.0, static)]
+    objects.buildings(b, xy, static.uniform(0, np.pi, len(xy)), static, (8, 16), (7, 12), (4, 8))
+    # Session-only structures: site containers and cabins by the road.
+    xy, yaw = lay.along(static, 70.0, (7.5, 9.0))
+    _mutable(lay, b, static, session, xy, yaw, 3.5,
+             lambda bb, p, y, r: objects.buildings(bb, p, y, r, (6, 12), (2.4, 3), (2.4, 3.0), roof_prob=0.0))
+
+
+def _campus(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
+            rng: np.random.Generator) -> None:
+    quad, halls, parking = ('quad',), ('halls',), ('parking',)
+    # Large teaching buildings set back from the walkways.
+    xy, yaw = lay.along(static, 40.0, (16.0, 28.0), quad + halls)
+    keep = lay.claim(xy, 14.0, static)
+    objects.buildings(b, xy[keep], yaw[keep], static, (25, 50), (14, 24), (8, 18), roof_prob=0.5)
+    # Deciduous trees along walkways and on lawns (bare in the February train session), lamps, low walls.
+    xy, _ = lay.along(static, 8.0, (3.5, 6.0), quad + halls)
+    objects.trees(b, xy[lay.claim(xy, 1.5, static)], static, (6, 14), (2, 4), (0.15, 0.35), (0.3, 0.45), 1.0,
+                  foliage)
+    xy = lay.scatter(static, 0.004, (5.0, 70.0), quad + parking)
+    objects.trees(b, xy[lay.claim(xy, 2.0, static)], static, (8, 18), (2.5, 5), (0.2, 0.45), (0.3, 0.5), 1.0,
+                  foliage)
+    xy, _ = lay.along(static, 22.0, (2.5, 2.8))
+    objects.poles(b, xy[lay.claim(xy, 0.3, static)], static, (4, 5), 0.08)
+    xy, yaw = lay.along(static, 25.0, (3.0, 4.0), halls)
+    keep = lay.claim(xy, 1.0, static)
+    objects.walls(b, xy[keep], yaw[keep], static, (3, 8), (0.5, 1.0), 0.3)
+    # Parking lots: two rows of perpendicular slots.
+    for offset in (7.5, 13.0):
+        _cars_in_slots(lay, b, static, rng, 2.7, (offset, offset), parking, 0.5, perpendicular=True)
+    # Session changes: construction sites come and go, benches are moved.
+    xy, yaw = lay.along(static, 80.0, (9.0, 14.0))
+    _mutable(lay, b, static, session, xy, yaw, 6.0,
+             lambda bb, p, y, r: objects.buildings(bb, p, y, r, (8, 16), (6, 10), (3, 9), roof_prob=0.3))
+    xy, yaw = lay.along(rng, 15.0, (2.5, 3.2))
+    keep = lay.claim(xy, 1.0, rng)
+    objects.walls(b, xy[keep], yaw[keep], rng, (1.6, 2.0), (0.45, 0.8), 0.5)
+
+
+def _city(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
+          rng: np.random.Generator) -> None:
+    # Street canyons: near-continuous facades whose height depends on the district.
+    for district, height in (('downtown', (18, 45)), ('residential', (8, 16)), ('commercial', (6, 12))):
+        xy, yaw = lay.along(static, 11.0, (17.0, 20.0), (district,), jitter=0.15)
+        keep = lay.claim(xy, 5.0, static)
+        objects.buildings(b, xy[keep], yaw[keep], static, (11, 20), (12, 18), height, roof_prob=0.4)
+    # Kerbside parking, street trees, lamp posts.
+    _cars_in_slots(lay, b, static, rng, 6.0, (7.0, 7.2), None, 0.7)
+    xy, _ = lay.along(static, 10.0, (9.0, 9.5), ('residential', 'commercial'))
+    objects.trees(b, xy[lay.claim(xy, 1.0, static)], static, (5, 9), (1.5, 2.5), (0.1, 0.2), (0.35, 0.5), 1.2,
+                  foliage)
+    xy, _ = lay.along(static, 18.0, (8.5, 8.7))
+    objects.poles(b, xy[lay.claim(xy, 0.3, static)], static, (6, 8))
+    # Session changes (five months apart): construction hoardings and kiosks.
+    xy, yaw = lay.along(static, 60.0, (9.6, 10.0))
+    _mutable(lay, b, static, session, xy, yaw, 1.0,
+             lambda bb, p, y, r: objects.walls(bb, p, y, r, (8, 16), (2.2, 2.6), 0.3))
+
+
+def _garden(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
+            rng: np.random.Generator) -> None:
+    shrubs, lawn, grove = ('shrubs',), ('lawn',), ('grove',)
+    # Dense planted shrubs and clipped hedges lining the paths.
+    xy, _ = lay.along(static, 3.0, (2.4, 5.0), shrubs + grove)
+    objects.bushes(b, xy[lay.claim(xy, 0.8, static)], static, (0.6, 1.4), (0.8, 2.2), 2.5, foliage)
+    xy, yaw = lay.along(static, 7.0, (2.2, 2.4), shrubs, jitter=0.05)
+    keep = lay.claim(xy, 0.5, static)
+    objects.bushes(b, xy[keep], static, (0.4, 0.6), (1.2, 1.8), 4.0, foliage, (5.5, 6.5), yaw[keep])
+    xy = lay.scatter(static, 0.03, (3.0, 30.0), shrubs)
+    objects.bushes(b, xy[lay.claim(xy, 1.0, static)], static, (0.7, 2.0), (1.0, 3.0), 2.0, foliage)
+    # Groves of broad crowns and conifers; specimen trees and flower beds on the lawns.
+    xy = lay.scatter(static, 0.012, (3.0, 70.0), grove + shrubs)
+    objects.trees(b, xy[lay.claim(xy, 2.0, static)], static, (8, 20), (2.5, 5), (0.2, 0.5), (0.25, 0.45), 0.8,
+                  foliage, conifer_prob=0.3)
+    xy = lay.scatter(static, 0.002, (4.0, 70.0), lawn)
+    objects.trees(b, xy[lay.claim(xy, 2.5, static)], static, (8, 16), (3, 6), (0.25, 0.5), (0.2, 0.35), 0.8,
+                  foliage)
+    xy = lay.scatter(static, 0.01, (2.5, 25.0), lawn)
+    objects.bushes(b, xy[lay.claim(xy, 0.9, static)], static, (0.4, 0.9), (0.3, 0.7), 3.0, foliage)
+    # Pavilions and greenhouses, path lamps.
+    xy, yaw = lay.along(static, 90.0, (9.0, 16.0), lawn + grove)
+    keep = lay.claim(xy, 6.0, static)
+    objects.buildings(b, xy[keep], yaw[keep], static, (6, 14), (5, 9), (3, 5), roof_prob=0.7)
+    xy, _ = lay.along(static, 25.0, (1.9, 2.1))
+    objects.poles(b, xy[lay.claim(xy, 0.2, static)], static, (3, 4), 0.06)
+    # Session changes (same season): plants trimmed or grown, carts and benches moved, event tents.
+    xy = lay.scatter(rng, 0.01, (2.5, 20.0), shrubs + lawn)
+    objects.bushes(b, xy[lay.claim(xy, 0.8, rng)], rng, (0.4, 1.0), (0.5, 1.5), 2.5, foliage)
+    xy, yaw = lay.along(rng, 30.0, (2.3, 2.8))
+    keep = lay.claim(xy, 1.0, rng)
+    objects.walls(b, xy[keep], yaw[keep], rng, (1.5, 2.5), (0.6, 1.2), 0.8)
+    xy, yaw = lay.along(static, 100.0, (6.0, 10.0))
+    _mutable(lay, b, static, session, xy, yaw, 3.5,
+             lambda bb, p, y, r: objects.buildings(bb, p, y, r, (3, 6), (3, 6), (2.5, 3.5), roof_prob=1.0))
+
+
+def _forest(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
+            rng: np.random.Generator) -> None:
+    # Eucalypt forest: trunk density varies along the trail, crowns high and open.
+    for stand, density in (('dense', 0.05), ('medium', 0.03), ('open', 0.015)):
+        xy = lay.scatter(static, density, (1.2, 80.0), (stand,))
+        objects.trees(b, xy[lay.claim(xy, 0.5, static)], static, (12, 28), (2, 4.5), (0.1, 0.4), (0.45, 0.7), 0.5,
+                      foliage)
+    # Understory: most of it stays, a share is re-drawn per session (regrowth, trampling), as are new logs.
+    xy = lay.scatter(static, 0.05, (1.2, 40.0))
+    keep = lay.claim(xy, 0.5, static) & (static.random(len(xy)) < 0.7)
+    objects.bushes(b, xy[keep], static, (0.4, 1.3), (0.5, 2.0), 1.5, foliage)
+    xy = lay.scatter(static, 0.003, (1.5, 50.0))
+    objects.logs(b, xy[lay.claim(xy, 1.0, static)], static, (4, 10), (0.15, 0.35))
+    xy = lay.scatter(static, 0.002, (1.5, 50.0))
+    objects.rocks(b, xy[lay.claim(xy, 1.0, static)], static, (0.4, 1.2))
+    xy = lay.scatter(rng, 0.015, (1.2, 40.0))
+    objects.bushes(b, xy[lay.claim(xy, 0.5, rng)], rng, (0.4, 1.3), (0.5, 2.0), 1.5, foliage)
+    xy = lay.scatter(rng, 0.0015, (1.5, 50.0))
+    objects.logs(b, xy[lay.claim(xy, 1.0, rng)], rng, (6, 15), (0.2, 0.4))
+
+
+def _aerial(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
+            rng: np.random.Generator) -> None:
+    town, fields, orchard = ('town',), ('fields',), ('orchard',)
+    # The flight line is no road: objects may stand under it (clear_route=False).
+    xy = lay.scatter(static, 0.0015, (0.0, 120.0), town)
+    xy = xy[lay.claim(xy, 7.0, static, clear_route=False)]
+    objects.buildings(b, xy, static.uniform(0, np.pi, len(xy)), static, (8, 16), (7, 12), (4, 12), roof_prob=0.8)
+    xy = lay.scatter(static, 0.005, (0.0, 120.0), town + fields)
+    objects.trees(b, xy[lay.claim(xy, 2.0, static, clear_route=False)], static, (5, 14), (2, 4), (0.15, 0.35),
+                  (0.3, 0.5), 0.9, foliage)
+    xy = lay.scatter(static, 0.04, (0.0, 120.0), orchard)
+    objects.trees(b, xy[lay.claim(xy, 2.2, static, clear_route=False)], static, (3, 5), (1.5, 2.2), (0.1, 0.15),
+                  (0.2, 0.3), 1.2, foliage)
+    xy = lay.scatter(static, 0.0003, (0.0, 120.0), fields)
+    xy = xy[lay.claim(xy, 15.0, static, clear_route=False)]
+    objects.buildings(b, xy, static.uniform(0, np.pi, len(xy)), static, (25, 40), (7, 9), (2.5, 3.5), roof_prob=0.0)
+    # Session changes: cars parked elsewhere, sheds built or taken down.
+    xy = lay.scatter(rng, 0.0008, (0.0, 120.0), town)
+    xy = xy[lay.claim(xy, 2.4, rng, clear_route=False)]
+    objects.cars(b, xy, rng.uniform(0, 2 * np.pi, len(xy)), rng)
+    xy = lay.scatter(static, 0.0002, (0.0, 100.0))
+    _mutable(lay, b, static, session, xy, static.uniform(0, np.pi, len(xy)), 12.0,
+             lambda bb, p, y, r: objects.buildings(bb, p, y, r, (15, 30), (10, 20), (5, 8), roof_prob=0.0))
+
+
+def _plans(lane_m: float, other_m: float, tests: int, wander_m: float = 0.0, extra_height_m: float = 0.0
+           ) -> tuple[SessionPlan, ...]:
+    """Train: 1.4 laps (revisits its start after a lap). With two test sessions, 01 drives 1.15 laps against
+    the train direction and 02 half a lap, a U-turn and back at another lateral offset; a single test session
+    drives 0.8 laps against the train direction, U-turns and drives 0.4 laps with it."""
+    train = SessionPlan(0.0, (Leg(1.4, 1, lane_m),), wander_m)
+    if tests == 1:
+        return train, SessionPlan(0.5, (Leg(0.8, -1, lane_m), Leg(0.4, 1, other_m)), wander_m, extra_height_m)
+    return (train, SessionPlan(0.5, (Leg(1.15, -1, lane_m),), wander_m, extra_height_m),
+            SessionPlan(0.25, (Leg(0.55, 1, other_m), Leg(0.55, -1, other_m)), wander_m, -extra_height_m))
+
+
+ENV_SPECS: dict[str, EnvSpec] = {
+    'roads': EnvSpec(
+        'roads', HDL64E, RouteShape(330.0, 1.6, 2.5, 0.12),
+        Terrain(1.0, 150.0, 0.03, 2.0, corridor_half_m=3.6, corridor_refl=0.12, ground_refl=0.3),
+        Motion(8.0, 0.2, 1.73, True, False, (0.3, 0.3, 0.3), 0.01, 20.0),
+        _plans(-1.75, -1.75, 2), (1.0, 0.9, 1.1), ('village', 'country', 'village', 'highway'), (60.0, 110.0),
+        60.0, _roads),
+    'campus': EnvSpec(
+        'campus', HDL32E, RouteShape(320.0, 1.3, 4.0, 0.08),
+        Terrain(1.0, 120.0, 0.02, 2.0, corridor_half_m=2.0, corridor_refl=0.35, ground_refl=0.4),
+        Motion(1.5, 0.15, 1.1, True, False, (0.5, 1.5, 1.0), 0.02, 6.0),
+        _plans(-0.6, 0.8, 2), (0.35, 1.0, 0.6), ('quad', 'halls', 'parking', 'halls'), (50.0, 100.0),
+        60.0, _campus),
+    'city': EnvSpec(
+        'city', VLP16, RouteShape(340.0, 1.4, 8.0, 0.02),
+        Terrain(0.5, 200.0, 0.01, 2.0, corridor_half_m=5.5, corridor_refl=0.1, ground_refl=0.35),
+        Motion(8.0, 0.35, 1.9, True, False, (0.3, 0.3, 0.3), 0.01, 20.0),
+        _plans(-1.75, -2.5, 1), (1.0, 0.8), ('downtown', 'residential', 'commercial', 'downtown'), (60.0, 110.0),
+        60.0, _city),
+    'garden': EnvSpec(
+        'garden', VLP16, RouteShape(300.0, 1.2, 2.0, 0.25),
+        Terrain(1.5, 60.0, 0.05, 3.0, corridor_half_m=1.5, corridor_refl=0.3, ground_refl=0.45,
+                water=(5.0, 25.0, 0.15, 0.4)),
+        Motion(1.0, 0.15, 1.0, True, False, (1.0, 1.0, 0.5), 0.02, 5.0),
+        _plans(-0.5, 0.5, 2), (1.0, 0.9, 1.05), ('shrubs', 'lawn', 'grove', 'shrubs'), (40.0, 80.0),
+        50.0, _garden),
+    'forest': EnvSpec(
+        'forest', VLP16, RouteShape(300.0, 1.1, 2.0, 0.35),
+        Terrain(3.0, 80.0, 0.08, 3.0, corridor_half_m=0.9, corridor_refl=0.25, ground_refl=0.3),
+        Motion(1.2, 0.35, 1.7, False, False, (6.0, 8.0, 10.0), 0.12, 3.0),
+        _plans(0.0, 0.8, 2, wander_m=0.5), (1.0, 0.75, 0.9), ('dense', 'medium', 'dense', 'open'), (40.0, 80.0),
+        50.0, _forest),
+    'aerial': EnvSpec(
+        'aerial', LIVOX_AVIA, RouteShape(360.0, 1.5, 4.0, 0.05),
+        Terrain(2.0, 150.0, 0.03, 3.0, corridor_half_m=0.0, corridor_refl=0.3, ground_refl=0.3),
+        Motion(6.0, 0.1, 45.0, False, True, (1.5, 1.5, 2.0), 0.5, 30.0),
+        _plans(2.0, -2.0, 1, extra_height_m=3.0), (1.0, 0.9), ('town', 'fields', 'town', 'orchard'), (80.0, 140.0),
+        60.0, _aerial),
+}

@@ -1,0 +1,228 @@
+"""The synthetic LiDAR world (datasets/synthetic): layout on disk, determinism, idempotence, sessions, motion,
+and a realism check of the 64-beam sensor against two real KITTI scans."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from datasets.kitti import KittiSequence
+from datasets.synthetic import (DEFAULT_SETTINGS, ENVIRONMENTS, build_scene, generate_world, sensor_scan,
+                                session_trajectory, validate_settings)
+
+TINY = {'seed': 3, 'length_scale': 0.1, 'azimuth_scale': 0.05, 'frame_spacing_m': 2.0}
+TESTS_PER_ENV = {'roads': 2, 'campus': 2, 'city': 1, 'garden': 2, 'forest': 2, 'aerial': 1}  # Table I
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp('world')
+    return out, generate_world(out, TINY, progress=False)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob('*')) if p.is_file()}
+
+
+def _mtimes(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob('*') if p.is_file()}
+
+
+def test_every_environment_reads_back_through_the_kitti_loader(tiny):
+    out, layout = tiny
+    assert ENVIRONMENTS == ('roads', 'campus', 'city', 'garden', 'forest', 'aerial')
+    assert list(layout) == list(ENVIRONMENTS)
+    for env, info in layout.items():
+        assert info['root'] == out / env and info['train'] == '00'
+        assert info['test'] == [f'{k:02d}' for k in range(1, TESTS_PER_ENV[env] + 1)]
+        for seq_id in [info['train']] + info['test']:
+            seq = KittiSequence(info['root'], seq_id)
+            assert len(seq) >= 8, (env, seq_id)
+            assert (info['root'] / 'sequences' / seq_id / 'calib.txt').read_text().count('\n') == 5
+            np.testing.assert_allclose(np.linalg.det(seq.poses[:, :3, :3]), 1.0, atol=1e-9)
+            # Times are whole periods of the 10 Hz sensors.
+            np.testing.assert_allclose(seq.times * 10, np.round(seq.times * 10), atol=1e-6)
+            for i in (0, len(seq) // 2, len(seq) - 1):
+                pts = seq.points(i)
+                assert pts.shape[1] == 4 and len(pts) > 100, (env, seq_id, i)
+                assert seq.dropped_nonfinite[i] == 0
+                assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 1
+
+
+def test_written_poses_are_the_session_trajectories(tiny):
+    out, layout = tiny
+    for env in ('roads', 'forest'):
+        poses, times = session_trajectory(env, TINY, 1)
+        seq = KittiSequence(layout[env]['root'], '01')
+        np.testing.assert_allclose(seq.poses, poses, atol=1e-8)
+        np.testing.assert_allclose(seq.times, times, atol=1e-6)
+        steps = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1)
+        assert np.median(steps) == pytest.approx(TINY['frame_spacing_m'], rel=0.05)
+
+
+def test_same_seed_same_bytes_with_any_worker_count_and_other_seed_differs(tiny, tmp_path):
+    out, _ = tiny
+    again = generate_world(tmp_path / 'again', TINY, envs=('city', 'aerial'), progress=False, workers=2)
+    for env in ('city', 'aerial'):
+        assert _files(again[env]['root']) == _files(out / env)
+    other = generate_world(tmp_path / 'other', {**TINY, 'seed': 4}, envs=('city',), progress=False)
+    a, b = _files(other['city']['root']), _files(out / 'city')
+    for name in ('sequences/00/velodyne/000000.bin', 'poses/00.txt', 'poses/01.txt'):
+        assert a[name] != b[name]
+
+
+def test_second_call_regenerates_nothing(tiny):
+    out, layout = tiny
+    before = _mtimes(out)
+    assert generate_world(out, TINY, progress=False) == layout
+    assert _mtimes(out) == before
+
+
+def test_mismatching_or_partial_environment_is_regenerated(tmp_path):
+    settings = {**TINY, 'length_scale': 0.05}
+    generate_world(tmp_path, settings, envs=('city', 'garden'), progress=False)
+    marker = tmp_path / 'city' / 'world.json'
+    garden = _mtimes(tmp_path / 'garden')
+    assert json.loads(marker.read_text())['settings'] == validate_settings(settings)
+    # A crashed run leaves a temporary folder and no marker; both are cleaned up and the env rebuilt.
+    (tmp_path / '.city.partial-crashed').mkdir()
+    marker.unlink()
+    stale = tmp_path / 'city' / 'sequences' / '00' / 'velodyne' / '000000.bin'
+    stale.write_bytes(b'')
+    generate_world(tmp_path, settings, envs=('city', 'garden'), progress=False)
+    assert marker.is_file() and stale.stat().st_size > 0
+    assert not list(tmp_path.glob('.city.*'))
+    assert _mtimes(tmp_path / 'garden') == garden
+    # Other settings: the environment is rebuilt with them.
+    generate_world(tmp_path, {**settings, 'dropout_prob': 0.2}, envs=('garden',), progress=False)
+    assert json.loads((tmp_path / 'garden' / 'world.json').read_text())['settings']['dropout_prob'] == 0.2
+    assert _mtimes(tmp_path / 'garden') != garden
+
+
+def test_settings_are_validated():
+    assert set(DEFAULT_SETTINGS) >= {'seed', 'frame_spacing_m', 'length_scale', 'azimuth_scale'}
+    assert validate_settings({'seed': 1})['seed'] == 1
+    with pytest.raises(ValueError, match='frame_spacing'):
+        validate_settings({'frame_spacing': 2.0})
+    with pytest.raises(ValueError, match='azimuth_scale'):
+        validate_settings({'azimuth_scale': 1.5})
+    with pytest.raises(ValueError, match='length_scale'):
+        validate_settings({'length_scale': 'long'})
+    with pytest.raises(ValueError, match='seed'):
+        validate_settings({'seed': -1})
+    with pytest.raises(ValueError, match="'moon'"):
+        generate_world('unused', TINY, envs=('moon',))
+
+
+def _heading(poses: np.ndarray) -> np.ndarray:
+    return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+
+
+@pytest.mark.parametrize('env', ENVIRONMENTS)
+def test_sessions_revisit_train_places_and_themselves(env):
+    """Full-scale trajectories (no ray casting): every test frame lies within 5 m of a train frame, both
+    directions occur, and every sequence revisits its own places more than 30 s later."""
+    settings = {'seed': 0}
+    train, _ = session_trajectory(env, settings, 0)
+    for session in range(TESTS_PER_ENV[env] + 1):
+        poses, times = session_trajectory(env, settings, session)
+        lo, hi = (150, 300) if session == 0 else (100, 240)
+        assert lo <= len(poses) <= hi, (env, session, len(poses))
+        xy = poses[:, :2, 3]
+        if session:
+            assert (cKDTree(train[:, :2, 3]).query(xy)[0] < 5.0).mean() > 0.95, (env, session)
+        pairs = cKDTree(xy).query_pairs(5.0, output_type='ndarray')
+        gaps = np.abs(times[pairs[:, 0]] - times[pairs[:, 1]])
+        assert (gaps > 30.0).sum() >= 10, (env, session)
+    # Across the test sessions, train places are revisited in the same and in the opposite direction.
+    turns = []
+    for session in range(1, TESTS_PER_ENV[env] + 1):
+        poses, _ = session_trajectory(env, settings, session)
+        dist, idx = cKDTree(train[:, :2, 3]).query(poses[:, :2, 3])
+        turns.append(np.abs(np.angle(np.exp(1j * (_heading(poses) - _heading(train)[idx]))))[dist < 5.0])
+    turns = np.concatenate(turns)
+    assert (turns < np.pi / 4).sum() >= 5 and (turns > 3 * np.pi / 4).sum() >= 5, env
+
+
+def test_times_follow_the_platform_speed():
+    speeds = {}
+    for env in ('roads', 'forest', 'aerial'):
+        poses, times = session_trajectory(env, {'seed': 0}, 0)
+        speeds[env] = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1).sum() / times[-1]
+    assert speeds['roads'] == pytest.approx(8.0, rel=0.25)
+    assert speeds['forest'] == pytest.approx(1.2, rel=0.35)
+    assert speeds['aerial'] == pytest.approx(6.0, rel=0.25)
+
+
+def test_sessions_differ_but_share_the_static_layout():
+    for env in ('roads', 'forest'):
+        _, scene0 = build_scene(env, TINY, 0)
+        _, scene1 = build_scene(env, TINY, 1)
+        assert not (np.array_equal(scene0.boxes.center, scene1.boxes.center)
+                    and np.array_equal(scene0.ellipsoids.extinction, scene1.ellipsoids.extinction))
+        # The static trees come first and are identical in both sessions.
+        n = min(len(scene0.cylinders.radius), len(scene1.cylinders.radius)) // 2
+        assert n > 0 and np.array_equal(scene0.cylinders.center[:n], scene1.cylinders.center[:n])
+    # Noise-free scans from the same pose with the same ray pattern: the changes show in the points, but
+    # most of the scene is the same.
+    exact = {**TINY, 'noise_scale': 0.0, 'dropout_prob': 0.0}
+    pose = session_trajectory('roads', exact, 0)[0][0]
+    scans = [sensor_scan('roads', exact, session=s, pose=pose, azimuth_scale=0.2,
+                         rng=np.random.default_rng(7))[0] for s in (0, 0, 1)]
+    assert np.array_equal(scans[0], scans[1])
+    assert not np.array_equal(scans[0], scans[2])
+    both = np.concatenate([scans[0], scans[2]])
+    shared = len(both) - len(np.unique(both, axis=0))
+    assert shared > 0.5 * min(len(scans[0]), len(scans[2]))
+
+
+def test_aerial_looks_down_from_altitude(tiny):
+    out, layout = tiny
+    seq = KittiSequence(layout['aerial']['root'], '00')
+    lay, _ = build_scene('aerial', TINY, 0)
+    above = seq.positions[:, 2] - lay.ground.height(seq.positions[:, 0], seq.positions[:, 1])
+    assert above.min() > 35 and above.max() < 60
+    roll, pitch = Rotation.from_matrix(seq.poses[:, :3, :3]).as_euler('ZYX', degrees=True)[:, [2, 1]].T
+    assert np.abs(roll).max() < 10 and np.abs(pitch).max() < 10
+    z = seq.points(0)[:, 2]
+    assert -60 < np.median(z) < -35 and (z < 0).all()
+
+
+def test_forest_is_handheld_and_roads_are_driven():
+    def attitude_std(env: str) -> np.ndarray:
+        poses, _ = session_trajectory(env, {'seed': 0}, 0)
+        return Rotation.from_matrix(poses[:, :3, :3]).as_euler('ZYX', degrees=True)[:, 1:].std(0)
+
+    assert (attitude_std('forest') > 3.0).all()
+    assert (attitude_std('roads') < 1.5).all()
+
+
+def _real_scans_dir() -> Path:
+    shared = os.environ.get('OCLPLACE_SHARED')
+    base = Path(shared) if shared else Path(__file__).resolve().parents[2] / 'shared'
+    return base / 'data' / 'kitti_real_scans'
+
+
+def _scan_stats(points: np.ndarray) -> np.ndarray:
+    """Points per scan, share below z = -1.4 m (ground) and share of non-zero BEV density pixels."""
+    from models.bev import density_image
+    return np.array([len(points), (points[:, 2] < -1.4).mean(), (density_image(points) > 0).mean()])
+
+
+def test_roads_sensor_resembles_real_kitti_scans():
+    src = _real_scans_dir()
+    if not (src / '000000.bin').is_file():
+        pytest.skip(f'real KITTI scans not found in {src}')
+    real = np.mean([_scan_stats(np.fromfile(src / f, '<f4').reshape(-1, 4)) for f in ('000000.bin', '000001.bin')],
+                   axis=0)
+    np.testing.assert_allclose(real, [124636, 0.600, 0.151], rtol=0.02)  # the README's statistics
+    poses, _ = session_trajectory('roads', {'seed': 0}, 0)
+    frames = np.linspace(0, len(poses) - 1, 4).astype(int)
+    synthetic = np.mean([_scan_stats(sensor_scan('roads', {'seed': 0}, frame=int(f))[0]) for f in frames], axis=0)
+    np.testing.assert_allclose(synthetic, real, rtol=0.25)
