@@ -95,7 +95,7 @@ def _voxel_means(cols: np.ndarray, voxel_m: float, axes: tuple[int, ...]) -> np.
         occupied = np.flatnonzero(occupied_mask)  # key order
         table = np.empty(int(cells), np.int32)
         table[occupied] = np.arange(occupied.size, dtype=np.int32)
-        inverse = table[key]
+        inverse = table[key].astype(np.intp)  # bincount would cast an int32 index on every call
         n_per = np.bincount(inverse, minlength=occupied.size)
     else:
         _, inverse = np.unique(key, return_inverse=True)
@@ -153,11 +153,13 @@ def density_image(points: np.ndarray, range_m: float = 40., voxel_m: float = 0.4
     x, y = _voxel_means(_crop(points, range_m, z_range_m), voxel_m, (0, 1))
     count = np.bincount(_pixel_index(x, y, c, pixel_m), minlength=size * size)
     np.minimum(count, cap, out=count)
-    top = count.max()
+    top = int(count.max())
     if top == 0:
         return np.zeros((size, size), np.uint8)
-    # 255 * n is exact, so the division rounds once and rint sees the true ratio (25.5 -> 26, 76.5 -> 76).
-    return np.rint(255.0 * count / top).astype(np.uint8).reshape(size, size)
+    # Pixel value per capped count 0..top. 255 * n is exact, so the division rounds once and rint sees the
+    # true ratio (25.5 -> 26, 76.5 -> 76).
+    value = np.rint(255.0 * np.arange(top + 1) / top).astype(np.uint8)
+    return value[count].reshape(size, size)
 
 
 def height_image(points: np.ndarray, range_m: float = 40., voxel_m: float = 0.4, pixel_m: float = 0.4,
