@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from datasets.base import aggregate
 from datasets.kitti import KittiSequence
 from datasets.synthetic import (DEFAULT_SETTINGS, ENVIRONMENTS, build_scene, generate_world, sensor_scan,
                                 session_trajectory, validate_settings)
@@ -98,6 +98,7 @@ def test_mismatching_or_partial_environment_is_regenerated(tmp_path):
     generate_world(tmp_path, settings, envs=('city', 'garden'), progress=False)
     assert marker.is_file() and stale.stat().st_size > 0
     assert not list(tmp_path.glob('.city.*'))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['.lock', 'city', 'garden']
     assert _mtimes(tmp_path / 'garden') == garden
     # Other settings: the environment is rebuilt with them.
     generate_world(tmp_path, {**settings, 'dropout_prob': 0.2}, envs=('garden',), progress=False)
@@ -129,9 +130,10 @@ def test_sessions_revisit_train_places_and_themselves(env):
     """Full-scale trajectories (no ray casting): every test frame lies within 5 m of a train frame, both
     directions occur, and every sequence revisits its own places more than 30 s later."""
     settings = {'seed': 0}
-    train, _ = session_trajectory(env, settings, 0)
-    for session in range(TESTS_PER_ENV[env] + 1):
-        poses, times = session_trajectory(env, settings, session)
+    layout = build_scene(env, settings, 0)[0]
+    trajectories = [session_trajectory(env, settings, k, layout) for k in range(TESTS_PER_ENV[env] + 1)]
+    train = trajectories[0][0]
+    for session, (poses, times) in enumerate(trajectories):
         lo, hi = (150, 300) if session == 0 else (100, 240)
         assert lo <= len(poses) <= hi, (env, session, len(poses))
         xy = poses[:, :2, 3]
@@ -142,8 +144,7 @@ def test_sessions_revisit_train_places_and_themselves(env):
         assert (gaps > 30.0).sum() >= 10, (env, session)
     # Across the test sessions, train places are revisited in the same and in the opposite direction.
     turns = []
-    for session in range(1, TESTS_PER_ENV[env] + 1):
-        poses, _ = session_trajectory(env, settings, session)
+    for poses, _ in trajectories[1:]:
         dist, idx = cKDTree(train[:, :2, 3]).query(poses[:, :2, 3])
         turns.append(np.abs(np.angle(np.exp(1j * (_heading(poses) - _heading(train)[idx]))))[dist < 5.0])
     turns = np.concatenate(turns)
@@ -192,6 +193,25 @@ def test_aerial_looks_down_from_altitude(tiny):
     assert np.abs(roll).max() < 10 and np.abs(pitch).max() < 10
     z = seq.points(0)[:, 2]
     assert -60 < np.median(z) < -35 and (z < 0).all()
+
+
+def test_aerial_frames_aggregate_onto_the_ground(tiny):
+    """The latest 10 frames merged in the sensor frame of the last one (datasets.base.aggregate) land on
+    the terrain: poses and points are consistent. A 1 m pose error would lift them off it."""
+    out, layout = tiny
+    seq = KittiSequence(layout['aerial']['root'], '00')
+    lay, _ = build_scene('aerial', TINY, 0)
+    merged = aggregate(seq, 9, 10).astype(np.float64)
+    assert len(merged) > 5 * len(seq.points(9))
+
+    def on_ground(pose: np.ndarray) -> float:
+        world = merged @ pose[:3, :3].T + pose[:3, 3]
+        return float((np.abs(world[:, 2] - lay.ground.height(world[:, 0], world[:, 1])) < 0.15).mean())
+
+    assert on_ground(seq.poses[9]) > 0.5
+    lifted = seq.poses[9].copy()
+    lifted[2, 3] += 1.0
+    assert on_ground(lifted) < 0.1
 
 
 def test_forest_is_handheld_and_roads_are_driven():

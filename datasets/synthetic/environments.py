@@ -1,13 +1,13 @@
 """The six synthetic environments, mirroring the paper's protocol (Sec. V-A, Table I), in protocol order.
 
-| env    | stands for              | sensor       | platform, motion                       | scene                              |
-|--------|-------------------------|--------------|----------------------------------------|------------------------------------|
-| roads  | KITTI 00 / 02 / 08      | HDL-64E      | car, 8 m/s, 1.73 m                     | villages, country roads, highway   |
-| campus | NCLT, across a year     | HDL-32E      | Segway, 1.5 m/s, pitch wobble          | large buildings, lawns, parking    |
-| city   | HeLiPR KAIST 04 / 06    | VLP-16       | car, stop-and-go, 1.9 m                | street canyons, parked cars        |
-| garden | BotanicGarden           | VLP-16       | robot, 1 m/s, 1.0 m                    | dense shrubs, riverside, lawns     |
-| forest | Wild-Places Venman      | VLP-16       | handheld walk, roll/pitch/yaw jitter   | dense trunks, understory, hills    |
-| aerial | MARS-LVIG AMtown        | Livox Avia   | UAV at ~45 m, looking down             | town and fields seen from above    |
+| env    | stands for          | sensor     | platform, motion                     | scene                            |
+|--------|---------------------|------------|--------------------------------------|----------------------------------|
+| roads  | KITTI 00 / 02 / 08  | HDL-64E    | car, 8 m/s, 1.73 m                   | villages, country roads, highway |
+| campus | NCLT, across a year | HDL-32E    | Segway, 1.5 m/s, pitch wobble        | large buildings, lawns, parking  |
+| city   | HeLiPR KAIST 04/06  | VLP-16     | car, stop-and-go, 1.9 m              | street canyons, parked cars      |
+| garden | BotanicGarden       | VLP-16     | robot, 1 m/s, 1.0 m                  | dense shrubs, riverside, lawns   |
+| forest | Wild-Places Venman  | VLP-16     | handheld walk, roll/pitch/yaw jitter | dense trunks, understory, hills  |
+| aerial | MARS-LVIG AMtown    | Livox Avia | UAV at ~45 m, looking down           | town and fields seen from above  |
 
 Each environment has a train session (sequence 00) and one or two test sessions (as many as Table I), each a
 different recording: parked cars re-drawn, foliage density changed (seasons), some structures added or
@@ -41,7 +41,7 @@ class EnvSpec:
     sessions: tuple[SessionPlan, ...]  # [0] = train (sequence 00), then the test sequences 01, 02
     foliage: tuple[float, ...]         # crown / shrub density factor per session
     sections: tuple[str, ...]          # section types cycled along the loop
-    section_len_m: tuple[float, float]
+    section_m: float                   # typical section length, m
     margin_m: float                    # world extent beyond the route's bounding box, m
     populate: Populate
 
@@ -302,42 +302,46 @@ def _plans(lane_m: float, other_m: float, tests: int, wander_m: float = 0.0, ext
             SessionPlan(0.25, (Leg(0.55, 1, other_m), Leg(0.55, -1, other_m)), wander_m, -extra_height_m))
 
 
+# Motion(speed m/s, speed jitter, mount height m, terrain_follow, hold_altitude, roll/pitch/yaw std deg,
+#        height std m, jitter wavelength m); RouteShape(perimeter m, aspect, squareness, wobble);
+# Terrain(hill std m, hill wavelength m, roughness std m, roughness wavelength m, ...).
 ENV_SPECS: dict[str, EnvSpec] = {
     'roads': EnvSpec(
         'roads', HDL64E, RouteShape(330.0, 1.6, 2.5, 0.12),
         Terrain(1.0, 150.0, 0.03, 2.0, corridor_half_m=3.6, corridor_refl=0.12, ground_refl=0.3),
         Motion(8.0, 0.2, 1.73, True, False, (0.3, 0.3, 0.3), 0.01, 20.0),
-        _plans(-1.75, -1.75, 2), (1.0, 0.9, 1.1), ('village', 'country', 'village', 'highway'), (60.0, 110.0),
-        60.0, _roads),
+        sessions=_plans(-1.75, -1.75, tests=2), foliage=(1.0, 0.9, 1.1),
+        sections=('village', 'country', 'village', 'highway'), section_m=85.0, margin_m=60.0, populate=_roads),
     'campus': EnvSpec(
         'campus', HDL32E, RouteShape(320.0, 1.3, 4.0, 0.08),
         Terrain(1.0, 120.0, 0.02, 2.0, corridor_half_m=2.0, corridor_refl=0.35, ground_refl=0.4),
         Motion(1.5, 0.15, 1.1, True, False, (0.5, 1.5, 1.0), 0.02, 6.0),
-        _plans(-0.6, 0.8, 2), (0.35, 1.0, 0.6), ('quad', 'halls', 'parking', 'halls'), (50.0, 100.0),
-        60.0, _campus),
+        sessions=_plans(-0.6, 0.8, tests=2), foliage=(0.35, 1.0, 0.6),  # February, September, November
+        sections=('quad', 'halls', 'parking', 'halls'), section_m=75.0, margin_m=60.0, populate=_campus),
     'city': EnvSpec(
         'city', VLP16, RouteShape(340.0, 1.4, 8.0, 0.02),
         Terrain(0.5, 200.0, 0.01, 2.0, corridor_half_m=5.5, corridor_refl=0.1, ground_refl=0.35),
         Motion(8.0, 0.35, 1.9, True, False, (0.3, 0.3, 0.3), 0.01, 20.0),
-        _plans(-1.75, -2.5, 1), (1.0, 0.8), ('downtown', 'residential', 'commercial', 'downtown'), (60.0, 110.0),
-        60.0, _city),
+        sessions=_plans(-1.75, -2.5, tests=1), foliage=(1.0, 0.8),
+        sections=('downtown', 'residential', 'commercial', 'downtown'), section_m=85.0, margin_m=60.0,
+        populate=_city),
     'garden': EnvSpec(
         'garden', VLP16, RouteShape(300.0, 1.2, 2.0, 0.25),
         Terrain(1.5, 60.0, 0.05, 3.0, corridor_half_m=1.5, corridor_refl=0.3, ground_refl=0.45,
                 water=(5.0, 25.0, 0.15, 0.4)),
         Motion(1.0, 0.15, 1.0, True, False, (1.0, 1.0, 0.5), 0.02, 5.0),
-        _plans(-0.5, 0.5, 2), (1.0, 0.9, 1.05), ('shrubs', 'lawn', 'grove', 'shrubs'), (40.0, 80.0),
-        50.0, _garden),
+        sessions=_plans(-0.5, 0.5, tests=2), foliage=(1.0, 0.9, 1.05),
+        sections=('shrubs', 'lawn', 'grove', 'shrubs'), section_m=60.0, margin_m=50.0, populate=_garden),
     'forest': EnvSpec(
         'forest', VLP16, RouteShape(300.0, 1.1, 2.0, 0.35),
         Terrain(3.0, 80.0, 0.08, 3.0, corridor_half_m=0.9, corridor_refl=0.25, ground_refl=0.3),
         Motion(1.2, 0.35, 1.7, False, False, (6.0, 8.0, 10.0), 0.12, 3.0),
-        _plans(0.0, 0.8, 2, wander_m=0.5), (1.0, 0.75, 0.9), ('dense', 'medium', 'dense', 'open'), (40.0, 80.0),
-        50.0, _forest),
+        sessions=_plans(0.0, 0.8, tests=2, wander_m=0.5), foliage=(1.0, 0.75, 0.9),
+        sections=('dense', 'medium', 'dense', 'open'), section_m=60.0, margin_m=50.0, populate=_forest),
     'aerial': EnvSpec(
         'aerial', LIVOX_AVIA, RouteShape(360.0, 1.5, 4.0, 0.05),
         Terrain(2.0, 150.0, 0.03, 3.0, corridor_half_m=0.0, corridor_refl=0.3, ground_refl=0.3),
         Motion(6.0, 0.1, 45.0, False, True, (1.5, 1.5, 2.0), 0.5, 30.0),
-        _plans(2.0, -2.0, 1, extra_height_m=3.0), (1.0, 0.9), ('town', 'fields', 'town', 'orchard'), (80.0, 140.0),
-        60.0, _aerial),
+        sessions=_plans(2.0, -2.0, tests=1, extra_height_m=3.0), foliage=(1.0, 0.9),
+        sections=('town', 'fields', 'town', 'orchard'), section_m=110.0, margin_m=60.0, populate=_aerial),
 }

@@ -43,8 +43,10 @@ def noise_field(shape: tuple[int, int], cell_m: float, wavelength_m: float, rng:
 
 
 class Layout:
+    """The static frame of one environment: route, world bounds, ground, sections and claimed footprints."""
+
     def __init__(self, loop: Loop, terrain: Terrain, margin_m: float, sections: tuple[str, ...],
-                 section_len_m: tuple[float, float], rng: np.random.Generator):
+                 section_m: float, rng: np.random.Generator):
         self.loop = loop
         self.terrain = terrain
         self._tree = cKDTree(loop.xy)
@@ -53,7 +55,7 @@ class Layout:
         self.ground = self._make_ground(rng)
         # Sections: consecutive pieces of the loop of about equal length (+-30 %), types cycled from a random
         # start.
-        n = max(1, int(round(loop.perimeter / np.mean(section_len_m))))
+        n = max(1, int(round(loop.perimeter / section_m)))
         cuts = (np.arange(1, n) + rng.uniform(-0.3, 0.3, n - 1)) / n
         self._section_edges = np.r_[0.0, cuts, 1.0] * loop.perimeter
         start = int(rng.integers(len(sections)))

@@ -12,6 +12,8 @@ One scan is a few 10^4 - 10^5 rays from one origin, so the work is organised per
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from datasets.synthetic.scene import Boxes, Cylinders, Ellipsoids, Ground, Scene
@@ -176,26 +178,22 @@ class RayCaster:
         """
         ground = self.scene.ground
         t = trace_ground(ground, origin, dirs, max_range)
-        hit_x, hit_y = origin[0] + np.nan_to_num(t, posinf=0) * dirs[:, 0], origin[1] + np.nan_to_num(
-            t, posinf=0) * dirs[:, 1]
-        refl = ground.reflectance_at(hit_x, hit_y)
-        gx, gy = ground.gradient(hit_x, hit_y)
-        cos = np.abs(-gx * dirs[:, 0] - gy * dirs[:, 1] + dirs[:, 2]) / np.sqrt(gx ** 2 + gy ** 2 + 1)
-        refl = np.where(refl > 0, refl, -1.0)  # water: the ray stops but returns nothing
+        hit = origin[:2] + np.where(np.isfinite(t), t, 0.0)[:, None] * dirs[:, :2]
+        _, gx, gy, _ = ground.surface(hit[:, 0], hit[:, 1])
+        cos = np.abs(dirs[:, 2] - gx * dirs[:, 0] - gy * dirs[:, 1]) / np.sqrt(gx ** 2 + gy ** 2 + 1)
+        refl = ground.reflectance_at(hit[:, 0], hit[:, 1])
+        refl = np.where(refl > 0, refl, -1.0)  # water: the ray stops there but returns nothing
         reach = np.minimum(t, max_range) * np.hypot(dirs[:, 0], dirs[:, 1])
         ray, prim = self._pairs(origin, dirs, reach)
         hits_t, hits_refl, hits_cos, hits_ray = [], [], [], []
         families = ((self.scene.boxes, _box_hits), (self.scene.cylinders, _cylinder_hits),
-                    (self.scene.ellipsoids, None))
-        for fam, (store, fn) in enumerate(families):
+                    (self.scene.ellipsoids, functools.partial(_ellipsoid_hits, rng=rng)))
+        for fam, (store, intersect) in enumerate(families):
             sel = self._family[prim] == fam
             if not sel.any():
                 continue
             r, k = ray[sel], self._index[prim[sel]]
-            if fn is None:
-                th, ch = _ellipsoid_hits(store, k, origin, dirs[r], rng)
-            else:
-                th, ch = fn(store, k, origin, dirs[r])
+            th, ch = intersect(store, k, origin, dirs[r])
             ok = th < np.minimum(t[r], max_range)
             hits_t.append(th[ok])
             hits_cos.append(ch[ok])

@@ -94,12 +94,11 @@ def make_loop(shape: RouteShape, length_scale: float, rng: np.random.Generator, 
     orders = np.arange(2, 6)
     radial = 1 + shape.wobble * (rng.uniform(0.5, 1.0, 4) / orders * np.cos(
         orders * theta[:, None] + rng.uniform(0, 2 * np.pi, 4))).sum(1)
-    xy *= radial[:, None]
-    seg = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
-    xy *= shape.perimeter_m * length_scale / seg.sum()
+    closed = np.vstack([xy, xy[:1]]) * radial[np.r_[np.arange(len(theta)), 0], None]
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
+    scale = shape.perimeter_m * length_scale / cum[-1]
+    closed, cum = closed * scale, cum * scale
     # Resample uniformly in arc length.
-    cum = np.r_[0.0, np.cumsum(seg * shape.perimeter_m * length_scale / seg.sum())]
-    closed = np.vstack([xy, xy[:1]])
     n = max(16, int(np.ceil(cum[-1] / step_m)))
     s_new = np.linspace(0, cum[-1], n, endpoint=False)
     return Loop(np.stack([np.interp(s_new, cum, closed[:, 0]), np.interp(s_new, cum, closed[:, 1])], 1))
@@ -161,11 +160,8 @@ def frame_poses(pos: np.ndarray, heading: np.ndarray, travelled: np.ndarray, mot
     roll, pitch, yaw = (np.radians(smooth_noise(travelled, sd, wl, rng)) for sd in motion.attitude_std_deg)
     yaw = yaw + heading
     z_jitter = smooth_noise(travelled, motion.height_std_m, wl, rng)
-    g = ground.height(pos[:, 0], pos[:, 1])
-    if motion.hold_altitude:
-        z = route_ground_m + motion.mount_height_m + plan.extra_height_m + z_jitter
-    else:
-        z = g + motion.mount_height_m + plan.extra_height_m + z_jitter
+    base = route_ground_m if motion.hold_altitude else ground.height(pos[:, 0], pos[:, 1])
+    z = base + motion.mount_height_m + plan.extra_height_m + z_jitter
     if motion.terrain_follow:
         gx, gy = ground.gradient(pos[:, 0], pos[:, 1])
         fwd, left = np.stack([np.cos(heading), np.sin(heading)]), np.stack([-np.sin(heading), np.cos(heading)])

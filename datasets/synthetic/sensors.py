@@ -95,17 +95,18 @@ def spinning_directions(sensor: SpinningLidar, azimuth_scale: float, rng: np.ran
 def rosette_directions(sensor: RosetteLidar, azimuth_scale: float, t0_s: float) -> np.ndarray:
     """(R, 3) unit directions of the frame starting at t0_s (boresight -z, x forward).
 
-    Each laser traces z(t) = (e^{i w1 t} + e^{i w2 t}) / 2 (|z| <= 1) scaled to the half field of view; the
-    prism rates are incommensurate, so the rosette never repeats and coverage grows as frames accumulate.
+    Each laser traces the complex p(t) = (e^{i w1 t} + e^{i w2 t}) / 2 (|p| <= 1) scaled to the half field
+    of view; the prism rates are incommensurate, so the rosette never repeats and coverage grows as frames
+    accumulate.
     """
     n = max(1, int(round(sensor.points_per_frame * azimuth_scale / sensor.lasers)))
     t = t0_s + np.arange(n) / (n * sensor.rate_hz)
     w1, w2 = 2 * np.pi * np.asarray(sensor.prism_hz)
-    z = 0.5 * (np.exp(1j * w1 * t) + np.exp(1j * w2 * t))
+    p = 0.5 * (np.exp(1j * w1 * t) + np.exp(1j * w2 * t))
     half = np.radians(np.asarray(sensor.fov_deg)) / 2
     offsets = np.radians(sensor.laser_spacing_deg) * (np.arange(sensor.lasers) - (sensor.lasers - 1) / 2)
-    u = (z.real[None, :] * (half[0] - offsets.max()) + offsets[:, None]).ravel()  # angle off boresight along x
-    v = np.tile(z.imag * half[1], sensor.lasers)                                # ... along y
+    u = (p.real[None, :] * (half[0] - offsets.max()) + offsets[:, None]).ravel()  # angle off boresight along x
+    v = np.tile(p.imag * half[1], sensor.lasers)                                # ... along y
     dirs = np.stack([np.tan(u), np.tan(v), -np.ones_like(u)], -1)
     return dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
 
