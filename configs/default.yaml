@@ -58,6 +58,25 @@ method:
 
 methods:                     # one block per method; a method reads only its own block
   source_only: {}            # no online learning: the offline model is evaluated after every step
+  finetune: {}               # Sec. V-C; STM cleared at each boundary, ocl.batch_size STM anchors, no extra keys
+  lwf:                       # Sec. V-C [26]; KL(softmax(f_old/T) || softmax(f_new/T)) over descriptor dims
+    weight: 100.0            # float; lambda of the KL term (InCloud config/default.yaml incremental.weight)
+    temperature: 2.0         # float > 0; softmax temperature T (InCloud losses/inc_loss.py LwF; avalanche T=2)
+  ewcpp:                     # Sec. V-C [27]; penalty weight * sum F_hat (theta - theta*)^2, F_hat = F / max F
+    weight: 10.0             # float; lambda (facebookresearch/agem EWC with online Fisher; RWalk uses 1)
+    alpha: 0.9               # float in (0, 1]; EMA weight of the newest mean g^2 (agem FISHER_EMA_DECAY)
+    update_every: 10         # int, optimiser steps; g^2 averaged over this many steps per EMA update
+                             # (agem FISHER_UPDATE_AFTER; 1 = avalanche RWalkPlugin's per-step update)
+  agem:                      # Sec. V-C [28]; projection against a memory-batch gradient, current batch = recent
+    ref_batch: 0             # int; memory anchors of g_ref (0 = ocl.batch_size: equal settings, not the
+                             # official 256, which would make A-GEM see 32x more data per step)
+  er:                        # Sec. V-C [29]; reservoir memory of pairs over the whole stream
+    replay_ratio: 0.5        # float in [0, 1]; share of replay anchors in each batch (1:1, mammoth er.py)
+  incloud:                   # Sec. V-C [18]; ER + structure-aware angular distillation, env-balanced memory
+    replay_ratio: 0.5        # float in [0, 1]; as er (the paper integrates InCloud's loss with ER)
+    weight: 110.0            # float; lambda (InCloud scripts/train_MinkLoc3D_InCloud_*step.sh; 100 in its
+                             # config/default.yaml); constant: no epochs, so no constraint relaxation
+    margin: 0.0002           # float; m subtracted from each SmoothL1 angle term (InCloud config/default.yaml)
   oclplace:                  # Sec. IV
     tau_hard: 0.15           # float; hardness above which a triplet goes to the LTM (Alg. 1 line 13)
     pca_dim: 64              # int; D', PCA dimension of the hardness computation (Eq. 7)
@@ -76,7 +95,9 @@ synthetic:                   # the embedded LiDAR world (datasets/synthetic); pr
     seed: 0                  # int; the world's own seed (independent of the run seed)
     length_scale: 1.0        # float; multiplier on trajectory lengths (tests use ~0.1)
     frame_spacing_m: 2.0     # float, m; travel between saved scans
-    azimuth_scale: 1.0       # float; fraction of each sensor's native horizontal resolution
+    azimuth_scale: 1.0       # float in (0, 1]; fraction of each sensor's native horizontal resolution
+    noise_scale: 1.0         # float >= 0; multiplier on each sensor's range noise (0 = exact ranges)
+    dropout_prob: 0.01       # float in [0, 1); share of returns lost at random
     workers: 2               # int; processes generating environments in parallel
   environments:
     roads:   {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}

@@ -201,7 +201,10 @@ def to_network_input(images: np.ndarray | torch.Tensor) -> torch.Tensor:
     BEVPlace++ divides by 256 (not 255) and applies no ImageNet mean/std (reference/bevplace.md §1).
     A tensor input keeps its device.
     """
-    x = torch.from_numpy(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else images
+    if isinstance(images, np.ndarray):
+        # memory-mapped caches are read-only; torch needs a writable buffer (one small copy per batch)
+        images = np.ascontiguousarray(images) if images.flags.writeable else np.array(images)
+    x = torch.from_numpy(images) if isinstance(images, np.ndarray) else images
     if x.dtype != torch.uint8 or x.ndim != 3:
         raise ValueError(f'images must be (B, H, W) uint8, got {tuple(x.shape)} {x.dtype}')
     return (x.to(torch.float32) / 256.0).unsqueeze(1).repeat(1, 3, 1, 1)

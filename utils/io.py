@@ -41,7 +41,7 @@ def atomic_write_json(path: Path, obj: Any) -> None:
 def _to_torch(obj: Any) -> Any:
     # torch.load(weights_only=True) refuses numpy arrays, so checkpoints hold tensors instead.
     if isinstance(obj, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(obj))
+        return torch.from_numpy(np.array(obj))  # a copy: memory views may be read-only
     if isinstance(obj, dict):
         return {k: _to_torch(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

@@ -1,0 +1,88 @@
+"""End to end on the tiny protocol (configs/debug.yaml): train_offline.py, eval.py, run_ocl.py, determinism
+and exact resumption after SIGKILL. The scripts run as subprocesses, exactly as a user runs them."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run(*args, check=True, **kw):
+    cmd = [sys.executable, *map(str, args)]
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600, **kw)
+    if check and res.returncode != 0:
+        raise AssertionError(f'{cmd} failed:\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}')
+    return res
+
+
+@pytest.fixture(scope='module')
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp('cache')
+
+
+def ocl(cache, run_dir, *extra, **kw):
+    return run('run_ocl.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={run_dir}', *extra, **kw)
+
+
+def test_train_offline_then_eval(cache, tmp_path):
+    a, b = tmp_path / 'a', tmp_path / 'b'
+    run('train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={a}')
+    run('train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={b}')
+    sa, sb = (torch.load(d / 'model.pth', weights_only=True)['model'] for d in (a, b))
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)  # same config and seed -> same weights
+    res = run('eval.py', 'configs/debug.yaml', f'cache_dir={cache}', '--checkpoint', a / 'model.pth',
+              '--out', tmp_path / 'eval.json')
+    rows = json.loads((tmp_path / 'eval.json').read_text())['environments']
+    assert [r['env'] for r in rows] == ['roads', 'city', 'aerial']
+    assert all(0.0 <= r['max_f1'] <= 1.0 and r['sequences'] for r in rows)
+    assert '| roads |' in res.stdout
+
+
+def test_same_seed_same_results_and_clear_errors(cache, tmp_path):
+    ocl(cache, tmp_path / 'r1')
+    ocl(cache, tmp_path / 'r2')
+    r1, r2 = (json.loads((tmp_path / r / 'results.json').read_text()) for r in ('r1', 'r2'))
+    assert r1['f1'] == r2['f1'] and len(r1['f1']) == 3 and r1['envs'] == ['roads', 'city', 'aerial']
+    assert any(v > 0 for row in r1['f1'] for v in row)  # the check compares real numbers, not zeros
+    assert (tmp_path / 'r1' / 'done').is_file() and (tmp_path / 'r1' / 'config.yaml').is_file()
+    bad = ocl(cache, tmp_path / 'r3', 'method.name=nope', check=False)
+    assert bad.returncode != 0 and 'valid' in bad.stderr and 'oclplace' in bad.stderr
+    bad = ocl(cache, tmp_path / 'r3', 'memory.sise=3', check=False)
+    assert bad.returncode != 0 and "unknown key 'memory.sise'" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1  # one line, no traceback
+
+
+def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
+    full = tmp_path / 'full'
+    ocl(cache, full, 'method.name=oclplace', 'ocl.ckpt_every=2')
+    killed = tmp_path / 'killed'
+    cmd = [sys.executable, 'run_ocl.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={killed}',
+           'method.name=oclplace', 'ocl.ckpt_every=2']
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last, mid_env = killed / 'checkpoints' / 'last.pth', False
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline:
+        if last.is_file():
+            try:
+                prog = torch.load(last, weights_only=True)['progress']
+            except (RuntimeError, EOFError, OSError):
+                prog = {'env': 0, 'pos': 0}
+            if prog['env'] == 1 and prog['pos'] > 0:
+                os.kill(proc.pid, signal.SIGKILL)  # mid-environment, with a checkpoint on disk
+                mid_env = True
+                break
+        time.sleep(0.02)
+    proc.wait()
+    assert mid_env, 'the run ended before it could be killed mid-environment'
+    assert not (killed / 'results.json').exists()
+    ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', '--resume')
+    a, b = (json.loads((d / 'results.json').read_text()) for d in (full, killed))
+    assert a['f1'] == b['f1'] and a['recall_at_1'] == b['recall_at_1']
+    assert 'resumed at environment 1' in (killed / 'log.txt').read_text()
