@@ -1,7 +1,7 @@
 """An embedded, procedurally generated LiDAR world standing in for the paper's six datasets (Sec. V-A, Table I).
 
     from datasets.synthetic import ENVIRONMENTS, DEFAULT_SETTINGS, generate_world
-    layout = generate_world('.cache/world', {'seed': 0, 'azimuth_scale': 0.3}, workers=2)
+    layout = generate_world('.cache/world', {'seed': 0, 'azimuth_scale': 0.4}, workers=2)  # the CPU demo
     seq = datasets.kitti.KittiSequence(layout['roads']['root'], layout['roads']['train'])
 
 ENVIRONMENTS   the six environments in protocol order: roads, campus, city, garden, forest, aerial

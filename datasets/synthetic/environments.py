@@ -308,7 +308,7 @@ def _plans(lane_m: float, other_m: float, tests: int, wander_m: float = 0.0, ext
 ENV_SPECS: dict[str, EnvSpec] = {
     'roads': EnvSpec(
         'roads', HDL64E, RouteShape(330.0, 1.6, 2.5, 0.12),
-        Terrain(1.0, 150.0, 0.03, 2.0, corridor_half_m=3.6, corridor_refl=0.12, ground_refl=0.3),
+        Terrain(1.0, 150.0, 0.03, 2.0, corridor_half_m=3.6, corridor_refl=0.3, ground_refl=0.4),
         Motion(8.0, 0.2, 1.73, True, False, (0.3, 0.3, 0.3), 0.01, 20.0),
         sessions=_plans(-1.75, -1.75, tests=2), foliage=(1.0, 0.9, 1.1),
         sections=('village', 'country', 'village', 'highway'), section_m=85.0, margin_m=60.0, populate=_roads),

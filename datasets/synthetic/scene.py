@@ -111,10 +111,6 @@ class Scene:
     cylinders: Cylinders
     ellipsoids: Ellipsoids
 
-    def counts(self) -> dict[str, int]:
-        return {'boxes': len(self.boxes.yaw), 'cylinders': len(self.cylinders.radius),
-                'ellipsoids': len(self.ellipsoids.yaw)}
-
 
 class SceneBuilder:
     """Collects primitives in batches (each call adds K objects as arrays) and freezes them into a Scene."""
@@ -131,13 +127,18 @@ class SceneBuilder:
         if k:
             store.append(tuple(np.asarray(a, np.float64).reshape(k, -1) for a in arrays))
 
-    def add_boxes(self, center, half, yaw, z, reflectance) -> None:
+    def add_boxes(self, center: np.ndarray, half: np.ndarray, yaw: np.ndarray, z: np.ndarray,
+                  reflectance: np.ndarray) -> None:
+        """K boxes: center (K, 2), half (K, 2), yaw (K,), z (K, 2) bottom / top, reflectance (K,)."""
         self._add(self._boxes, (center, half, yaw, z, reflectance))
 
-    def add_cylinders(self, center, radius, z, reflectance) -> None:
+    def add_cylinders(self, center: np.ndarray, radius: np.ndarray, z: np.ndarray, reflectance: np.ndarray) -> None:
+        """K vertical cylinders: center (K, 2), radius (K,), z (K, 2), reflectance (K,)."""
         self._add(self._cylinders, (center, radius, z, reflectance))
 
-    def add_ellipsoids(self, center, axes, yaw, extinction, reflectance) -> None:
+    def add_ellipsoids(self, center: np.ndarray, axes: np.ndarray, yaw: np.ndarray, extinction: np.ndarray,
+                       reflectance: np.ndarray) -> None:
+        """K ellipsoids: center (K, 3), axes (K, 3), yaw (K,), extinction (K,) 1/m, reflectance (K,)."""
         self._add(self._ellipsoids, (center, axes, yaw, extinction, reflectance))
 
     @staticmethod

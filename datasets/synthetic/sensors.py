@@ -117,13 +117,14 @@ def measure(ranges: np.ndarray, reflectance: np.ndarray, cos_incidence: np.ndarr
 
     ranges: (R,) m, inf where the ray hit nothing; reflectance, cos_incidence: (R,) of the hit surface;
     dirs: (R, 3) sensor-frame unit directions. Returns beyond max range, inside min range or dropped
-    (probability dropout_prob + 0.3 (r / max_range)^4) are removed.
+    (probability dropout_prob + 0.3 (r / max_range)^4) are removed. Intensity = reflectance
+    * (0.6 + 0.4 |cos|) * (1 + 10 % noise), in [0, 0.99] with 0.01 steps (the real KITTI scans' mean is 0.29).
     """
     r = ranges + rng.normal(0.0, sensor.range_noise_m * noise_scale, ranges.shape)
     frac = np.minimum(r / sensor.max_range_m, 1.0)
     keep = np.isfinite(ranges) & (r >= sensor.min_range_m) & (r <= sensor.max_range_m)
     keep &= rng.random(ranges.shape) >= dropout_prob + 0.3 * frac ** 4
-    intensity = reflectance * (0.3 + 0.7 * cos_incidence) * (1.0 + 0.1 * rng.standard_normal(ranges.shape))
+    intensity = reflectance * (0.6 + 0.4 * cos_incidence) * (1.0 + 0.1 * rng.standard_normal(ranges.shape))
     intensity = np.round(np.clip(intensity, 0.0, 0.99), 2)
     out = np.concatenate([dirs[keep] * r[keep, None], intensity[keep, None]], axis=1)
     return out.astype(np.float32)
