@@ -19,6 +19,7 @@ Subclasses override `make_batch`, `regularizers`, `adjust_gradients` and the hoo
 """
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -109,6 +110,8 @@ class Method:
         self.pairs = PairFormer(self.mem['tau_min_m'], self.mem['tau_pos_m'])
         self.recent: deque = deque(maxlen=self.ocl['batch_size'])  # newest (query, positive) frame pairs
         self.env, self.frames_seen, self.steps = 0, 0, 0
+        # wall seconds per phase of observe(), for logs and bench.py (not part of the state)
+        self.timers = dict.fromkeys(('embed', 'refresh', 'memory', 'mining', 'train'), 0.0)
 
     # ---- hooks ----
     def begin_env(self, env: int) -> None:
@@ -123,20 +126,31 @@ class Method:
     def observe(self, frames: list[Frame]) -> dict:
         if not self.trains:
             return {}
+        t0 = time.perf_counter()
         desc = self.embed(np.stack([f.image for f in frames]))
+        t1 = time.perf_counter()
         for f, z in zip(frames, desc):
             self.insert(f, z)
         before = self.frames_seen
         self.frames_seen += len(frames)
+        t2 = time.perf_counter()
         if self.frames_seen // self.mem['refresh_every'] > before // self.mem['refresh_every']:
             self.refresh()
+        t3 = time.perf_counter()
         self.maintain(before, self.frames_seen)
+        self.timers['embed'] += t1 - t0
+        self.timers['refresh'] += t3 - t2
+        self.timers['memory'] += (t2 - t1) + (time.perf_counter() - t3)
         logs = {}
         for _ in range(self.ocl['steps_per_batch']):
+            t0 = time.perf_counter()
             batch = self.make_batch()
+            t1 = time.perf_counter()
+            self.timers['mining'] += t1 - t0
             if batch is None:
                 break
             logs = self.train_step(batch)
+            self.timers['train'] += time.perf_counter() - t1
         return logs
 
     def insert(self, frame: Frame, desc: np.ndarray) -> None:
