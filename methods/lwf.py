@@ -1,0 +1,91 @@
+"""lwf: Learning without Forgetting (Li & Hoiem 2017, paper [26], Sec. V-C) for a global-descriptor network.
+
+Training data and memory are finetune's (the STM holds only the current environment: LwF stores nothing of
+the past). The old model's outputs on the new data are soft targets. A place-recognition network has no
+class logits, so the soft targets are the descriptors themselves, as in InCloud's LwF (`losses/inc_loss.py`,
+reused by MICL): with f_new = f(x) from the network being trained and f_old from a frozen teacher, on every
+image x of the training batch (anchors, positives and negatives, B_u of them),
+
+    L_lwf = lambda * (1 / B_u) * sum_x KL( softmax(f_old(x) / T) || softmax(f_new(x) / T) ),
+
+the softmax taken over the D descriptor dimensions, `batchmean` reduction, no T^2 factor;
+L = L_triplet (Eq. 17) + L_lwf. lambda = methods.lwf.weight, T = methods.lwf.temperature.
+
+Teacher: a deep copy of the network taken at each environment boundary (begin_env; run_ocl.py calls it for
+env >= 1, so the offline model is the first teacher), in eval() with requires_grad False. It never updates
+BatchNorm statistics (InCloud's released code leaves its "frozen" model in train mode,
+continual_learning.md §1.3 #6). The student runs in train mode (batch statistics), so the term is small but
+non-zero at the first step of an environment even before the weights move.
+
+Scale note: on unit-norm descriptors the softmax over D dims is almost uniform, and the KL is about
+|f_new - f_old|^2 / (2 T^2 D); the term is weak for large D unless lambda grows accordingly.
+"""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from methods.base import TripletBatch
+from methods.finetune import FineTune
+from models.bev import to_network_input
+
+
+def frozen_copy(model: torch.nn.Module) -> torch.nn.Module:
+    """A deep copy in eval mode with every parameter's requires_grad False: a teacher that never changes."""
+    teacher = copy.deepcopy(model).eval()
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+        p.grad = None  # deepcopy copies the student's last gradients too
+    return teacher
+
+
+def kl_distillation(new: torch.Tensor, old: torch.Tensor, temperature: float) -> torch.Tensor:
+    """KL(softmax(old / T) || softmax(new / T)) over the last dim of (B, D) descriptors, summed over D and
+    averaged over B (`batchmean`); 0 iff new == old. Gradients flow into `new` only."""
+    if new.shape != old.shape or new.dim() != 2:
+        raise ValueError(f'kl_distillation: new and old must be (B, D) alike, got {tuple(new.shape)}, '
+                         f'{tuple(old.shape)}')
+    if temperature <= 0:
+        raise ValueError(f'kl_distillation: temperature must be > 0, got {temperature}')
+    # float64 and both sides as log-probabilities (log_target): the KL of near-uniform softmaxes over D dims
+    # is ~1e-7, the size of float32 rounding, which would otherwise make it noisy and even negative.
+    log_q = F.log_softmax(new.double() / temperature, dim=1)
+    log_p = F.log_softmax(old.detach().double() / temperature, dim=1)
+    return F.kl_div(log_q, log_p, reduction='batchmean', log_target=True).to(new.dtype)
+
+
+class TeacherMixin:
+    """A frozen teacher copied at every begin_env, saved in the method's extra state (lwf and incloud)."""
+
+    teacher: torch.nn.Module | None = None
+
+    def begin_env(self, env: int) -> None:
+        super().begin_env(env)
+        self.teacher = frozen_copy(self.model)
+
+    def teacher_descriptors(self, images: np.ndarray) -> torch.Tensor:
+        """(n, S, S) uint8 -> (n, D) descriptors of the teacher (eval mode: running BN statistics), no grad."""
+        with torch.no_grad():
+            return self.teacher(to_network_input(images).to(self.device))
+
+    def extra_state(self) -> dict:
+        return {'teacher': None if self.teacher is None else self.teacher.state_dict()}
+
+    def load_extra_state(self, sd: dict) -> None:
+        self.teacher = None
+        if sd['teacher'] is not None:
+            self.teacher = frozen_copy(self.model)
+            self.teacher.load_state_dict(sd['teacher'])
+
+
+class LwF(TeacherMixin, FineTune):
+    name = 'lwf'
+
+    def regularizers(self, batch: TripletBatch, z: torch.Tensor) -> dict:
+        if self.teacher is None:
+            return {}
+        old = self.teacher_descriptors(batch.images)
+        return {'lwf': self.hp['weight'] * kl_distillation(z, old, self.hp['temperature'])}
