@@ -3,13 +3,23 @@
 The key equals the file name and the class's `name`; configs/default.yaml has one `methods.<name>` block
 for each. Order is the paper's Table II order (source_only first, for Fig. 3).
 """
+from methods.agem import AGEM
 from methods.base import Method
+from methods.er import ER
+from methods.ewcpp import EWCpp
+from methods.finetune import FineTune
+from methods.incloud import InCloud
+from methods.lwf import LwF
+from methods.oclplace import OCLPlace
 from methods.source_only import SourceOnly
+from utils.config import ConfigError
 
-METHODS: dict[str, type[Method]] = {m.name: m for m in (SourceOnly,)}
+METHODS: dict[str, type[Method]] = {m.name: m for m in (SourceOnly, FineTune, LwF, EWCpp, AGEM, ER, InCloud,
+                                                        OCLPlace)}
 
 
 def get_method(name: str) -> type[Method]:
+    """The class registered as `name`; ConfigError (a ValueError) listing the valid names otherwise."""
     if name not in METHODS:
-        raise KeyError(f'unknown method.name {name!r}; valid: {", ".join(METHODS)}')
+        raise ConfigError(f'key method.name: unknown method {name!r} (valid: {", ".join(METHODS)})')
     return METHODS[name]
