@@ -1,0 +1,94 @@
+"""Online-step benchmark (issue targets: memory work <= 10 % of an OCLPlace step; >= 10 scans/s on a GPU).
+
+`run()` builds OCLPlace at the paper's memory settings (M = 1000, K = 3) for each network preset (paper:
+201x201, 8 rotations, 8192-D; cpu: configs/cpu.yaml), fills the STM and the LTM with synthetic BEV-like
+frames, then times online steps split into embedding the new frame, training (loss, backward, Adam step) and
+memory work: insertion, mining, one forgetting pass (Alg. 1) amortised over methods.oclplace.forget_every
+frames, feature refreshing amortised over memory.refresh_every frames, and the end-of-environment LTM
+consolidation amortised over a 1000-frame environment. Throughput (scans/s) and the real-time factor against a
+10 Hz LiDAR follow from the per-frame total.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from datasets.stream import Frame
+from memory.short_term import Frame as MemFrame
+from methods.oclplace import OCLPlace
+from utils.config import load_config
+from utils.runtime import build_model
+from utils.seed import seed_everything
+
+PRESETS = {'paper': [], 'cpu': ['configs/cpu.yaml']}
+FRAMES_PER_ENV = 1000  # consolidation is amortised over an environment of this many frames
+
+
+def _frames(n: int, size: int, rng: np.random.Generator, env: int = 1) -> list[Frame]:
+    """A loop of n frames 2 m apart with sparse random BEV images (about 15 % occupied pixels)."""
+    angle = np.arange(n) * 2.0 / 150.0
+    pos = np.stack([150 * np.cos(angle), 150 * np.sin(angle), np.zeros(n)], 1)
+    img = (rng.random((n, size, size)) < 0.15) * rng.integers(20, 256, (n, size, size))
+    return [Frame(index=i, image=img[i].astype(np.uint8), position=pos[i], time=0.25 * i, env=env)
+            for i in range(n)]
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def measure(preset: str, steps: int, device: torch.device) -> dict:
+    cfg = load_config(PRESETS[preset], ['memory.size=1000', 'progress=false'])
+    rng = seed_everything(0)
+    size = 2 * round(cfg['bev']['range_m'] / cfg['bev']['pixel_m']) + 1
+    method = OCLPlace(build_model(cfg['model']).to(device), cfg, (size, size), device, rng)
+    method.begin_env(1)
+    # Fill the STM (M/2 pairs) and the LTM without training: descriptors are random unit vectors.
+    fill = _frames(cfg['memory']['size'] + 2, size, rng)
+    dim = method.dim
+
+    def mem_frame(f):
+        z = rng.standard_normal(dim).astype(np.float32)
+        return MemFrame(f.image, f.position, f.time, f.env, z / np.linalg.norm(z))
+
+    for q, p in zip(fill[0::2], fill[1::2]):
+        method.stm.add_pair(mem_frame(q), mem_frame(p))
+    forget_s = _timed(method.forget_and_consolidate)
+    ltm_n = len(method.ltm)
+
+    new = _frames(steps + 1, size, rng)
+    method.observe([new[0]])  # warm-up (allocations, first-call overheads)
+    method.timers = dict.fromkeys(method.timers, 0.0)
+    for f in new[1:]:
+        method.observe([f])
+    per = {k: v / steps for k, v in method.timers.items()}
+    # Refresh and consolidation embed in batches: time a 64-image batch and scale to the memory sizes.
+    probe = method.stm.images[:64]
+    per_image = _timed(lambda: method.embed(probe)) / len(probe)
+    refresh_s = per_image * len(method.stm)        # every stored STM image
+    consolidate_s = per_image * 3 * ltm_n          # the LTM's 3 images per triplet
+    memory = (per['memory'] + per['mining'] + forget_s / cfg['methods']['oclplace']['forget_every']
+              + refresh_s / cfg['memory']['refresh_every'] + consolidate_s / FRAMES_PER_ENV)
+    total = per['embed'] + per['train'] + memory
+    return {'preset': preset, 'device': str(device), 'M': cfg['memory']['size'], 'D': dim, 'K': cfg['memory']['negatives'],
+            'batch_size': cfg['ocl']['batch_size'], 'steps_timed': steps, 'ltm_triplets': ltm_n,
+            'ms_embed': 1e3 * per['embed'], 'ms_train': 1e3 * per['train'],
+            'ms_memory': 1e3 * memory, 'ms_forgetting_pass': 1e3 * forget_s,
+            'ms_insert_and_mining': 1e3 * (per['memory'] + per['mining']),
+            'ms_refresh_pass': 1e3 * refresh_s, 'ms_consolidation_pass': 1e3 * consolidate_s,
+            'memory_share': memory / total, 'scans_per_s': 1.0 / total, 'realtime_factor_10hz': 0.1 / total,
+            'targets': {'memory_share_le_0.10': memory / total <= 0.10}}
+
+
+def run(quick: bool = False) -> dict:
+    devices = [torch.device('cpu')] + ([torch.device('cuda')] if torch.cuda.is_available() else [])
+    rows = []
+    for device in devices:
+        for preset in PRESETS:
+            steps = (1 if quick else 3) if (preset == 'paper' and device.type == 'cpu') else (5 if quick else 20)
+            rows.append(measure(preset, steps, device))
+    return {'rows': rows}
