@@ -107,6 +107,11 @@ synthetic:                   # the embedded LiDAR world (datasets/synthetic); pr
     forest:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
     aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0}}
 
+# Evaluation settings of the real datasets (the paper states none): revisit radius 5 m and a 20 m false-
+# positive radius with a grey zone between (LoGG3D-Net / InCloud convention, shared/reference/bevplace.md §4.2);
+# exclusion 30 s on KITTI (LoGG3D-Net), 90 s on the others (InCloud's MulRan protocol), 300 s on Wild-Places
+# (its intra-sequence evaluation); MARS-LVIG uses 10 m because the UAV sees a wider footprint. Frames are
+# subsampled every 1 m of travel (the paper gives no rate; FreSCo/HeLiPR use 2-5 m keyframes).
 real:                        # the paper's datasets in their native layouts (README "Real datasets")
   data_root: ''              # str; folder holding kitti/, nclt/, helipr/, botanic/, wildplaces/, mars/
   order: [kitti, nclt, helipr, botanic, wildplaces, mars]
