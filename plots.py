@@ -20,10 +20,10 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from datasets.base import DatasetError, aggregate
-from datasets.protocol import bev_settings
+from datasets.protocol import bev_settings, open_sequences
 from models.bev import density_image, height_image
 from tables import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
-from utils.config import ConfigError, config_hash, load_config, split_args
+from utils.config import ConfigError, load_config, split_args
 
 FIG3_METHODS = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'oclplace': 'OCLPlace'}
 
@@ -134,17 +134,7 @@ def open_aerial(cfg: dict):
     if name is None:
         raise PlotError(f'{cfg["protocol"]}.environments has no environment with bev: height')
     env_cfg = block['environments'][name]
-    if cfg['protocol'] == 'synthetic':
-        from datasets.kitti import KittiSequence
-        from datasets.synthetic import generate_world
-        world = {k: v for k, v in block['world'].items() if k != 'workers'}
-        # The same cache folder as datasets.protocol.load_environments, so the world is generated once.
-        layout = generate_world(Path(cfg['cache_dir']) / 'synthetic' / config_hash(world), world, envs=(name,),
-                                progress=cfg['progress'], workers=block['world']['workers'])
-        seq = KittiSequence(layout[name]['root'], layout[name]['train'])
-    else:
-        from datasets.protocol import _open_real
-        seq = _open_real(env_cfg['loader'], Path(block['data_root']) / env_cfg['path'], env_cfg['train'])
+    seq = open_sequences(cfg, [name], tests=False)[name][0]
     return seq, bev_settings(cfg, env_cfg)
 
 

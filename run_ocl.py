@@ -108,7 +108,9 @@ def main(argv=None) -> None:
                                             'progress': progress, 'config': cfg, 'git': git_revision()})
 
     def evaluate(step: int) -> None:
-        rows = evaluate_environments(method.model, envs, device, cfg['ocl']['eval_batch'])
+        # a method that never trains (source_only) keeps the offline model: its first row is every row
+        rows = progress['rows'][0] if progress['rows'] and not method.trains else \
+            evaluate_environments(method.model, envs, device, cfg['ocl']['eval_batch'])
         progress['f1'].append([r['max_f1'] for r in rows])
         progress['r1'].append([r['recall_at_1'] for r in rows])
         progress['rows'].append(rows)
@@ -127,7 +129,7 @@ def main(argv=None) -> None:
         bar = tqdm(total=len(stream), initial=stream.next_index, desc=f'{cfg["method"]["name"]} {names[e]}',
                    unit='scan', disable=not cfg['progress'])
         every = cfg['ocl']['ckpt_every']
-        while frames := stream.take(cfg['ocl']['stream_batch']):
+        while method.trains and (frames := stream.take(cfg['ocl']['stream_batch'])):
             logs = method.observe(frames)
             bar.update(len(frames))
             bar.set_postfix(mem=len(method.stm), **{k: f'{v:.3f}' for k, v in logs.items()})

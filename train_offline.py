@@ -172,12 +172,15 @@ def main(argv=None) -> None:
             opt.step()
             losses.append(loss.item())
             bar.set_postfix(loss=f'{np.mean(losses):.4f}')
-        rows = evaluate_environments(model, [env], device, cfg['ocl']['eval_batch'])
-        rec = {'epoch': epoch, 'loss': float(np.mean(losses)) if losses else float('nan'), 'tuples': len(tuples),
-               'test_max_f1': rows[0]['max_f1'], 'test_recall_at_1': rows[0]['recall_at_1']}
+        rec = {'epoch': epoch, 'loss': float(np.mean(losses)) if losses else float('nan'), 'tuples': len(tuples)}
+        line = f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  tuples {len(tuples)}'
+        every = pc['eval_every']
+        if epoch == pc['epochs'] - 1 or (every and (epoch + 1) % every == 0):
+            rows = evaluate_environments(model, [env], device, cfg['ocl']['eval_batch'])
+            rec.update(test_max_f1=rows[0]['max_f1'], test_recall_at_1=rows[0]['recall_at_1'])
+            line += f'  {env.name} test max-F1 {rec["test_max_f1"]:.3f}  R@1 {rec["test_recall_at_1"]:.3f}'
         history.append(rec)
-        print(f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  tuples {len(tuples)}  '
-              f'{env.name} test max-F1 {rec["test_max_f1"]:.3f}  R@1 {rec["test_recall_at_1"]:.3f}')
+        print(line)
         atomic_torch_save(ckpt_path, {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'epoch': epoch,
                                       'config': cfg, 'git': git_revision(), 'rng': rng_state(rng),
                                       'torch_gen': gen.get_state()})

@@ -35,6 +35,7 @@ pretrain:                    # train_offline.py: BEVPlace++ recipe on the first 
   rotate_aug: true           # bool; random rotation of every training image in [0, 360) degrees
   kmeans_init: true          # bool; NetVLAD centroids from k-means on local features before training
   max_queries: 0             # int; cap on queries per epoch (0 = all)
+  eval_every: 1              # int; epochs between test-set evaluations in the log (0 = last epoch only)
 
 ocl:                         # run_ocl.py: the online protocol (Sec. V-D)
   stream_batch: 1            # int; frames delivered per observe() call

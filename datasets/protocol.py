@@ -58,39 +58,46 @@ def environment_names(cfg: dict) -> list[str]:
     return list(cfg[cfg['protocol']]['order'])
 
 
-def load_environments(cfg: dict, names: list[str] | None = None, tests: bool = True) -> list[Environment]:
-    """Environments `names` (default: the protocol order) with BEV caches built on first use."""
+def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str, tuple]:
+    """Raw sequences of environments `names`: name -> (train LidarSequence, [test LidarSequence], source).
+
+    `source` identifies the raw data in cache keys. The synthetic world is generated on first use."""
     block = cfg[cfg['protocol']]
-    names = names or environment_names(cfg)
-    cache = Path(cfg['cache_dir'])
-    progress = cfg['progress']
+    out = {}
     if cfg['protocol'] == 'synthetic':
         from datasets.kitti import KittiSequence
         from datasets.synthetic import generate_world
         world = {k: v for k, v in block['world'].items() if k != 'workers'}
-        out = cache / 'synthetic' / config_hash(world)
-        layout = generate_world(out, world, envs=tuple(names), progress=progress,
-                                workers=block['world']['workers'])
-        opened = {n: (KittiSequence(layout[n]['root'], layout[n]['train']),
-                      [KittiSequence(layout[n]['root'], s) for s in layout[n]['test']]) for n in names}
-        source = {n: {'loader': 'synthetic', 'world': world, 'env': n} for n in names}
-    else:
-        if not block['data_root']:
-            raise DatasetError('real.data_root is empty: set it to the folder holding the datasets '
-                               '(e.g. real.data_root=/data)')
-        opened, source = {}, {}
+        layout = generate_world(Path(cfg['cache_dir']) / 'synthetic' / config_hash(world), world,
+                                envs=tuple(names), progress=cfg['progress'], workers=block['world']['workers'])
         for n in names:
-            e = block['environments'][n]
-            root = Path(block['data_root']) / e['path']
-            opened[n] = (_open_real(e['loader'], root, e['train']),
-                         [_open_real(e['loader'], root, s) for s in e['test']] if tests else [])
-            source[n] = {'loader': e['loader'], 'root': str(root.resolve())}
-    envs = []
+            root = layout[n]['root']
+            out[n] = (KittiSequence(root, layout[n]['train']),
+                      [KittiSequence(root, s) for s in layout[n]['test']] if tests else [],
+                      {'loader': 'synthetic', 'world': world, 'env': n})
+        return out
+    if not block['data_root']:
+        raise DatasetError('real.data_root is empty: set it to the folder holding the datasets '
+                           '(e.g. real.data_root=/data)')
     for n in names:
         e = block['environments'][n]
+        root = Path(block['data_root']) / e['path']
+        out[n] = (_open_real(e['loader'], root, e['train']),
+                  [_open_real(e['loader'], root, s) for s in e['test']] if tests else [],
+                  {'loader': e['loader'], 'root': str(root.resolve())})
+    return out
+
+
+def load_environments(cfg: dict, names: list[str] | None = None, tests: bool = True) -> list[Environment]:
+    """Environments `names` (default: the protocol order) with BEV caches built on first use."""
+    block = cfg[cfg['protocol']]
+    names = names or environment_names(cfg)
+    cache, progress = Path(cfg['cache_dir']), cfg['progress']
+    envs = []
+    for n, (train_seq, test_seqs, source) in open_sequences(cfg, names, tests).items():
+        e = block['environments'][n]
         bev = bev_settings(cfg, e)
-        train_seq, test_seqs = opened[n]
-        build = lambda s: load_or_build(s, {**source[n], 'seq': s.name}, bev, cache, progress)  # noqa: E731
-        envs.append(Environment(name=n, train=build(train_seq),
-                                tests=[build(s) for s in test_seqs] if tests else [], eval=dict(e['eval'])))
+        build = lambda s: load_or_build(s, {**source, 'seq': s.name}, bev, cache, progress)  # noqa: E731
+        envs.append(Environment(name=n, train=build(train_seq), tests=[build(s) for s in test_seqs],
+                                eval=dict(e['eval'])))
     return envs
