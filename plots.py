@@ -22,7 +22,7 @@ from matplotlib.figure import Figure
 from datasets.base import DatasetError, aggregate
 from datasets.protocol import bev_settings, open_sequences
 from models.bev import density_image, height_image
-from tables import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
+from utils.records import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
 from utils.config import ConfigError, load_config, split_args
 
 FIG3_METHODS = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'oclplace': 'OCLPlace'}

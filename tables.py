@@ -15,18 +15,16 @@ the OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from utils.records import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
+
 TABLE2_METHODS = {'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
                   'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
-SWITCHES = ('loop_aware_mining', 'memory_forgetting', 'hardness_consolidation')  # methods.oclplace.*
-TABLE3_ROWS = {'[a]': (False, False, False), '[b]': (True, False, False), '[c]': (True, True, False),
-               '[d]': (True, True, True), '[e]': (True, False, True), '[f]': (False, True, True)}
 
 # The paper's numbers, typed in from its Table II and Table III: (mF1 mean, std), (F mean, std), in %.
 PAPER_TABLE2 = {
@@ -50,10 +48,6 @@ PAPER_TABLE3 = {'[a]': ((81.27, 2.42), (3.06, 1.97)), '[b]': ((82.50, 0.89), (3.
                 '[e]': ((83.77, 2.09), (2.11, 1.38)), '[f]': ((82.26, 1.64), (2.75, 2.16))}
 
 
-class RecordError(ValueError):
-    """The runs cannot make a table: a malformed results.json (the message names it), or no run at all."""
-
-
 @dataclass
 class Stat:
     mean: float     # %
@@ -74,43 +68,6 @@ class Table:
     label_headers: list[str]                      # headers of the leading text columns
     columns: list[Column]                         # the value columns
     rows: list[tuple[list, list[Stat | None]]]    # (label cells: str or bool mark, value cells; None = no runs)
-
-
-# ==== records ====
-
-def load_records(roots: list[Path]) -> list[dict]:
-    """Every finished run's results.json below `roots` (sorted by path), with its folder under '_dir'."""
-    records = []
-    for path in sorted(p for root in roots for p in Path(root).rglob('results.json')):
-        if not (path.parent / 'done').is_file():
-            continue  # unfinished (or crashed) run: never reported
-        try:
-            rec = json.loads(path.read_text())
-            missing = [k for k in ('method', 'seed', 'protocol', 'memory_size', 'mf1', 'forgetting', 'f1')
-                       if k not in rec]
-        except (json.JSONDecodeError, TypeError) as e:
-            raise RecordError(f'{path}: not a results object ({e})') from None
-        if missing:
-            raise RecordError(f'{path}: missing keys {missing}')
-        records.append({**rec, '_dir': str(path.parent)})
-    return records
-
-
-def switches(rec: dict) -> tuple[bool, ...]:
-    """The run's OCLPlace components (loop-aware mining, memory forgetting, hardness consolidation)."""
-    block = rec.get('config', {}).get('methods', {}).get('oclplace', {})
-    return tuple(bool(block.get(s, True)) for s in SWITCHES)
-
-
-def one_per_seed(records: list[dict]) -> list[dict]:
-    """Keep the first run of each seed (by path); the same seed twice would count one run twice."""
-    kept: dict[int, dict] = {}
-    for rec in records:
-        if rec['seed'] in kept:
-            print(f'note: seed {rec["seed"]} twice ({kept[rec["seed"]]["_dir"]}, {rec["_dir"]}); '
-                  'keeping the first', file=sys.stderr)
-        kept.setdefault(rec['seed'], rec)
-    return list(kept.values())
 
 
 def stats(records: list[dict]) -> tuple[Stat, Stat] | None:

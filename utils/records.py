@@ -1,0 +1,53 @@
+"""Finished runs as records: every reporting script (tables.py, plots.py) reads runs only through here.
+
+A record is a finished run's results.json (written by run_ocl.py; `done` marks it finished) plus '_dir', its
+folder. Nothing here reloads a model.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+SWITCHES = ('loop_aware_mining', 'memory_forgetting', 'hardness_consolidation')  # methods.oclplace.*
+TABLE3_ROWS = {'[a]': (False, False, False), '[b]': (True, False, False), '[c]': (True, True, False),
+               '[d]': (True, True, True), '[e]': (True, False, True), '[f]': (False, True, True)}
+
+
+class RecordError(ValueError):
+    """The runs cannot make a table: a malformed results.json (the message names it), or no run at all."""
+
+
+def load_records(roots: list[Path]) -> list[dict]:
+    """Every finished run's results.json below `roots` (sorted by path), with its folder under '_dir'."""
+    records = []
+    for path in sorted(p for root in roots for p in Path(root).rglob('results.json')):
+        if not (path.parent / 'done').is_file():
+            continue  # unfinished (or crashed) run: never reported
+        try:
+            rec = json.loads(path.read_text())
+            missing = [k for k in ('method', 'seed', 'protocol', 'memory_size', 'mf1', 'forgetting', 'f1')
+                       if k not in rec]
+        except (json.JSONDecodeError, TypeError) as e:
+            raise RecordError(f'{path}: not a results object ({e})') from None
+        if missing:
+            raise RecordError(f'{path}: missing keys {missing}')
+        records.append({**rec, '_dir': str(path.parent)})
+    return records
+
+
+def switches(rec: dict) -> tuple[bool, ...]:
+    """The run's OCLPlace components (loop-aware mining, memory forgetting, hardness consolidation)."""
+    block = rec.get('config', {}).get('methods', {}).get('oclplace', {})
+    return tuple(bool(block.get(s, True)) for s in SWITCHES)
+
+
+def one_per_seed(records: list[dict]) -> list[dict]:
+    """Keep the first run of each seed (by path); the same seed twice would count one run twice."""
+    kept: dict[int, dict] = {}
+    for rec in records:
+        if rec['seed'] in kept:
+            print(f'note: seed {rec["seed"]} twice ({kept[rec["seed"]]["_dir"]}, {rec["_dir"]}); '
+                  'keeping the first', file=sys.stderr)
+        kept.setdefault(rec['seed'], rec)
+    return list(kept.values())
