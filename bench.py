@@ -5,10 +5,10 @@
     python bench.py --only bev,eval --out bench.json
 
 Sections (each a module of bench/ with `run(quick) -> dict`):
+  eval        max-F1 evaluation time for N = 4 541 and peak memory for N = 30 000 (8192-D), scaling over N
   bev         BEV density/height image, ms per 120 000-point scan vs an np.unique pipeline; scaling over scan size
   descriptor  BEVPlace++ images/s (paper and CPU presets, batch 1 and 32) vs a faithful official forward
   online      one OCLPlace step at M = 1000, K = 3: embed / train / memory split, scans/s, real-time factor
-  eval        max-F1 evaluation time for N = 4 541 and peak memory for N = 30 000 (8192-D), scaling over N
 Targets are checked inside the sections and reported as booleans; nothing here is a unit test.
 """
 from __future__ import annotations
@@ -24,8 +24,10 @@ import torch
 
 from utils.io import atomic_write_json, git_revision
 
-SECTIONS = {'bev': 'bench.bev', 'descriptor': 'bench.descriptor', 'online': 'bench.online',
-            'eval': 'bench.eval_bench'}
+# eval first: with --quick it reports this process's peak RSS, which the online section's paper-preset
+# training batch (several GB of activations) would otherwise dominate
+SECTIONS = {'eval': 'bench.eval_bench', 'bev': 'bench.bev', 'descriptor': 'bench.descriptor',
+            'online': 'bench.online'}
 
 
 def machine() -> dict:
