@@ -42,6 +42,7 @@ DEFAULT_POINTS = 1000
 # adds scan 7, 8.0 m from scan 0 (45 deg apart at radii 10.875 m and 10 m) and 7 s after it.
 REVISITS = {'mars': SCANS_PER_LAP + 1}
 IMAGE_PX = 33                   # 2 * round(40 m / 2.5 m/px) + 1 with configs/debug.yaml bev.pixel_m
+UTM_OFFSET_M = {'helipr': np.array([353000.0, 4026000.0, 30.0])}  # HeLiPR's global frame is UTM-like
 # Short sequences: every scan kept, and a 1 s exclusion window so lap 2 can match lap 1 (8 s earlier).
 OVERRIDES = [f'real.environments.{e}.{k}' for e in ENVS for k in ('subsample_m=0.0', 'eval.exclusion_s=1.0')]
 
@@ -101,10 +102,12 @@ def sensor_scans(world: np.ndarray, poses: np.ndarray, n_points: int, rng: np.ra
 
 
 # ==== one writer per dataset, each in its native layout (module docstrings of datasets/<name>.py) ====
+# writer(dataset folder, sequence, scans [(M, 4) float32 sensor frame], poses (N, 4, 4) world <- sensor,
+#        t_s (N,) s since the first scan, t0_s: time of the first scan, s, a whole number)
 
 def write_kitti(root: Path, seq: str, scans: list, poses: np.ndarray, t_s: np.ndarray, t0_s: float) -> None:
     day = (KITTI_TR_04_10, KITTI_P_04_10) if int(seq) >= 4 else (KITTI_TR_00, KITTI_P_00)  # 08: 2011_09_30
-    write_sequence(root, seq, scans, poses, t_s, tr=day[0], projections=day[1])
+    write_sequence(root, seq, scans, poses, t0_s + t_s, tr=day[0], projections=day[1])
 
 
 def write_nclt(root: Path, seq: str, scans: list, poses: np.ndarray, t_s: np.ndarray, t0_s: float) -> None:
@@ -132,7 +135,7 @@ def write_helipr(root: Path, seq: str, scans: list, poses: np.ndarray, t_s: np.n
                              ring=np.arange(len(pts)) % 16, time=np.linspace(0.0, 0.099, len(pts))))
     yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
     write_helipr_gt(root / seq / 'LiDAR_GT' / 'global_Velodyne_gt.txt', t_ns,
-                    poses[:, :3, 3] + [353000.0, 4026000.0, 30.0], yaw_quats(yaw))
+                    poses[:, :3, 3] + UTM_OFFSET_M['helipr'], yaw_quats(yaw))
 
 
 def dense_ground_truth(t_s: np.ndarray, height_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -196,21 +199,28 @@ def write_mars(root: Path, seq: str, scans: list, poses: np.ndarray, t_s: np.nda
 
 WRITERS = {'kitti': write_kitti, 'nclt': write_nclt, 'helipr': write_helipr, 'botanic': write_botanic,
            'wildplaces': write_wildplaces, 'mars': write_mars}
-START_S = {'kitti': 0.0, 'nclt': 1_350_000_000.0, 'helipr': 1_690_000_000.0, 'botanic': 1_664_950_000.0,
+START_S = {'nclt': 1_350_000_000.0, 'helipr': 1_690_000_000.0, 'botanic': 1_664_950_000.0,
            'wildplaces': 1_614_560_000.0, 'mars': 1_690_100_000.0}  # epoch of each dataset's first scan, s
+
+
+def start_s(env: str, seq: str) -> float:
+    """Time of a sequence's first scan, s: 0 for KITTI (times.txt counts from the sequence start), else the
+    dataset epoch plus one day per sequence."""
+    return 0.0 if env == 'kitti' else START_S[env] + 86_400.0 * SEQUENCES[env].index(seq)
 
 
 def write_data_root(root: Path) -> Path:
     """All six datasets under root/<env> (configs/default.yaml real.environments.*.path)."""
+    t_s = np.arange(N_SCANS) * SCAN_DT_S
     for e, name in enumerate(ENVS):
         aerial = name == 'mars'
         world = scene(np.random.default_rng([7, e]), aerial)
-        t_s = np.arange(N_SCANS) * SCAN_DT_S
         xyz, yaw = trajectory(t_s, UAV_ALTITUDE_M if aerial else GROUND_SENSOR_M)
         poses = yaw_poses(xyz, yaw)
         for s, seq in enumerate(SEQUENCES[name]):
-            scans = sensor_scans(world, poses, POINTS_PER_SCAN.get(name, DEFAULT_POINTS), np.random.default_rng([7, e, s]))
-            WRITERS[name](root / name, seq, scans, poses, t_s, START_S[name] + 86_400.0 * s)
+            n_points = POINTS_PER_SCAN.get(name, DEFAULT_POINTS)
+            scans = sensor_scans(world, poses, n_points, np.random.default_rng([7, e, s]))
+            WRITERS[name](root / name, seq, scans, poses, t_s, start_s(name, seq))
     return root
 
 
@@ -248,11 +258,18 @@ def test_prepare_builds_every_cache_once(data_root, cache):
         assert expected in res.stdout.splitlines()
     first = cache_entries(cache)
     assert len(first) == sum(map(len, SEQUENCES.values())) == 16
+    t_s = np.arange(N_SCANS) * SCAN_DT_S
     for entry in first:
-        meta = json.loads((cache / 'bev' / entry / 'meta.json').read_text())
+        folder = cache / 'bev' / entry
+        meta = json.loads((folder / 'meta.json').read_text())
         assert (meta['frames'], meta['scans'], meta['skipped_empty']) == (N_SCANS, N_SCANS, 0)
-        images = np.load(cache / 'bev' / entry / 'images.npy')
+        images = np.load(folder / 'images.npy')
         assert images.shape == (N_SCANS, IMAGE_PX, IMAGE_PX) and (images.reshape(N_SCANS, -1).max(1) > 0).all()
+        # each loader's frame conventions undone: the written trajectory and clock come back (m, s)
+        env, seq = meta['name'].split('/')
+        xyz, _ = trajectory(t_s, UAV_ALTITUDE_M if env == 'mars' else GROUND_SENSOR_M)
+        np.testing.assert_allclose(np.load(folder / 'positions.npy'), xyz + UTM_OFFSET_M.get(env, 0.0), atol=1e-3)
+        np.testing.assert_allclose(np.load(folder / 'times.npy'), start_s(env, seq) + t_s, rtol=0, atol=1e-5)
     again = run('prepare.py', f'real.data_root={data_root}', f'cache_dir={cache}', *OVERRIDES)
     assert again.stdout == res.stdout
     assert cache_entries(cache) == first  # nothing rebuilt, nothing added
@@ -260,20 +277,23 @@ def test_prepare_builds_every_cache_once(data_root, cache):
 
 def test_run_ocl_fills_the_six_by_six_matrix(data_root, cache, tmp_path):
     run_dir = tmp_path / 'run'
-    res = run('run_ocl.py', f'real.data_root={data_root}', f'cache_dir={cache}', f'run_dir={run_dir}',
-              'method.name=oclplace', *OVERRIDES)
-    assert 'running train_offline.py' in res.stdout  # the offline model is trained on kitti first
-    streams = ', '.join(f'{e} ({N_SCANS} stream, {"+".join([str(N_SCANS)] * (len(SEQUENCES[e]) - 1))} test)'
-                        for e in ENVS)
-    assert f'environments: {streams}' in res.stdout
+    run('run_ocl.py', f'real.data_root={data_root}', f'cache_dir={cache}', f'run_dir={run_dir}',
+        'method.name=oclplace', *OVERRIDES)
+    offline = [json.loads(p.read_text()) for p in (cache / 'pretrained').glob('*/results.json')]
+    # trained on its own on kitti/00: all 16 scans mine a tuple (the lap partner 1 m away is the positive,
+    # the 14 others lie beyond the 7 m negative radius)
+    assert [(r['env'], [e['tuples'] for e in r['epochs']]) for r in offline] == [('kitti', [N_SCANS])]
     results = json.loads((run_dir / 'results.json').read_text())
     assert results['envs'] == ENVS and results['protocol'] == 'real' and results['method'] == 'oclplace'
+    assert results['config']['real']['data_root'] == str(data_root)
     f1 = np.asarray(results['f1'])
     assert f1.shape == (6, 6) and np.isfinite(f1).all() and ((0 <= f1) & (f1 <= 1)).all()
     assert (f1 > 0).any()  # real numbers, not an all-zero matrix
+    assert not np.allclose(f1[1:], f1[0])  # the streams changed the model: online learning took place
     for row in results['evaluations']:
-        for env in row:  # lap 2 revisits lap 1 in every test sequence
+        for env in row:  # every test sequence keeps its 16 frames, and lap 2 revisits lap 1
             n_tests = len(SEQUENCES[env['env']]) - 1
+            assert [s['n_frames'] for s in env['sequences']] == [N_SCANS] * n_tests
             assert [s['n_revisits'] for s in env['sequences']] == [REVISITS.get(env['env'], SCANS_PER_LAP)] * n_tests
     assert (run_dir / 'done').is_file()
 
