@@ -48,11 +48,17 @@ def main(argv=None) -> None:
     ckpt = Path(args.checkpoint)
     if not ckpt.is_file():
         raise ConfigError(f'{ckpt}: checkpoint not found')
-    # Our checkpoints carry their config: build the network they were trained with. Official ones are the
-    # paper network (the defaults).
+    # Our checkpoints carry their config: build the network they were trained with and make the images it
+    # was trained on (global BEV geometry and each environment's kind, z crop and aggregation). Official
+    # checkpoints are the paper network on the default geometry.
     stored = torch_load(ckpt)
     if isinstance(stored, dict) and isinstance(stored.get('config'), dict):
-        cfg['model'] = stored['config']['model']
+        trained = stored['config']
+        cfg['model'], cfg['bev'] = trained['model'], trained['bev']
+        for name, env in cfg[cfg['protocol']]['environments'].items():
+            old = trained.get(cfg['protocol'], {}).get('environments', {}).get(name)
+            if old:
+                env.update({k: old[k] for k in ('bev', 'z_range_m', 'aggregate') if k in old})
     device = resolve_device(cfg)
     model = build_model(cfg['model']).to(device)
     print(f'{ckpt}: {load_weights(model, ckpt)}')

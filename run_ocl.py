@@ -71,10 +71,10 @@ def main(argv=None) -> None:
     cfg = load_config(files, overrides)
 
     # ==== run folder, seed, device ====
-    run_dir = start_run(cfg, 'run_ocl.py')
-    if (run_dir / 'done').is_file():
-        print(f'{run_dir} is finished already (delete its done file to run again)')
+    if (Path(cfg['run_dir']) / 'done').is_file():  # checked first: a finished run's files stay untouched
+        print(f'{cfg["run_dir"]} is finished already (delete its done file to run again)')
         return
+    run_dir = start_run(cfg, 'run_ocl.py')
     rng = seed_everything(cfg['seed'])
     device = resolve_device(cfg)
     t_start = time.time()
@@ -96,6 +96,11 @@ def main(argv=None) -> None:
     progress = {'env': 1, 'pos': 0, 'f1': [], 'r1': [], 'rows': [], 'elapsed_s': 0.0}
     if args.resume and (ckpt_dir / 'last.pth').is_file():
         state = torch_load(ckpt_dir / 'last.pth')
+        ignore = ('progress', 'num_threads', 'device')  # may differ between the killed and the resumed run
+        changed = sorted(k for k in cfg if k not in ignore and cfg[k] != state['config'].get(k))
+        if changed:
+            raise ConfigError(f'{ckpt_dir / "last.pth"}: --resume with a different config (changed: '
+                              f'{", ".join(changed)}); use another run_dir or the same settings')
         method.load_state_dict(state['method'])
         set_rng_state(rng, state['rng'])
         progress = state['progress']
@@ -158,5 +163,5 @@ def main(argv=None) -> None:
 if __name__ == '__main__':
     try:
         main()
-    except (ConfigError, DatasetError, KeyError) as e:
+    except (ConfigError, DatasetError, ValueError) as e:
         sys.exit(f'error: {e}')

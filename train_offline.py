@@ -124,7 +124,7 @@ def main(argv=None) -> None:
     # ==== model and optimiser ====
     model = build_model(cfg['model']).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=pc['lr'])
-    ckpt_path, start_epoch = run_dir / 'checkpoint.pth', 0
+    ckpt_path, start_epoch, history = run_dir / 'checkpoint.pth', 0, []
     if args.resume and ckpt_path.is_file():
         ck = torch_load(ckpt_path)
         model.load_state_dict(ck['model'])
@@ -132,6 +132,7 @@ def main(argv=None) -> None:
         set_rng_state(rng, ck['rng'])
         gen.set_state(ck['torch_gen'])
         start_epoch = ck['epoch'] + 1
+        history = ck['history']
         print(f'resumed from {ckpt_path} after epoch {ck["epoch"]}')
     elif args.resume:
         print(f'--resume: no {ckpt_path}, starting fresh')
@@ -147,7 +148,6 @@ def main(argv=None) -> None:
                                     generator=gen)
 
     # ==== epochs: re-mine, then one pass over the tuples ====
-    history = []
     for epoch in range(start_epoch, pc['epochs']):
         # descriptors of randomly rotated copies: mining sees the same augmentation as training
         desc = embed_rotated(model, images, gen if pc['rotate_aug'] else None, device)
@@ -183,7 +183,7 @@ def main(argv=None) -> None:
         print(line)
         atomic_torch_save(ckpt_path, {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'epoch': epoch,
                                       'config': cfg, 'git': git_revision(), 'rng': rng_state(rng),
-                                      'torch_gen': gen.get_state()})
+                                      'torch_gen': gen.get_state(), 'history': history})
 
     # ==== records ====
     atomic_torch_save(run_dir / 'model.pth', {'model': model.state_dict(), 'config': cfg, 'git': git_revision(),

@@ -82,6 +82,8 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
     for n in names:
         e = block['environments'][n]
         root = Path(block['data_root']) / e['path']
+        if not root.is_dir():
+            raise DatasetError(f'{root}: dataset folder not found (real.data_root / real.environments.{n}.path)')
         out[n] = (_open_real(e['loader'], root, e['train']),
                   [_open_real(e['loader'], root, s) for s in e['test']] if tests else [],
                   {'loader': e['loader'], 'root': str(root.resolve())})

@@ -16,8 +16,13 @@ Ablation switches (Table III) and what each falls back to:
 - memory_forgetting=false: no pruning; the STM is a pure reservoir (Alg. 1 still scores it for the LTM).
 - hardness_consolidation=false: the LTM receives as many triplets as the hardness rule would have chosen,
   but drawn uniformly among the STM items that have a valid negative; full units and the end-of-environment
-  budget keep a uniformly random subset instead of the hardest.
-LTM descriptors used for mining are those computed at insertion or at the last consolidation.
+  budget keep a uniformly random subset instead of the hardest (the LTM is still re-embedded then).
+A triplet (identified by its anchor and negative frames) enters the LTM once: hard pairs stay hard across
+forgetting passes and would otherwise fill a unit with copies. Scores stored at insertion use the full cached
+descriptors, like the consolidation pass. LTM descriptors used for mining are those computed at insertion or
+at the last consolidation. Memory budget: the STM holds M images and each LTM unit up to M triplets (the
+paper: "each long-term memory unit is assigned the same capacity as M^s"), cut to ltm_budget triplets in
+total after each environment, so OCLPlace stores more images than ER at the same M, as in the paper.
 """
 from __future__ import annotations
 
@@ -46,17 +51,33 @@ class OCLPlace(Method):
         # tau_hard=-inf returns every item that has a valid negative, with its hardest negative j*.
         res = forgetting_step(self.stm.desc, self.stm.positions, self.stm.env, self.rng, self.mem['margin'],
                               self.mem['tau_neg_m'], -np.inf, hp['pca_dim'])
-        hard = res.triplet_hardness > hp['tau_hard']
+        hard = res.triplet_hardness > hp['tau_hard']  # selection in the PCA space, as Alg. 1 line 13
         if hp['hardness_consolidation']:
-            pick, score = np.flatnonzero(hard), res.triplet_hardness[hard]
+            pick = np.flatnonzero(hard)
         else:
             pick = self.rng.choice(len(res.anchors), size=int(hard.sum()), replace=False)
-            score = self.rng.random(len(pick))  # random scores: full units keep a uniform subset
-        if len(pick):
+        a, p, n = res.anchors[pick], res.positives[pick], res.negatives[pick]
+        keep = self._not_in_ltm(a, n)  # a hard pair stays hard across passes: store each triplet once
+        a, p, n = a[keep], p[keep], n[keep]
+        if len(a):
+            z = self.stm.desc
+            if hp['hardness_consolidation']:
+                # scored like consolidate() does (full descriptors), so a unit compares like with like
+                score = (self.mem['margin'] + ((z[a] - z[p]) ** 2).sum(1) - ((z[a] - z[n]) ** 2).sum(1))
+            else:
+                score = self.rng.random(len(a))  # random scores: full units keep a uniform subset
             fr = self.stm.frames
-            self.ltm.add(fr(res.anchors[pick]), fr(res.positives[pick]), fr(res.negatives[pick]), score)
+            self.ltm.add(fr(a), fr(p), fr(n), score.astype(np.float64))
         if hp['memory_forgetting'] and len(res.prune_pairs):
             self.stm.remove_pairs(res.prune_pairs)  # after copying the triplets out: this re-indexes
+
+    def _not_in_ltm(self, anchors: np.ndarray, negatives: np.ndarray) -> np.ndarray:
+        """Mask of STM triplets (anchor, negative item indices) not stored in the LTM yet; frames are
+        identified by (environment, timestamp), which is unique within a stream."""
+        stored = {(int(e[0]), float(t[0]), int(e[2]), float(t[2])) for e, t in zip(self.ltm.env, self.ltm.times)}
+        env, times = self.stm.env, self.stm.times
+        return np.array([(int(env[i]), float(times[i]), int(env[j]), float(times[j])) not in stored
+                         for i, j in zip(anchors, negatives)], dtype=bool)
 
     def end_env(self, env: int) -> None:
         if not len(self.ltm):
@@ -64,7 +85,8 @@ class OCLPlace(Method):
         budget = self.hp['ltm_budget'] or self.mem['size']
         if self.hp['hardness_consolidation']:
             self.ltm.consolidate(self.embed, self.mem['margin'], budget)
-        else:  # the ablation downsamples uniformly, with the same per-environment balance
+        else:  # the ablation re-embeds like the full method, then downsamples uniformly with the same balance
+            self.ltm.consolidate(self.embed, self.mem['margin'], len(self.ltm))
             keep = budget_keep(self.ltm.env[:, ANCHOR], self.rng.random(len(self.ltm)), self.ltm.n_units, budget)
             state = self.ltm.state_dict()
             for k in ('images', 'positions', 'times', 'env', 'desc', 'hardness'):

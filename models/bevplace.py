@@ -207,11 +207,14 @@ def load_weights(model: BEVPlace, path: str | Path) -> dict:
     """Load a checkpoint strictly into model; returns a summary (format, tensor count, scalar metadata).
 
     Accepts the official BEVPlace++ file ({'state_dict': ..., 'epoch': ...}, 'module.' prefixes stripped),
-    this repository's checkpoints ({'model': state_dict, ...}) and a bare state dict.
+    this repository's checkpoints ({'model': state_dict, ...} from train_offline.py, {'method': {'model': ...}}
+    from run_ocl.py) and a bare state dict.
     """
     ckpt = _load_file(path)
     if not isinstance(ckpt, dict):
         raise CheckpointError(f'{path}: expected a dict, got {type(ckpt).__name__}')
+    if isinstance(ckpt.get('method'), dict) and 'model' in ckpt['method']:  # an online-protocol checkpoint
+        ckpt = {**{k: v for k, v in ckpt.items() if k != 'method'}, 'model': ckpt['method']['model']}
     fmt = 'official' if 'state_dict' in ckpt else 'repo' if 'model' in ckpt else 'state_dict'
     state = ckpt if fmt == 'state_dict' else ckpt['state_dict' if fmt == 'official' else 'model']
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):

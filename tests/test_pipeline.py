@@ -82,7 +82,15 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     proc.wait()
     assert mid_env, 'the run ended before it could be killed mid-environment'
     assert not (killed / 'results.json').exists()
+    bad = ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', 'memory.size=30', '--resume', check=False)
+    assert bad.returncode != 0 and 'different config (changed: memory)' in bad.stderr
     ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', '--resume')
     a, b = (json.loads((d / 'results.json').read_text()) for d in (full, killed))
     assert a['f1'] == b['f1'] and a['recall_at_1'] == b['recall_at_1']
     assert 'resumed at environment 1' in (killed / 'log.txt').read_text()
+    # an online-protocol checkpoint evaluates directly, with the network and images it was trained with
+    run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth',
+        '--out', tmp_path / 'eval.json', 'progress=false', 'synthetic.order=[roads, city, aerial]',
+        'synthetic.world.length_scale=0.1', 'synthetic.world.azimuth_scale=0.1')
+    rows = json.loads((tmp_path / 'eval.json').read_text())['environments']
+    assert [r['env'] for r in rows] == ['roads', 'city', 'aerial']

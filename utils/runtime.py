@@ -18,7 +18,8 @@ from utils.io import git_revision
 
 
 class Tee:
-    """Mirror stdout/stderr into <run_dir>/log.txt (appending, so a resumed run keeps its history)."""
+    """Mirror stdout into <run_dir>/log.txt (appending, so a resumed run keeps its history). stderr (progress
+    bars, warnings, the one-line error of a failed run) stays on the terminal only."""
 
     def __init__(self, path: Path, stream):
         self.file, self.stream = open(path, 'a', buffering=1), stream
