@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from utils.records import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
+from utils.records import TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
 
 TABLE2_METHODS = {'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
                   'incloud': 'InCloud', 'oclplace': 'OCLPlace'}

@@ -37,8 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from datasets.base import DatasetError
-from datasets.poses import interpolate_poses, read_tum, shift_origin
-from datasets.rosbags_io import BagTopic, pointcloud2_array
+from datasets.rosbags_io import BagTopic, match_tum_ground_truth, pointcloud2_array
 
 log = logging.getLogger(__name__)
 
@@ -64,15 +63,9 @@ class BotanicSequence:
         self._topic = BagTopic(bags, topic, POINTCLOUD2, size_fields=('height', 'width'))
         self.skipped: Counter = Counter(self._topic.skipped)
 
-        gt_t, gt_xyz, gt_rot, self.skipped['nonfinite_gt_rows'] = read_tum(gt_path)
-        stamps_s = self._topic.stamps_ns * 1e-9
-        keep, poses = interpolate_poses(stamps_s, gt_t, gt_xyz, gt_rot, max_gap_s)
-        self.skipped['outside_gt'] = int((~keep).sum())
-        if not keep.any():
-            raise DatasetError(f"{self._topic.where}: no scan lies within the ground-truth span of {gt_path}")
-        self._messages = np.flatnonzero(keep)  # index into the topic's kept messages
-        self.times = stamps_s[keep]
-        self.poses = shift_origin(poses, origin_m)
+        self._messages, self.times, self.poses, skipped = match_tum_ground_truth(
+            self._topic, gt_path, max_gap_s, origin_m, 'scan')  # _messages: index into the topic's messages
+        self.skipped.update(skipped)
         log.info("%s: %d scans, skipped %s", self.name, len(self), dict(self.skipped))
 
     def __len__(self) -> int:

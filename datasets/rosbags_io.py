@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from datasets.base import DatasetError
+from datasets.poses import interpolate_poses, read_tum, shift_origin
 
 ROSBAGS_HINT = "pip install rosbags (needed for BotanicGarden/MARS-LVIG bags)"
 
@@ -315,3 +316,19 @@ class BagTopic:
         # The reader, its connections, typestore-backed layout and a running generator do not pickle (spawned
         # DataLoader workers); _open rebuilds them on first use.
         return {**self.__dict__, '_reader': None, '_stream': None, 'connections': [], 'layout': None}
+
+
+def match_tum_ground_truth(topic: BagTopic, gt_path: Path, max_gap_s: float, origin_m, what: str):
+    """Header stamps of `topic` matched to a TUM ground-truth file (BotanicGarden, MARS-LVIG).
+
+    Poses are interpolated at each message's header stamp; messages outside the ground-truth span or in a
+    gap longer than max_gap_s are dropped. Returns (kept message indices into the topic, times (N,) s,
+    poses (N, 4, 4), skip counts: nonfinite_gt_rows, outside_gt). `what` names the records in errors.
+    """
+    gt_t, gt_xyz, gt_rot, nonfinite = read_tum(gt_path)
+    stamps_s = topic.stamps_ns * 1e-9
+    keep, poses = interpolate_poses(stamps_s, gt_t, gt_xyz, gt_rot, max_gap_s)
+    if not keep.any():
+        raise DatasetError(f"{topic.where}: no {what} lies within the ground-truth span of {gt_path}")
+    skipped = {'nonfinite_gt_rows': nonfinite, 'outside_gt': int((~keep).sum())}
+    return np.flatnonzero(keep), stamps_s[keep], shift_origin(poses, origin_m), skipped
