@@ -6,7 +6,8 @@ frames, then times online steps split into embedding the new frame, training (lo
 memory work: insertion, mining, one forgetting pass (Alg. 1) amortised over methods.oclplace.forget_every
 frames, feature refreshing amortised over memory.refresh_every frames, and the end-of-environment LTM
 consolidation amortised over a 1000-frame environment. Throughput (scans/s) and the real-time factor against a
-10 Hz LiDAR follow from the per-frame total.
+10 Hz LiDAR follow from the per-frame total. `scaling_M` repeats the CPU-preset measurement for M = 100, 200,
+500 and 1000.
 """
 from __future__ import annotations
 
@@ -41,8 +42,8 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def measure(preset: str, steps: int, device: torch.device) -> dict:
-    cfg = load_config(PRESETS[preset], ['memory.size=1000', 'progress=false'])
+def measure(preset: str, steps: int, device: torch.device, memory_size: int = 1000) -> dict:
+    cfg = load_config(PRESETS[preset], [f'memory.size={memory_size}', 'progress=false'])
     rng = seed_everything(0)
     size = 2 * round(cfg['bev']['range_m'] / cfg['bev']['pixel_m']) + 1
     method = OCLPlace(build_model(cfg['model']).to(device), cfg, (size, size), device, rng)
@@ -91,4 +92,10 @@ def run(quick: bool = False) -> dict:
         for preset in PRESETS:
             steps = (1 if quick else 3) if (preset == 'paper' and device.type == 'cpu') else (5 if quick else 20)
             rows.append(measure(preset, steps, device))
-    return {'rows': rows}
+    # how the memory work grows with M (CPU preset on CPU): forgetting pass, per-step insertion + mining
+    scaling = []
+    for m in (100, 200, 500, 1000):
+        r = measure('cpu', 2 if quick else 10, torch.device('cpu'), memory_size=m)
+        scaling.append({k: r[k] for k in ('M', 'ms_forgetting_pass', 'ms_insert_and_mining', 'ms_memory',
+                                          'ms_train', 'memory_share')})
+    return {'rows': rows, 'scaling_M': scaling}
