@@ -163,9 +163,17 @@ class ShortTermMemory:
             slot = reservoir_slot(self.n_offered, self.capacity_pairs, self._rng)
             if slot is None:
                 return None
+        self.replace_pair(slot, query, positive)
+        return slot
+
+    def replace_pair(self, slot: int, query: Frame, positive: Frame) -> None:
+        """Overwrite stored pair `slot` in place, O(1) (other replacement policies, e.g. InCloud's balance)."""
+        if not 0 <= slot < self.n_pairs:
+            raise ValueError(f"ShortTermMemory.replace_pair: slot must lie in [0, {self.n_pairs}), got {slot}")
+        self._check_frame(query, "query")
+        self._check_frame(positive, "positive")
         self._write(2 * slot, query)
         self._write(2 * slot + 1, positive)
-        return slot
 
     def remove_pairs(self, pair_indices: np.ndarray) -> None:
         """Forget the pairs `pair_indices` (k,) int (duplicates allowed); the rest move down in order."""

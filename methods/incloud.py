@@ -62,7 +62,7 @@ class BalancedPairMemory(ShortTermMemory):
     """The STM with class-balanced reservoir sampling over environments (see the module docstring).
 
     Storage and pair layout (pair p = items 2p, 2p + 1) are the base's; an eviction overwrites the victim's
-    slot in place through the base's own writer, O(1) (remove_pairs + add_pair would shift the whole memory:
+    slot in place (ShortTermMemory.replace_pair), O(1) (remove_pairs + add_pair would shift the whole memory:
     ~18 ms per frame at M = 500, 201 x 201 images, 8192-D descriptors).
     """
 
@@ -77,8 +77,6 @@ class BalancedPairMemory(ShortTermMemory):
         self.seen[env] = self.seen.get(env, 0) + 1
         if self.n_pairs < self.capacity_pairs:
             return super().add_pair(query, positive)
-        self._check_frame(query, 'query')
-        self._check_frame(positive, 'positive')
         self.n_offered += 1
         pair_env = self.env[0::2]  # (k,) environment of each stored pair
         counts = np.bincount(pair_env, minlength=env + 1)
@@ -89,8 +87,7 @@ class BalancedPairMemory(ShortTermMemory):
             if j >= counts[env]:
                 return None
             victim = int(np.flatnonzero(pair_env == env)[j])
-        self._write(2 * victim, query)
-        self._write(2 * victim + 1, positive)
+        self.replace_pair(victim, query, positive)
         return victim
 
     def state_dict(self) -> dict:
