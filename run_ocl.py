@@ -54,12 +54,13 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     first = environment_names(cfg)[0]
     key = config_hash({'protocol': cfg['protocol'], 'env': first, 'env_cfg': block['environments'][first],
                        'data': block.get('world', block.get('data_root')), 'bev': cfg['bev'],
-                       'model': cfg['model'], 'pretrain': cfg['pretrain'], 'seed': cfg['seed']})
+                       'model': cfg['model'], 'seed': cfg['seed'],
+                       'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir')}})
     out = Path(cfg['cache_dir']) / 'pretrained' / key
     if not (out / 'done').is_file():
         print(f'no offline model for these settings yet: running train_offline.py into {out}')
         cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), *files, *overrides,
-               f'run_dir={out}', f'progress={str(cfg["progress"]).lower()}']
+               f'pretrain.run_dir={out}', f'progress={str(cfg["progress"]).lower()}']
         if subprocess.run(cmd).returncode != 0:
             raise SystemExit(f'error: offline training failed (log: {out / "log.txt"})')
     return out / 'model.pth'

@@ -10,6 +10,8 @@ data is used for selection; the per-epoch test F1 is logged for information only
     python train_offline.py configs/cpu.yaml                 # the CPU preset
     python train_offline.py --dataset kitti --root /data/kitti/odometry   # real KITTI 00
     python train_offline.py configs/cpu.yaml --resume        # continue a killed run
+Outputs go to pretrain.run_dir (default runs/pretrain): model.pth (the model to use), checkpoint.pth (resume),
+results.json, log.txt, config.yaml, done.
 """
 from __future__ import annotations
 
@@ -43,7 +45,7 @@ def parse_args(argv=None):
     p.add_argument('--root', default=None, help='KITTI odometry folder holding sequences/ and poses/')
     p.add_argument('--seq', default=None, help="KITTI training sequence (default '00')")
     p.add_argument('--init', default=None, help='start from this checkpoint (ours or official model_best.pth.tar)')
-    p.add_argument('--resume', action='store_true', help='continue from <run_dir>/checkpoint.pth')
+    p.add_argument('--resume', action='store_true', help='continue from <pretrain.run_dir>/checkpoint.pth')
     return p.parse_intermixed_args(argv)
 
 
@@ -110,7 +112,7 @@ def main(argv=None) -> None:
     pc = cfg['pretrain']
 
     # ==== run folder, seed, device ====
-    run_dir = start_run(cfg, 'train_offline.py')
+    run_dir = start_run(cfg, 'train_offline.py', pc['run_dir'])
     rng = seed_everything(cfg['seed'])
     gen = torch.Generator().manual_seed(cfg['seed'])
     device = resolve_device(cfg)

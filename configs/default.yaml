@@ -25,6 +25,7 @@ model:                       # BEVPlace++ (REM + ResNet-34 conv1..layer2 + NetVL
 
 pretrain:                    # train_offline.py: BEVPlace++ recipe on the first environment's train sequence
   checkpoint: ''             # str; skip training and start the online protocol from this file (ours or official)
+  run_dir: runs/pretrain     # str; where train_offline.py writes (its own folder: run_ocl.py runs use run_dir)
   epochs: 8                  # int; passes over all queries, negatives re-mined from fresh descriptors each epoch
   lr: 1.0e-4                 # float; Adam learning rate, no decay, no schedule
   batch_tuples: 4            # int; (query, positive, negatives) tuples per optimiser step

@@ -33,8 +33,8 @@ def ocl(cache, run_dir, *extra, **kw):
 
 def test_train_offline_then_eval(cache, tmp_path):
     a, b = tmp_path / 'a', tmp_path / 'b'
-    run('train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={a}')
-    run('train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={b}')
+    run('train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}', f'pretrain.run_dir={a}')
+    run('train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}', f'pretrain.run_dir={b}')
     sa, sb = (torch.load(d / 'model.pth', weights_only=True)['model'] for d in (a, b))
     assert all(torch.equal(sa[k], sb[k]) for k in sa)  # same config and seed -> same weights
     res = run('eval.py', 'configs/debug.yaml', f'cache_dir={cache}', '--checkpoint', a / 'model.pth',

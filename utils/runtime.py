@@ -36,9 +36,10 @@ class Tee:
         return self.stream.isatty()
 
 
-def start_run(cfg: dict, script: str) -> Path:
-    """Create the run folder, tee the log, save the resolved config and print what runs where."""
-    run_dir = Path(cfg['run_dir'])
+def start_run(cfg: dict, script: str, run_dir: str | Path | None = None) -> Path:
+    """Create the run folder (default cfg['run_dir']), tee the log, save the resolved config and print what
+    runs where."""
+    run_dir = Path(run_dir or cfg['run_dir'])
     run_dir.mkdir(parents=True, exist_ok=True)
     sys.stdout = Tee(run_dir / 'log.txt', sys.stdout)
     save_config(cfg, run_dir / 'config.yaml')
