@@ -89,17 +89,21 @@ class EWCpp(FineTune):
         self.anchor = [p.detach().clone() for p in self.params]
 
     def regularizers(self, batch: TripletBatch, z: torch.Tensor) -> dict:
+        # Logged only (detached): its exact gradient is added in adjust_gradients, after the Fisher has read the
+        # triplet-loss gradient alone (subtracting a large penalty gradient in float32 would lose precision).
         if self.anchor is None:
             return {}
-        return {'ewc': ewc_penalty(self.params, self.importance, self.anchor, self.hp['weight'])}
+        return {'ewc': ewc_penalty(self.params, self.importance, self.anchor, self.hp['weight']).detach()}
 
     @torch.no_grad()
     def adjust_gradients(self) -> None:
         grads = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in self.params]
-        if self.anchor is not None:  # remove the penalty's share: the Fisher sees the triplet loss alone
-            for g, p, f, a in zip(grads, self.params, self.importance, self.anchor):
-                g.sub_(2.0 * self.hp['weight'] * f * (p - a))
-        self.fisher.accumulate(grads)
+        self.fisher.accumulate(grads)  # the triplet loss's gradient: the penalty is not in the graph
+        if self.anchor is not None:  # d/dtheta of weight * sum F (theta - theta*)^2
+            for p, f, a in zip(self.params, self.importance, self.anchor):
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                p.grad.add_(2.0 * self.hp['weight'] * f * (p - a))
 
     def extra_state(self) -> dict:
         return {'fisher': self.fisher.state_dict(), 'importance': self.importance, 'anchor': self.anchor}

@@ -230,10 +230,21 @@ def test_ewcpp_penalty_starts_at_the_boundary_and_the_fisher_sees_the_triplet_gr
             p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
     batch = m.make_batch()
     g = current_gradient(m, batch)
+    pull = torch.cat([(2 * m.hp['weight'] * f * (p.detach() - a)).reshape(-1)
+                      for p, f, a in zip(m.params, m.importance, m.anchor)])
+    seen, step = {}, m.opt.step
+
+    def capture(*args, **kwargs):  # the gradient Adam receives
+        seen['g'] = torch.cat([p.grad.reshape(-1).clone() for p in m.params])
+        return step(*args, **kwargs)
+    m.opt.step = capture
     logs = m.train_step(batch)
     assert logs['ewc'] > 1e-3
     fisher = torch.cat([f.reshape(-1) for f in m.fisher.fisher])  # alpha = 1, every step: F = g^2
     assert torch.allclose(fisher, g ** 2, rtol=1e-3, atol=1e-12)
+    # the applied gradient is the triplet loss's plus the penalty's 2 * weight * F_hat * (theta - theta*)
+    assert torch.allclose(seen['g'], g + pull, rtol=1e-4, atol=1e-8)
+    assert not torch.allclose(seen['g'], g, rtol=1e-3, atol=1e-8)
 
 
 # ---- A-GEM ----
