@@ -1,5 +1,5 @@
 # oclplace: every key the code reads, with its unit and allowed values. Experiment files hold only deltas
-# (see configs/README.md); CLI overrides look like `ocl.lr=1e-4`. Values here are the paper's (Sec. V-F).
+# (README.md, "Configuration"); CLI overrides look like `ocl.lr=1e-4`. Values here are the paper's (Sec. V-F).
 
 seed: 0                      # int; seeds python, numpy and torch through utils.seed.seed_everything
 device: auto                 # auto | cpu | cuda  (auto = cuda when available)
