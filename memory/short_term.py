@@ -279,3 +279,13 @@ class PairFormer:
                 partner = self._recent[ok[-1]]
         self._recent.append(frame)
         return partner
+
+    def state_dict(self) -> dict:
+        """The recent-frame window (frames as dicts of arrays), so a resumed stream pairs exactly as before."""
+        return {"recent": [f._asdict() for f in self._recent]}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._recent.clear()
+        self._recent.extend(Frame(image=np.asarray(f["image"]), position=np.asarray(f["position"]),
+                                  time=float(f["time"]), env=int(f["env"]), desc=np.asarray(f["desc"]))
+                            for f in state["recent"])

@@ -32,6 +32,7 @@ from memory.short_term import Frame as MemFrame
 from memory.short_term import PairFormer, ShortTermMemory
 from models.bev import to_network_input
 from models.losses import lazy_triplet_loss
+from utils.runtime import embed_images
 
 
 @dataclass
@@ -226,29 +227,22 @@ class Method:
     def adjust_gradients(self) -> None:
         """Edit the gradients between backward and step (A-GEM)."""
 
-    @torch.no_grad()
     def embed(self, images: np.ndarray) -> np.ndarray:
         """(n, S, S) uint8 -> (n, D) float32 descriptors in eval mode (BatchNorm running statistics)."""
-        was = self.model.training
-        self.model.eval()
-        out = [self.forward(images[s:s + self.ocl['eval_batch']]).float().cpu().numpy()
-               for s in range(0, len(images), self.ocl['eval_batch'])]
-        self.model.train(was)
-        return np.concatenate(out) if out else np.zeros((0, self.dim), np.float32)
+        return embed_images(self.model, images, self.device, self.ocl['eval_batch'])
 
     # ---- checkpointing ----
     def state_dict(self) -> dict:
         return {'model': self.model.state_dict(), 'optimizer': self.opt.state_dict(),
-                'stm': self.stm.state_dict(), 'pairs': [_frame_state(f) for f in self.pairs._recent],
-                'recent': [[_frame_state(f) for f in p] for p in self.recent], 'env': self.env,
+                'stm': self.stm.state_dict(), 'pairs': self.pairs.state_dict(),
+                'recent': [[f._asdict() for f in p] for p in self.recent], 'env': self.env,
                 'frames_seen': self.frames_seen, 'steps': self.steps, 'extra': self.extra_state()}
 
     def load_state_dict(self, sd: dict) -> None:
         self.model.load_state_dict(sd['model'])
         self.opt.load_state_dict(sd['optimizer'])
         self.stm.load_state_dict(numpy_tree(sd['stm']))
-        self.pairs._recent.clear()
-        self.pairs._recent.extend(_frame_from_state(f) for f in sd['pairs'])
+        self.pairs.load_state_dict(numpy_tree(sd['pairs']))
         self.recent.clear()
         self.recent.extend(tuple(_frame_from_state(f) for f in p) for p in sd['recent'])
         self.env, self.frames_seen, self.steps = sd['env'], sd['frames_seen'], sd['steps']
@@ -266,10 +260,6 @@ def numpy_tree(obj):
     if isinstance(obj, dict):
         return {k: numpy_tree(v) for k, v in obj.items()}
     return obj.numpy() if hasattr(obj, 'numpy') else obj
-
-
-def _frame_state(f: MemFrame) -> dict:
-    return f._asdict()
 
 
 def _frame_from_state(d: dict) -> MemFrame:
