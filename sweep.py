@@ -7,7 +7,7 @@ incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI)
 
     python sweep.py configs/table2/*.yaml --workers 2 --preset configs/cpu.yaml
     python sweep.py configs/table3/*.yaml --slurm --slurm-partition gpu
-    python sweep.py --quick              # Table II at M = 200 + source-only, 2 seeds, CPU preset (REPRODUCE.md)
+    python sweep.py --quick              # Table II at M = 200 + source-only, 2 seeds, configs/quick.yaml
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from utils.config import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parent
 QUICK_CONFIGS = ['configs/table2/*_m200.yaml', 'configs/table2/source_only.yaml']
-QUICK_PRESET = str(REPO / 'configs' / 'cpu.yaml')
+QUICK_PRESET = str(REPO / 'configs' / 'quick.yaml')  # the CPU preset, one step per 4 scans
 RESERVED = ('seed', 'run_dir')  # set by the sweep for every run; an override would break the layout
 
 
@@ -104,13 +104,16 @@ def launch(job: Job, threads: int) -> int:
 def waves(jobs: list[Job]) -> list[list[Job]]:
     """Split the jobs so that no two concurrent runs build the same cache entry (the caches have no locks).
 
-    Wave 1: the first job alone (it generates the synthetic world and the BEV caches, shared by every run).
-    Wave 2: the first job of every other seed (each trains the offline model of its seed, shared by the
-    methods). Wave 3: the rest. Assumes the cells share data and offline settings, as the table configs do.
+    Wave 1: the first job alone (it generates the synthetic world and the BEV caches, shared by every run,
+    and the offline model of its seed). Wave 2: the first job of every other seed (each trains the offline
+    model of its seed, shared by the methods), beside the other jobs of the first seed, whose caches exist by
+    then (so the workers are not idle while the other seeds pre-train). Wave 3: the rest. Assumes the cells
+    share data and offline settings, as the table configs do.
     """
     firsts = [next(j for j in jobs if j.seed == seed) for seed in dict.fromkeys(j.seed for j in jobs)]
     rest = [j for j in jobs if j not in firsts]
-    return [w for w in (firsts[:1], firsts[1:], rest) if w]
+    ready = [j for j in rest if j.seed == firsts[0].seed]
+    return [w for w in (firsts[:1], firsts[1:] + ready, [j for j in rest if j not in ready]) if w]
 
 
 def run_local(jobs: list[Job], workers: int) -> list[Job]:
@@ -166,7 +169,7 @@ def get_args_parser() -> argparse.ArgumentParser:
                                                         'sweep and stop; never while the sweep is running')
     p.add_argument('--quick', action='store_true',
                    help=f'the CPU quick mode: {" ".join(QUICK_CONFIGS)}, 2 seeds, 2 workers, '
-                        '--preset configs/cpu.yaml, sweep name "quick" (under one hour on 2 cores)')
+                        '--preset configs/quick.yaml, sweep name "quick" (under one hour on 2 cores)')
     p.add_argument('--slurm', action='store_true', help='submit to SLURM through submitit instead of running here')
     p.add_argument('--slurm-partition', default='', help='SLURM partition (default: the cluster default)')
     p.add_argument('--slurm-time-min', type=int, default=240, help='time limit per run in minutes (default: 240)')

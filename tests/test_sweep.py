@@ -56,7 +56,7 @@ def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch):
 def test_waves_keep_shared_caches_single_writer():
     jobs = sweep.plan([Path(c) for c in CELLS], 3, Path('runs/t'), [], [])
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
-    assert names == [['a_none/s0'], ['a_none/s1', 'a_none/s2'], ['d_all/s0', 'd_all/s1', 'd_all/s2']]
+    assert names == [['a_none/s0'], ['a_none/s1', 'a_none/s2', 'd_all/s0'], ['d_all/s1', 'd_all/s2']]
 
 
 def test_command_applies_preset_then_cell_then_overrides(tmp_path):
@@ -121,11 +121,11 @@ def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch
         'configs': ['configs/table3/a_none.yaml'], 'sets': []}
 
 
-def test_quick_mode_is_table2_at_m200_with_source_only_2_seeds_cpu_preset(tmp_path, fake_launch, capsys):
+def test_quick_mode_is_table2_at_m200_with_source_only_2_seeds_quick_preset(tmp_path, fake_launch, capsys):
     assert sweep.main(['--quick', '--dry-run', '--root', str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert f'sweep {tmp_path / "quick"}: 16 runs' in out and fake_launch == []
     cells = {line.split()[3].rsplit('/', 1)[1] for line in out.splitlines() if 'run_ocl.py' in line}
     assert cells == {f'{m}_m200.yaml' for m in ('finetune', 'lwf', 'ewcpp', 'agem', 'er', 'incloud', 'oclplace')} | {
         'source_only.yaml'}
-    assert all(line.split()[2].endswith('configs/cpu.yaml') for line in out.splitlines() if 'run_ocl.py' in line)
+    assert all(line.split()[2].endswith('configs/quick.yaml') for line in out.splitlines() if 'run_ocl.py' in line)
