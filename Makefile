@@ -2,6 +2,8 @@
 # Both create .venv when missing and install what they need. torch is pinned to the CPU wheel here; on a
 # GPU machine install your own torch build into .venv first (requirements.txt keeps a range).
 PY := .venv/bin/python
+SHELL := /bin/bash
+.SHELLFLAGS := -o pipefail -c   # `tables.py ... | tee` fails when tables.py fails
 STAMP := .venv/.installed-$(shell cat requirements.txt requirements-extra.txt | cksum | cut -d' ' -f1)
 
 $(STAMP): requirements.txt requirements-extra.txt
@@ -11,7 +13,7 @@ $(STAMP): requirements.txt requirements-extra.txt
 	$(PY) -m pip install -q -r requirements.txt -r requirements-extra.txt pytest
 	rm -f .venv/.installed-* && touch $@
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench quick paper-cpu clean
 install: $(STAMP)
 
 demo: $(STAMP)
@@ -22,6 +24,26 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench.py --quick
+
+# Quick mode (REPRODUCE.md): Table II at M = 200 x 2 seeds, Fig. 2, Fig. 3 and the heatmaps on the synthetic
+# world with configs/quick.yaml; under an hour on 2 cores. Rerunning skips finished runs.
+quick: $(STAMP)
+	$(PY) sweep.py --quick
+	$(PY) tables.py runs/quick --paper | tee runs/quick/tables.md
+	$(PY) plots.py fig3 runs/quick --memory-size 200 --out figures/quick
+	$(PY) plots.py heatmaps runs/quick --out figures/quick
+	$(PY) plots.py fig2 configs/cpu.yaml --out figures/quick
+
+# The full synthetic Table II (29 configs) and Table III (6 rows) x 5 seeds with the CPU network
+# (configs/cpu.yaml), then every table and figure: an estimated 12 hours on 2 cores (REPRODUCE.md).
+paper-cpu: $(STAMP)
+	$(PY) sweep.py "configs/table2/*.yaml" --preset configs/cpu.yaml --workers 2 --name table2_cpu
+	$(PY) sweep.py "configs/table3/*.yaml" --preset configs/cpu.yaml --workers 2 --name table3_cpu
+	$(PY) tables.py runs/table2_cpu runs/table3_cpu --paper | tee runs/tables_cpu.md
+	$(PY) tables.py runs/table2_cpu runs/table3_cpu --latex > runs/tables_cpu.tex
+	$(PY) plots.py fig3 runs/table2_cpu --memory-size 500 --out figures/cpu
+	$(PY) plots.py heatmaps runs/table2_cpu runs/table3_cpu --out figures/cpu
+	$(PY) plots.py fig2 configs/cpu.yaml --out figures/cpu
 
 clean:
 	rm -rf runs .cache

@@ -6,7 +6,7 @@ rotations (warp + trunk + back-rotation per rotation, float32 angles from torch.
 both forwards share weights; their global descriptors must agree to 1e-4.
 
 Measured: images/s at batch 1 and 32 (fp32, eval mode, no grad) for the paper preset (201 x 201, 8 rotations)
-and the CPU preset (65 x 65, 4 rotations); on CUDA also bf16 autocast and channels_last for the fast model.
+and the CPU preset (65 x 65, 4 rotations); channels_last for the fast model, and on CUDA bf16 autocast too.
 
     python -c "import bench.descriptor as b; print(b.run(quick=True))"
 """
@@ -122,15 +122,21 @@ def run(quick: bool = False) -> dict:
                     row['fast_bf16_img_s'] = _images_per_s(model, x, iters)
                     with torch.no_grad():
                         row['bf16_max_abs_diff'] = float((model(x).float() - desc).abs().max())
-                model.to(memory_format=torch.channels_last)
-                x_cl = x.contiguous(memory_format=torch.channels_last)
-                row['fast_channels_last_img_s'] = _images_per_s(model, x_cl, iters)
+            # channels_last (NHWC) also on CPU: oneDNN convolutions then skip the NCHW reorders
+            model.to(memory_format=torch.channels_last)
+            x_cl = x.contiguous(memory_format=torch.channels_last)
+            row['fast_channels_last_img_s'] = _images_per_s(model, x_cl, iters)
+            row['channels_last_speedup'] = round(row['fast_channels_last_img_s'] / official, 2)
+            with torch.no_grad():
+                row['channels_last_max_abs_diff'] = float((model(x_cl) - desc).abs().max())
+            if not cpu:
                 with torch.autocast('cuda', dtype=torch.bfloat16):
                     row['fast_bf16_channels_last_img_s'] = _images_per_s(model, x_cl, iters)
-                model.to(memory_format=torch.contiguous_format)
+            model.to(memory_format=torch.contiguous_format)
             entry[f'batch_{batch}'] = row
         results['presets'][name] = entry
-    diffs = [r['max_abs_diff'] for p in results['presets'].values() for k, r in p.items() if k.startswith('batch_')]
+    diffs = [r[d] for p in results['presets'].values() for k, r in p.items() if k.startswith('batch_')
+             for d in ('max_abs_diff', 'channels_last_max_abs_diff')]
     results['max_abs_diff'] = max(diffs)
     results['within_1e-4'] = results['max_abs_diff'] <= 1e-4
     return results

@@ -87,6 +87,18 @@ def test_fast_forward_matches_official_forward():
         torch.testing.assert_close(model.double()(x[:1].double()).float(), fast[:1], atol=1e-5, rtol=0)
 
 
+def test_channels_last_gives_the_same_descriptor():
+    model = BEVPlace(**PRESETS['cpu'], generator=gen(0)).eval()
+    x = to_network_input(bev_batch(2, 0, pixel_m=1.25))
+    with torch.no_grad():
+        ref = model(x)
+        model.to(memory_format=torch.channels_last)
+        x_cl = x.contiguous(memory_format=torch.channels_last)
+        desc = model(x_cl)
+    assert not x_cl.is_contiguous()  # the input really is NHWC, so REM's channels_last branch ran
+    torch.testing.assert_close(desc, ref, atol=1e-5, rtol=0)
+
+
 def test_rot90_of_the_bev_leaves_the_descriptor_unchanged():
     # Paper geometry and rotations (201 x 201, 8 x 45 deg), narrower trunk to keep the test fast. Random
     # NetVLAD weights map every input to nearly the same descriptor, so k-means init makes them discriminative.
