@@ -50,7 +50,10 @@ def matrices(records: list[dict]) -> tuple[np.ndarray, list[str]]:
 
 
 def variant(rec: dict) -> str:
-    """File-name key of a run's method: e.g. er_m200, oclplace_m500, oclplace_m500_a (Table III row [a])."""
+    """File-name key of a run's method: e.g. er_m200, oclplace_m500, oclplace_m500_a (Table III row [a]);
+    source_only has no memory, so no M."""
+    if rec['method'] == 'source_only':
+        return 'source_only'
     name = f'{rec["method"]}_m{rec["memory_size"]}'
     flags = switches(rec)
     if rec['method'] != 'oclplace' or all(flags):

@@ -36,9 +36,10 @@ def test_heatmap_shows_the_mean_matrix():
     np.testing.assert_allclose(image.get_array()[0], [85.5, 41.0, 30.5])  # first rows .85 .40 .30 / .86 .42 .31
 
 
-def test_variant_names_the_ablation_row():
+def test_variant_names_the_ablation_row_and_source_only_without_memory():
     names = {plots.variant(r) for r in load_records([RUNS / 'table3'])}
     assert names == {'oclplace_m500_a', 'oclplace_m500'}
+    assert {plots.variant(r) for r in load_records([RUNS]) if r['method'] == 'source_only'} == {'source_only'}
 
 
 def test_main_writes_png_and_pdf(tmp_path):
