@@ -36,9 +36,11 @@ quick: $(STAMP)
 
 # The full synthetic Table II (29 configs) and Table III (6 rows) x 5 seeds with the CPU network
 # (configs/cpu.yaml), then every table and figure: an estimated 12 hours on 2 cores (REPRODUCE.md).
+# Row [d] is Table II's OCLPlace at M = 500 (the same config), so the Table III sweep leaves it out.
 paper-cpu: $(STAMP)
 	$(PY) sweep.py "configs/table2/*.yaml" --preset configs/cpu.yaml --workers 2 --name table2_cpu
-	$(PY) sweep.py "configs/table3/*.yaml" --preset configs/cpu.yaml --workers 2 --name table3_cpu
+	$(PY) sweep.py $(filter-out configs/table3/d_all.yaml,$(wildcard configs/table3/*.yaml)) \
+	    --preset configs/cpu.yaml --workers 2 --name table3_cpu
 	$(PY) tables.py runs/table2_cpu runs/table3_cpu --paper | tee runs/tables_cpu.md
 	$(PY) tables.py runs/table2_cpu runs/table3_cpu --latex > runs/tables_cpu.tex
 	$(PY) plots.py fig3 runs/table2_cpu --memory-size 500 --out figures/cpu

@@ -113,7 +113,8 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
     firsts = [next(j for j in jobs if j.seed == seed) for seed in dict.fromkeys(j.seed for j in jobs)]
     rest = [j for j in jobs if j not in firsts]
     ready = [j for j in rest if j.seed == firsts[0].seed]
-    return [w for w in (firsts[:1], firsts[1:] + ready, [j for j in rest if j not in ready]) if w]
+    later = [j for j in rest if j.seed != firsts[0].seed]
+    return [w for w in (firsts[:1], firsts[1:] + ready, later) if w]
 
 
 def run_local(jobs: list[Job], workers: int) -> list[Job]:

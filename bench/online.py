@@ -92,10 +92,10 @@ def run(quick: bool = False) -> dict:
         for preset in PRESETS:
             steps = (1 if quick else 3) if (preset == 'paper' and device.type == 'cpu') else (5 if quick else 20)
             rows.append(measure(preset, steps, device))
-    # how the memory work grows with M (CPU preset on CPU): forgetting pass, per-step insertion + mining
-    scaling = []
-    for m in (100, 200, 500, 1000):
-        r = measure('cpu', 2 if quick else 10, torch.device('cpu'), memory_size=m)
-        scaling.append({k: r[k] for k in ('M', 'ms_forgetting_pass', 'ms_insert_and_mining', 'ms_memory',
-                                          'ms_train', 'memory_share')})
-    return {'rows': rows, 'scaling_M': scaling}
+    # how the memory work grows with M (CPU preset on CPU): forgetting pass, per-step insertion + mining;
+    # M = 1000 is the CPU-preset row above, measured with the same number of steps
+    cpu_row = next(r for r in rows if r['preset'] == 'cpu' and r['device'] == 'cpu')
+    scaling = [measure('cpu', cpu_row['steps_timed'], torch.device('cpu'), memory_size=m)
+               for m in (100, 200, 500)] + [cpu_row]
+    keys = ('M', 'ms_forgetting_pass', 'ms_insert_and_mining', 'ms_memory', 'ms_train', 'memory_share')
+    return {'rows': rows, 'scaling_M': [{k: r[k] for k in keys} for r in scaling]}

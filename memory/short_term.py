@@ -40,6 +40,12 @@ class Frame(NamedTuple):
     env: int
     desc: np.ndarray
 
+    @classmethod
+    def from_state(cls, d: dict) -> "Frame":
+        """Inverse of `_asdict()` after a checkpoint round trip (arrays may come back as CPU tensors)."""
+        return cls(image=np.asarray(d["image"]), position=np.asarray(d["position"]), time=float(d["time"]),
+                   env=int(d["env"]), desc=np.asarray(d["desc"]))
+
 
 class Frames(NamedTuple):
     """A batch of n frames: images uint8 (n, H, W), positions float64 (n, 3) m, times float64 (n,) s,
@@ -163,7 +169,7 @@ class ShortTermMemory:
             slot = reservoir_slot(self.n_offered, self.capacity_pairs, self._rng)
             if slot is None:
                 return None
-        self.replace_pair(slot, query, positive)
+        self._write_pair(slot, query, positive)  # frames checked above, before any state changed
         return slot
 
     def replace_pair(self, slot: int, query: Frame, positive: Frame) -> None:
@@ -172,8 +178,7 @@ class ShortTermMemory:
             raise ValueError(f"ShortTermMemory.replace_pair: slot must lie in [0, {self.n_pairs}), got {slot}")
         self._check_frame(query, "query")
         self._check_frame(positive, "positive")
-        self._write(2 * slot, query)
-        self._write(2 * slot + 1, positive)
+        self._write_pair(slot, query, positive)
 
     def remove_pairs(self, pair_indices: np.ndarray) -> None:
         """Forget the pairs `pair_indices` (k,) int (duplicates allowed); the rest move down in order."""
@@ -234,12 +239,13 @@ class ShortTermMemory:
             raise ValueError(f"ShortTermMemory.add_pair: {name}.desc must have shape ({self.desc_dim},), "
                              f"got {np.shape(frame.desc)}")
 
-    def _write(self, item: int, frame: Frame) -> None:
-        self._images[item] = frame.image
-        self._positions[item] = frame.position
-        self._times[item] = frame.time
-        self._env[item] = frame.env
-        self._desc[item] = frame.desc
+    def _write_pair(self, slot: int, query: Frame, positive: Frame) -> None:
+        for item, frame in ((2 * slot, query), (2 * slot + 1, positive)):
+            self._images[item] = frame.image
+            self._positions[item] = frame.position
+            self._times[item] = frame.time
+            self._env[item] = frame.env
+            self._desc[item] = frame.desc
 
 
 class PairFormer:
@@ -286,6 +292,4 @@ class PairFormer:
 
     def load_state_dict(self, state: dict) -> None:
         self._recent.clear()
-        self._recent.extend(Frame(image=np.asarray(f["image"]), position=np.asarray(f["position"]),
-                                  time=float(f["time"]), env=int(f["env"]), desc=np.asarray(f["desc"]))
-                            for f in state["recent"])
+        self._recent.extend(Frame.from_state(f) for f in state["recent"])

@@ -244,7 +244,7 @@ class Method:
         self.stm.load_state_dict(numpy_tree(sd['stm']))
         self.pairs.load_state_dict(numpy_tree(sd['pairs']))
         self.recent.clear()
-        self.recent.extend(tuple(_frame_from_state(f) for f in p) for p in sd['recent'])
+        self.recent.extend(tuple(MemFrame.from_state(f) for f in p) for p in sd['recent'])
         self.env, self.frames_seen, self.steps = sd['env'], sd['frames_seen'], sd['steps']
         self.load_extra_state(sd['extra'])
 
@@ -261,8 +261,3 @@ def numpy_tree(obj):
         return {k: numpy_tree(v) for k, v in obj.items()}
     return obj.numpy() if hasattr(obj, 'numpy') else obj
 
-
-def _frame_from_state(d: dict) -> MemFrame:
-    arr = numpy_tree(d)
-    return MemFrame(image=arr['image'], position=arr['position'], time=float(arr['time']), env=int(arr['env']),
-                    desc=arr['desc'])
