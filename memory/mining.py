@@ -1,7 +1,8 @@
 """Loop-aware positive selection and hard-negative mining over memory items (paper Sec. IV-C.2, Eq. 14-16).
 
 Both functions work on any flat pool of n items (STM items, `LongTermMemory.items()`, or their union):
-positions (n, 3) m, times (n,) s, env (n,) int, and, for negatives, cached descriptors (n, D). Items of
+positions (n, 3) m, times (n,) s, env (n,) int, and, for negatives, cached descriptors (n, D): an array, or
+a `memory.rows.RowStack` of the memories' descriptor arrays. Items of
 different environments are infinitely far apart: never positives, always valid negatives.
 """
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from memory.hardness import feature_sq_dists, position_sq_dists
+from memory.rows import RowStack
 
 # Which rule of Eq. 16 chose each positive (int8 codes returned by select_positives).
 BRANCH_NONE = 0  # C+(i) is empty: no positive, pos = -1
@@ -87,7 +89,9 @@ def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, desc: np.ndarray
     if n == 0 or len(anchor_idx) == 0:
         return neg, valid
 
-    d_feat = feature_sq_dists(desc[anchor_idx], desc).astype(np.float64)  # (B, n), float32 product
+    query = desc[anchor_idx]  # (B, D)
+    blocks = desc.parts if isinstance(desc, RowStack) else [desc]  # a pool's STM and LTM, never copied
+    d_feat = np.concatenate([feature_sq_dists(query, b) for b in blocks], axis=1).astype(np.float64)  # (B, n)
     is_neg = position_sq_dists(positions[anchor_idx], env[anchor_idx], positions, env) > tau_neg_m ** 2
     is_neg[rows, anchor_idx] = False
     has_pos = pos_idx >= 0

@@ -28,6 +28,7 @@ import torch
 
 from datasets.stream import Frame
 from memory.mining import mine_negatives, select_positives
+from memory.rows import RowStack
 from memory.short_term import Frame as MemFrame
 from memory.short_term import PairFormer, ShortTermMemory
 from models.bev import to_network_input
@@ -38,19 +39,23 @@ from utils.runtime import embed_images
 @dataclass
 class Pool:
     """Items triplets can be mined from: images and their metadata, one row per item."""
-    images: np.ndarray     # (n, S, S) uint8
-    positions: np.ndarray  # (n, 3) m
-    times: np.ndarray      # (n,) s
-    env: np.ndarray        # (n,) int
-    desc: np.ndarray       # (n, D) float32 cached descriptors
-    partner: np.ndarray    # (n,) int, index of the paired item in this pool, -1 when none
+    images: np.ndarray | RowStack  # (n, S, S) uint8
+    positions: np.ndarray          # (n, 3) m
+    times: np.ndarray              # (n,) s
+    env: np.ndarray                # (n,) int
+    desc: np.ndarray | RowStack    # (n, D) float32 cached descriptors
+    partner: np.ndarray            # (n,) int, index of the paired item in this pool, -1 when none
 
     @staticmethod
     def concat(pools: list['Pool']) -> 'Pool':
+        """One pool of all items. Images and descriptors stay where they are (RowStack, no copy: they are
+        most of the memory's bytes); the small metadata arrays are concatenated."""
         offsets = np.cumsum([0] + [len(p.times) for p in pools[:-1]])
         partner = np.concatenate([np.where(p.partner >= 0, p.partner + o, -1) for p, o in zip(pools, offsets)])
-        return Pool(*(np.concatenate([getattr(p, f) for p in pools]) for f in
-                      ('images', 'positions', 'times', 'env', 'desc')), partner=partner)
+        return Pool(images=RowStack([p.images for p in pools]),
+                    positions=np.concatenate([p.positions for p in pools]),
+                    times=np.concatenate([p.times for p in pools]), env=np.concatenate([p.env for p in pools]),
+                    desc=RowStack([p.desc for p in pools]), partner=partner)
 
 
 @dataclass

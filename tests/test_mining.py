@@ -4,6 +4,7 @@ import pytest
 
 from memory.mining import (BRANCH_LOOP, BRANCH_NEAREST, BRANCH_NONE, BRANCH_PARTNER, mine_negatives,
                            select_positives)
+from memory.rows import RowStack
 
 # x position (m), time (s), env, partner. tau_pos = 5 m, gamma = 50 s.
 POOL = np.array([
@@ -95,3 +96,29 @@ def test_the_positive_is_excluded_even_beyond_tau_neg():
     neg, valid = mine_negatives(np.array([0]), np.array([1]), NEG_DESC, NEG_POS, NEG_ENV, tau_neg_m=0.5, k=3)
     np.testing.assert_array_equal(neg, [[2, 4, 3]])
     assert valid.all()
+
+
+def test_negatives_over_a_row_stack_equal_those_over_the_copied_array():
+    # A replay pool's descriptors are the STM's and LTM's arrays side by side (memory.rows.RowStack, no copy);
+    # mining block by block must rank exactly as over their concatenation.
+    desc = np.random.default_rng(3).integers(-4, 5, size=(len(POOL), 6)).astype(np.float32)
+    stacked = RowStack([desc[:4], RowStack([desc[4:5], desc[5:]])])
+    anchors, pos = np.array([0, 4, 7, 10]), np.array([1, 5, 9, -1])
+    expected = mine_negatives(anchors, pos, desc, POSITIONS, ENV, tau_neg_m=5.0, k=4)
+    got = mine_negatives(anchors, pos, stacked, POSITIONS, ENV, tau_neg_m=5.0, k=4)
+    for e, g in zip(expected, got):
+        np.testing.assert_array_equal(g, e)
+
+
+def test_row_stack_gathers_rows_in_order_and_rejects_bad_indices():
+    a, b = np.arange(6).reshape(3, 2), 10 + np.arange(4).reshape(2, 2)
+    rows = RowStack([a, b])
+    assert len(rows) == 5 and rows.shape == (5, 2) and [len(p) for p in rows.parts] == [3, 2]
+    np.testing.assert_array_equal(rows[np.array([4, 0, 3, 3, 2])], np.concatenate([a, b])[[4, 0, 3, 3, 2]])
+    assert rows[np.array([], dtype=np.int64)].shape == (0, 2)
+    with pytest.raises(IndexError, match=r"\[0, 5\)"):
+        rows[np.array([5])]
+    with pytest.raises(IndexError, match="1-D integer"):
+        rows[np.array([0.0])]
+    with pytest.raises(ValueError, match="part 1"):
+        RowStack([a, b.astype(np.float32)])
