@@ -33,7 +33,8 @@ from methods import get_method
 from models.bevplace import load_weights
 from utils.config import ConfigError, config_hash, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
-from utils.runtime import build_model, evaluate_environments, resolve_device, start_run
+from utils.runtime import (build_model, evaluate_environments, resolve_device, start_run,
+                           stream_blas_limits)
 from utils.seed import rng_state, seed_everything, set_rng_state
 
 
@@ -135,15 +136,16 @@ def main(argv=None) -> None:
         bar = tqdm(total=len(stream), initial=stream.next_index, desc=f'{cfg["method"]["name"]} {names[e]}',
                    unit='scan', disable=not cfg['progress'])
         every = cfg['ocl']['ckpt_every']
-        while method.trains and (frames := stream.take(cfg['ocl']['stream_batch'])):
-            logs = method.observe(frames)
-            bar.update(len(frames))
-            bar.set_postfix(mem=len(method.stm), **{k: f'{v:.3f}' for k, v in logs.items()})
-            progress['pos'] = stream.next_index
-            if every and stream.next_index // every > (stream.next_index - len(frames)) // every:
-                save('last.pth')
-        bar.close()
-        method.end_env(e)
+        with stream_blas_limits():
+            while method.trains and (frames := stream.take(cfg['ocl']['stream_batch'])):
+                logs = method.observe(frames)
+                bar.update(len(frames))
+                bar.set_postfix(mem=len(method.stm), **{k: f'{v:.3f}' for k, v in logs.items()})
+                progress['pos'] = stream.next_index
+                if every and stream.next_index // every > (stream.next_index - len(frames)) // every:
+                    save('last.pth')
+            bar.close()
+            method.end_env(e)
         evaluate(e)
         progress['env'], progress['pos'] = e + 1, 0
         save(f'env{e}.pth')

@@ -94,3 +94,22 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
         'synthetic.world.length_scale=0.1', 'synthetic.world.azimuth_scale=0.1')
     rows = json.loads((tmp_path / 'eval.json').read_text())['environments']
     assert [r['env'] for r in rows] == ['roads', 'city', 'aerial']
+
+
+
+def test_num_threads_caps_torch_and_the_blas_pools_of_numpy_and_scipy():
+    # numpy and scipy each load their own OpenBLAS; a sweep worker given one core must not run 2-thread BLAS,
+    # and the online stream runs them on one thread whatever num_threads says (then restores them).
+    script = '\n'.join([
+        'import json, numpy, scipy.linalg, torch',
+        'from threadpoolctl import threadpool_info',
+        'from utils.runtime import set_threads, stream_blas_limits',
+        'def blas(): return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]',
+        'before = blas()',
+        'with stream_blas_limits(): stream = blas()',
+        'after = blas()',
+        'set_threads(1)',
+        'print(json.dumps([before, stream, after, blas(), torch.get_num_threads()]))'])
+    before, stream, after, capped, torch_threads = json.loads(run('-c', script).stdout)
+    assert before and set(stream) == {1} and after == before
+    assert set(capped) == {1} and torch_threads == 1

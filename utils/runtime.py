@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 import metrics
@@ -36,6 +37,28 @@ class Tee:
         return self.stream.isatty()
 
 
+def set_threads(n: int) -> None:
+    """n > 0: torch and the BLAS libraries of numpy and scipy all use n threads (0: each library's default).
+
+    numpy and scipy each ship their own OpenBLAS, and neither follows torch.set_num_threads: uncapped, a sweep
+    worker given one core still ran 2-thread BLAS calls beside the other worker.
+    """
+    if n > 0:
+        torch.set_num_threads(n)
+        threadpool_limits(n, user_api='blas')
+
+
+def stream_blas_limits() -> threadpool_limits:
+    """Context for the online stream of run_ocl.py: numpy and scipy BLAS on one thread.
+
+    Their calls there (mining, the forgetting pass's PCA) are small and come between torch's, and idle
+    OpenBLAS workers busy-wait on the cores torch needs. Measured on 2 cores at the CPU preset, M = 500: an
+    OCLPlace train step 402 -> 305 ms, insertion + mining 15 -> 6 ms, a forgetting pass 70 -> 19 ms.
+    Evaluation keeps every BLAS thread: its large descriptor products run 1.9x faster on 2 threads.
+    """
+    return threadpool_limits(1, user_api='blas')
+
+
 def start_run(cfg: dict, script: str, run_dir: str | Path | None = None) -> Path:
     """Create the run folder (default cfg['run_dir']), tee the log, save the resolved config and print what
     runs where."""
@@ -43,8 +66,7 @@ def start_run(cfg: dict, script: str, run_dir: str | Path | None = None) -> Path
     run_dir.mkdir(parents=True, exist_ok=True)
     sys.stdout = Tee(run_dir / 'log.txt', sys.stdout)
     save_config(cfg, run_dir / 'config.yaml')
-    if cfg['num_threads'] > 0:
-        torch.set_num_threads(cfg['num_threads'])
+    set_threads(cfg['num_threads'])
     print(f'[{time.strftime("%Y-%m-%d %H:%M:%S")}] {script} git={git_revision()} python={platform.python_version()}'
           f' torch={torch.__version__} numpy={np.__version__} threads={torch.get_num_threads()} run_dir={run_dir}')
     return run_dir
