@@ -4,13 +4,14 @@
 201x201, 8 rotations, 8192-D; cpu: configs/cpu.yaml), fills the STM and the LTM with synthetic BEV-like
 frames, then times online steps split into embedding the new frame, training (loss, backward, Adam step) and
 memory work: insertion, mining, one forgetting pass (Alg. 1) amortised over methods.oclplace.forget_every
-frames, feature refreshing amortised over memory.refresh_every frames, and the end-of-environment LTM
+frames (median of 3 passes), feature refreshing amortised over memory.refresh_every frames, and the end-of-environment LTM
 consolidation amortised over a 1000-frame environment. Throughput (scans/s) and the real-time factor against a
 10 Hz LiDAR follow from the per-frame total. `scaling_M` repeats the CPU-preset measurement for M = 100, 200,
 500 and 1000.
 """
 from __future__ import annotations
 
+import copy
 import time
 
 import numpy as np
@@ -20,7 +21,7 @@ from datasets.stream import Frame
 from memory.short_term import Frame as MemFrame
 from methods.oclplace import OCLPlace
 from utils.config import load_config
-from utils.runtime import build_model
+from utils.runtime import build_model, stream_blas_limits
 from utils.seed import seed_everything
 
 PRESETS = {'paper': [], 'cpu': ['configs/cpu.yaml']}
@@ -42,7 +43,13 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def measure(preset: str, steps: int, device: torch.device, memory_size: int = 1000) -> dict:
+def measure(preset: str, steps: int, device: torch.device, memory_size: int = 1000,
+            forget_repeats: int = 3) -> dict:
+    with stream_blas_limits():  # as in run_ocl.py's stream
+        return _measure(preset, steps, device, memory_size, forget_repeats)
+
+
+def _measure(preset: str, steps: int, device: torch.device, memory_size: int, forget_repeats: int) -> dict:
     cfg = load_config(PRESETS[preset], [f'memory.size={memory_size}', 'progress=false'])
     rng = seed_everything(0)
     size = 2 * round(cfg['bev']['range_m'] / cfg['bev']['pixel_m']) + 1
@@ -58,7 +65,11 @@ def measure(preset: str, steps: int, device: torch.device, memory_size: int = 10
 
     for q, p in zip(fill[0::2], fill[1::2]):
         method.stm.add_pair(mem_frame(q), mem_frame(p))
-    forget_s = _timed(method.forget_and_consolidate)
+    # The pass changes the STM and the LTM, so each repeat runs on a copy of the filled memory (its rng
+    # included: the final pass on `method` makes the same decisions); the median is robust to one slow pass.
+    forget_s = float(np.median([_timed(copy.deepcopy(method).forget_and_consolidate)
+                                for _ in range(forget_repeats)]))
+    method.forget_and_consolidate()
     ltm_n = len(method.ltm)
 
     new = _frames(steps + 1, size, rng)
@@ -76,7 +87,8 @@ def measure(preset: str, steps: int, device: torch.device, memory_size: int = 10
               + refresh_s / cfg['memory']['refresh_every'] + consolidate_s / FRAMES_PER_ENV)
     total = per['embed'] + per['train'] + memory
     return {'preset': preset, 'device': str(device), 'M': cfg['memory']['size'], 'D': dim, 'K': cfg['memory']['negatives'],
-            'batch_size': cfg['ocl']['batch_size'], 'steps_timed': steps, 'ltm_triplets': ltm_n,
+            'batch_size': cfg['ocl']['batch_size'], 'steps_timed': steps, 'forget_repeats': forget_repeats,
+            'ltm_triplets': ltm_n,
             'ms_embed': 1e3 * per['embed'], 'ms_train': 1e3 * per['train'],
             'ms_memory': 1e3 * memory, 'ms_forgetting_pass': 1e3 * forget_s,
             'ms_insert_and_mining': 1e3 * (per['memory'] + per['mining']),
