@@ -2,8 +2,6 @@
 # Both create .venv when missing and install what they need. torch is pinned to the CPU wheel here; on a
 # GPU machine install your own torch build into .venv first (requirements.txt keeps a range).
 PY := .venv/bin/python
-SHELL := /bin/bash
-.SHELLFLAGS := -o pipefail -c   # `tables.py ... | tee` fails when tables.py fails
 STAMP := .venv/.installed-$(shell cat requirements.txt requirements-extra.txt | cksum | cut -d' ' -f1)
 
 $(STAMP): requirements.txt requirements-extra.txt
@@ -29,7 +27,7 @@ bench: $(STAMP)
 # world with configs/quick.yaml; under an hour on 2 cores. Rerunning skips finished runs.
 quick: $(STAMP)
 	$(PY) sweep.py --quick
-	$(PY) tables.py runs/quick --paper | tee runs/quick/tables.md
+	$(PY) tables.py runs/quick --paper --out runs/quick/tables.md
 	$(PY) plots.py fig3 runs/quick --memory-size 200 --out figures/quick
 	$(PY) plots.py heatmaps runs/quick --out figures/quick
 	$(PY) plots.py fig2 configs/cpu.yaml --out figures/quick
@@ -41,8 +39,8 @@ paper-cpu: $(STAMP)
 	$(PY) sweep.py "configs/table2/*.yaml" --preset configs/cpu.yaml --workers 2 --name table2_cpu
 	$(PY) sweep.py $(filter-out configs/table3/d_all.yaml,$(wildcard configs/table3/*.yaml)) \
 	    --preset configs/cpu.yaml --workers 2 --name table3_cpu
-	$(PY) tables.py runs/table2_cpu runs/table3_cpu --paper | tee runs/tables_cpu.md
-	$(PY) tables.py runs/table2_cpu runs/table3_cpu --latex > runs/tables_cpu.tex
+	$(PY) tables.py runs/table2_cpu runs/table3_cpu --paper --out runs/tables_cpu.md
+	$(PY) tables.py runs/table2_cpu runs/table3_cpu --latex --out runs/tables_cpu.tex
 	$(PY) plots.py fig3 runs/table2_cpu --memory-size 500 --out figures/cpu
 	$(PY) plots.py heatmaps runs/table2_cpu runs/table3_cpu --out figures/cpu
 	$(PY) plots.py fig2 configs/cpu.yaml --out figures/cpu

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from utils.io import atomic_write_text
 from utils.records import TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
 
 TABLE2_METHODS = {'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
@@ -199,6 +200,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--paper', action='store_true', help="add the paper's numbers beside ours")
     p.add_argument('--ablation-memory', type=int, default=500,
                    help='memory size M of the Table III runs (default: 500, the paper setting)')
+    p.add_argument('--out', type=Path, help='also write the tables to this file (atomically: a failed run '
+                                            'leaves an older file as it was)')
     return p
 
 
@@ -218,7 +221,10 @@ def main(argv: list[str] | None = None) -> int:
     if not tables:
         which = {'2': 'Table II', '3': 'Table III', 'all': 'Table II or III'}[args.table]
         raise RecordError(f'none of the {len(records)} finished runs belongs to {which}')
-    print('\n'.join((latex if args.latex else markdown)(t) for t in tables), end='')
+    text = '\n'.join((latex if args.latex else markdown)(t) for t in tables)
+    if args.out:
+        atomic_write_text(args.out, text)
+    print(text, end='')
     return 0
 
 

@@ -81,3 +81,12 @@ def test_a_seed_counts_once_per_cell(tmp_path):
         shutil.copytree(RUNS / 'table2' / 'er_m100', tmp_path / name / 'er_m100')
     table = tables.table2(tables.load_records([tmp_path]), 'synthetic', with_paper=False)
     assert table.rows[0][1][0].n == 2
+
+
+def test_out_writes_the_printed_tables_and_a_failed_run_keeps_the_old_file(tmp_path, capsys):
+    out = tmp_path / 'tables.tex'
+    assert tables.main([str(RUNS / 'table2'), '--table', '2', '--latex', '--out', str(out)]) == 0
+    assert out.read_text() == capsys.readouterr().out and '\\toprule' in out.read_text()
+    with pytest.raises(tables.RecordError, match='no finished runs'):
+        tables.main([str(tmp_path / 'empty'), '--latex', '--out', str(out)])
+    assert out.read_text().startswith('% Table II')  # untouched by the failed run
