@@ -45,6 +45,8 @@ def _timed(fn) -> float:
 
 def measure(preset: str, steps: int, device: torch.device, memory_size: int = 1000,
             forget_repeats: int = 3) -> dict:
+    if forget_repeats < 1:
+        raise ValueError(f'bench online: forget_repeats must be >= 1, got {forget_repeats}')
     with stream_blas_limits():  # as in run_ocl.py's stream
         return _measure(preset, steps, device, memory_size, forget_repeats)
 

@@ -100,7 +100,9 @@ def test_the_positive_is_excluded_even_beyond_tau_neg():
 
 def test_negatives_over_a_row_stack_equal_those_over_the_copied_array():
     # A replay pool's descriptors are the STM's and LTM's arrays side by side (memory.rows.RowStack, no copy);
-    # mining block by block must rank exactly as over their concatenation.
+    # mining block by block must rank exactly as over their concatenation. Integer-valued descriptors make
+    # every distance exact, so this checks the indexing; real float32 descriptors can differ in the last bit
+    # (OpenBLAS picks its kernel by shape).
     desc = np.random.default_rng(3).integers(-4, 5, size=(len(POOL), 6)).astype(np.float32)
     stacked = RowStack([desc[:4], RowStack([desc[4:5], desc[5:]])])
     anchors, pos = np.array([0, 4, 7, 10]), np.array([1, 5, 9, -1])

@@ -96,14 +96,14 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     assert [r['env'] for r in rows] == ['roads', 'city', 'aerial']
 
 
-
 def test_num_threads_caps_torch_and_the_blas_pools_of_numpy_and_scipy():
     # numpy and scipy each load their own OpenBLAS; a sweep worker given one core must not run 2-thread BLAS,
-    # and the online stream runs them on one thread whatever num_threads says (then restores them).
+    # and stream_blas_limits runs them on one thread whatever num_threads says (then restores them).
     script = '\n'.join([
-        'import json, numpy, scipy.linalg, torch',
-        'from threadpoolctl import threadpool_info',
+        'import json, torch',
+        'from threadpoolctl import threadpool_info, threadpool_limits',
         'from utils.runtime import set_threads, stream_blas_limits',
+        'threadpool_limits(2, user_api="blas")  # as on a 2-core machine, whatever this one has',
         'def blas(): return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]',
         'before = blas()',
         'with stream_blas_limits(): stream = blas()',
@@ -111,5 +111,25 @@ def test_num_threads_caps_torch_and_the_blas_pools_of_numpy_and_scipy():
         'set_threads(1)',
         'print(json.dumps([before, stream, after, blas(), torch.get_num_threads()]))'])
     before, stream, after, capped, torch_threads = json.loads(run('-c', script).stdout)
-    assert before and set(stream) == {1} and after == before
+    assert len(before) >= 2 and set(before) == {2}  # numpy's and scipy's pools, both loaded by utils.runtime
+    assert set(stream) == {1} and after == before
     assert set(capped) == {1} and torch_threads == 1
+
+
+def test_run_ocl_streams_with_single_threaded_blas(cache, tmp_path):
+    # num_threads=0 leaves the BLAS pools at 2 threads; every online step must still see 1 (utils/runtime.py).
+    script = '\n'.join([
+        'import json, sys',
+        'from threadpoolctl import threadpool_info, threadpool_limits',
+        'threadpool_limits(2, user_api="blas")',
+        'import methods.base, run_ocl',
+        'seen, observe = set(), methods.base.Method.observe',
+        'def spy(self, frames):',
+        '    seen.update(p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas")',
+        '    return observe(self, frames)',
+        'methods.base.Method.observe = spy',
+        'run_ocl.main(sys.argv[1:])',
+        'print(json.dumps(sorted(seen)))'])
+    res = run('-c', script, 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={tmp_path / "run"}',
+              'num_threads=0', 'synthetic.order=[roads, city]')
+    assert json.loads(res.stdout.strip().splitlines()[-1]) == [1]

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS now, so that set_threads caps it as well)
 import torch
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
@@ -41,7 +42,8 @@ def set_threads(n: int) -> None:
     """n > 0: torch and the BLAS libraries of numpy and scipy all use n threads (0: each library's default).
 
     numpy and scipy each ship their own OpenBLAS, and neither follows torch.set_num_threads: uncapped, a sweep
-    worker given one core still ran 2-thread BLAS calls beside the other worker.
+    worker given one core still ran 2-thread BLAS calls beside the other worker. threadpoolctl caps the
+    libraries loaded so far; this module imports both.
     """
     if n > 0:
         torch.set_num_threads(n)
@@ -54,7 +56,8 @@ def stream_blas_limits() -> threadpool_limits:
     Their calls there (mining, the forgetting pass's PCA) are small and come between torch's, and idle
     OpenBLAS workers busy-wait on the cores torch needs. Measured on 2 cores at the CPU preset, M = 500: an
     OCLPlace train step 402 -> 305 ms, insertion + mining 15 -> 6 ms, a forgetting pass 70 -> 19 ms.
-    Evaluation keeps every BLAS thread: its large descriptor products run 1.9x faster on 2 threads.
+    Evaluation keeps num_threads BLAS threads (all cores when 0): its large descriptor products run 1.9x
+    faster on 2 threads than on 1.
     """
     return threadpool_limits(1, user_api='blas')
 
