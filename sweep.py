@@ -102,7 +102,10 @@ def launch(job: Job, threads: int) -> int:
 
 
 def waves(jobs: list[Job]) -> list[list[Job]]:
-    """Split the jobs so that no two concurrent runs build the same cache entry (the caches have no locks).
+    """Split the jobs so that no two concurrent runs build the same cache entry.
+
+    On one machine the caches are locked (utils.locks), so this only saves workers from waiting on a lock;
+    on SLURM, runs on different nodes may share a network file system that ignores the locks.
 
     Wave 1: the first job alone (it generates the synthetic world and the BEV caches, shared by every run,
     and the offline model of its seed). Wave 2: the first job of every other seed (each trains the offline

@@ -4,7 +4,8 @@ A cache entry is a folder `<cache_dir>/bev/<name>-<key>/` with `images.npy` (N, 
 when read, so long sequences cost no RAM), `positions.npy` (N, 3) float64 m, `times.npy` (N,) float64 s and
 `meta.json`. The key hashes the source (loader, path, sequence) and every setting that changes the images
 (BEV kind and geometry, aggregation, subsampling), so changing one rebuilds the cache; a half-built entry
-never exists because the folder is written under a temporary name and renamed.
+never exists because the folder is written under a temporary name and renamed, and concurrent runs build an
+entry once (`utils.locks.file_lock`).
 
 Frame policy: frames are kept causally when the platform moved >= subsample_m since the last kept frame
 (0 keeps all). Scans that are empty after cropping are skipped and counted in meta.json (`skipped_empty`).
@@ -23,6 +24,7 @@ from tqdm import tqdm
 from datasets.base import LidarSequence, aggregate
 from models.bev import bev_image
 from utils.config import config_hash
+from utils.locks import file_lock
 
 CACHE_VERSION = 1  # bump when the BEV code changes its output
 
@@ -62,7 +64,9 @@ def load_or_build(seq: LidarSequence, source: dict, bev: dict, cache_dir: Path,
     safe = ''.join(c if c.isalnum() or c in '-_' else '_' for c in seq.name)[-60:]
     entry = Path(cache_dir) / 'bev' / f'{safe}-{config_hash(settings, 12)}'
     if not (entry / 'meta.json').is_file():
-        _build(seq, settings, bev, entry, progress)
+        with file_lock(entry.with_name(entry.name + '.lock')):
+            if not (entry / 'meta.json').is_file():  # a concurrent run may have built it while we waited
+                _build(seq, settings, bev, entry, progress)
     return BevSequence(name=seq.name, images=np.load(entry / 'images.npy', mmap_mode='r'),
                        positions=np.load(entry / 'positions.npy'), times=np.load(entry / 'times.npy'))
 

@@ -1,5 +1,7 @@
 """BEV cache: built once, read back identically, keyed by every image-changing setting, causal subsampling."""
 import json
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -59,3 +61,20 @@ def test_subsample_by_distance_is_causal():
     p = np.array([[0, 0, 0], [0.4, 0, 0], [1.1, 0, 0], [1.5, 0, 0], [2.2, 0, 0]], float)
     assert subsample_by_distance(p, 1.0).tolist() == [0, 2, 4]
     assert subsample_by_distance(p, 0.0).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_concurrent_runs_build_an_entry_once(tmp_path, monkeypatch):
+    # Two runs that need the same missing entry at once: the second waits on the lock, then reads the first's.
+    import datasets.cache as cache
+    builds, build = [], cache._build
+
+    def slow_build(*args, **kw):
+        builds.append(1)
+        time.sleep(0.3)  # both runs are inside load_or_build now
+        build(*args, **kw)
+
+    monkeypatch.setattr(cache, '_build', slow_build)
+    with ThreadPoolExecutor(2) as pool:
+        a, b = pool.map(lambda _: load_or_build(ToySequence(), {'loader': 'toy'}, BEV, tmp_path, progress=False),
+                        range(2))
+    assert len(builds) == 1 and np.array_equal(a.images, b.images) and len(a) == 5

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -133,3 +134,24 @@ def test_run_ocl_streams_with_single_threaded_blas(cache, tmp_path):
     res = run('-c', script, 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={tmp_path / "run"}',
               'num_threads=0', 'synthetic.order=[roads, city]')
     assert json.loads(res.stdout.strip().splitlines()[-1]) == [1]
+
+
+def test_concurrent_runs_train_the_shared_offline_model_once(tmp_path, monkeypatch):
+    # Methods of one sweep share the offline model; two runs that start together must not both train it.
+    import run_ocl
+    from utils.config import load_config
+    cfg = load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path}'])
+    trainings = []
+
+    def fake_train_offline(cmd):
+        trainings.append(cmd)
+        out = Path(next(a for a in cmd if a.startswith('pretrain.run_dir=')).split('=', 1)[1])
+        time.sleep(0.3)  # the other run arrives meanwhile
+        out.mkdir(parents=True)
+        (out / 'done').write_text('ok\n')
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(run_ocl.subprocess, 'run', fake_train_offline)
+    with ThreadPoolExecutor(2) as pool:
+        paths = list(pool.map(lambda _: run_ocl.pretrained_checkpoint(cfg, ['configs/debug.yaml'], []), range(2)))
+    assert len(trainings) == 1 and paths[0] == paths[1]
