@@ -60,7 +60,8 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
                        'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir')}})
     out = Path(cfg['cache_dir']) / 'pretrained' / key
     if not (out / 'done').is_file():
-        with file_lock(out.with_name(key + '.lock')):  # concurrent runs of these settings train it once
+        # concurrent runs of these settings train it once
+        with file_lock(Path(cfg['cache_dir']) / 'locks' / f'pretrained-{key}.lock'):
             if not (out / 'done').is_file():
                 print(f'no offline model for these settings yet: running train_offline.py into {out}')
                 cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), *files, *overrides,

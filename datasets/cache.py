@@ -64,7 +64,7 @@ def load_or_build(seq: LidarSequence, source: dict, bev: dict, cache_dir: Path,
     safe = ''.join(c if c.isalnum() or c in '-_' else '_' for c in seq.name)[-60:]
     entry = Path(cache_dir) / 'bev' / f'{safe}-{config_hash(settings, 12)}'
     if not (entry / 'meta.json').is_file():
-        with file_lock(entry.with_name(entry.name + '.lock')):
+        with file_lock(Path(cache_dir) / 'locks' / f'bev-{entry.name}.lock'):  # bev/ holds entries only
             if not (entry / 'meta.json').is_file():  # a concurrent run may have built it while we waited
                 _build(seq, settings, bev, entry, progress)
     return BevSequence(name=seq.name, images=np.load(entry / 'images.npy', mmap_mode='r'),
