@@ -33,7 +33,7 @@ from methods import get_method
 from models.bevplace import load_weights
 from utils.config import ConfigError, config_hash, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
-from utils.locks import file_lock
+from utils.locks import build_once
 from utils.runtime import (build_model, evaluate_environments, resolve_device, start_run,
                            stream_blas_limits)
 from utils.seed import rng_state, seed_everything, set_rng_state
@@ -59,15 +59,16 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
                        'model': cfg['model'], 'seed': cfg['seed'],
                        'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir')}})
     out = Path(cfg['cache_dir']) / 'pretrained' / key
-    if not (out / 'done').is_file():
-        # concurrent runs of these settings train it once
-        with file_lock(Path(cfg['cache_dir']) / 'locks' / f'pretrained-{key}.lock'):
-            if not (out / 'done').is_file():
-                print(f'no offline model for these settings yet: running train_offline.py into {out}')
-                cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), *files, *overrides,
-                       f'pretrain.run_dir={out}', f'progress={str(cfg["progress"]).lower()}']
-                if subprocess.run(cmd).returncode != 0:
-                    raise SystemExit(f'error: offline training failed (log: {out / "log.txt"})')
+
+    def train() -> None:
+        print(f'no offline model for these settings yet: running train_offline.py into {out}')
+        cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), *files, *overrides,
+               f'pretrain.run_dir={out}', f'progress={str(cfg["progress"]).lower()}']
+        if subprocess.run(cmd).returncode != 0:
+            raise SystemExit(f'error: offline training failed (log: {out / "log.txt"})')
+
+    # concurrent runs of these settings (the methods of one seed) train it once
+    build_once(Path(cfg['cache_dir']) / 'locks' / f'pretrained-{key}.lock', (out / 'done').is_file, train)
     return out / 'model.pth'
 
 

@@ -3,10 +3,10 @@
 `run()` builds OCLPlace at the paper's memory settings (M = 1000, K = 3) for each network preset (paper:
 201x201, 8 rotations, 8192-D; cpu: configs/cpu.yaml), fills the STM and the LTM with synthetic BEV-like
 frames, then times online steps split into embedding the new frame, training (loss, backward, Adam step) and
-memory work: insertion, mining, one forgetting pass (Alg. 1) amortised over methods.oclplace.forget_every
-frames (median of 3 passes), feature refreshing amortised over memory.refresh_every frames, and the end-of-environment LTM
-consolidation amortised over a 1000-frame environment. Throughput (scans/s) and the real-time factor against a
-10 Hz LiDAR follow from the per-frame total. `scaling_M` repeats the CPU-preset measurement for M = 100, 200,
+memory work: insertion, mining, one forgetting pass (Alg. 1, median of 3) amortised over
+methods.oclplace.forget_every frames, feature refreshing amortised over memory.refresh_every frames, and the
+end-of-environment LTM consolidation amortised over a 1000-frame environment. Throughput (scans/s) and the
+real-time factor against a 10 Hz LiDAR follow from the per-frame total. `scaling_M` repeats the CPU-preset measurement for M = 100, 200,
 500 and 1000.
 """
 from __future__ import annotations

@@ -5,7 +5,7 @@ when read, so long sequences cost no RAM), `positions.npy` (N, 3) float64 m, `ti
 `meta.json`. The key hashes the source (loader, path, sequence) and every setting that changes the images
 (BEV kind and geometry, aggregation, subsampling), so changing one rebuilds the cache; a half-built entry
 never exists because the folder is written under a temporary name and renamed, and concurrent runs build an
-entry once (`utils.locks.file_lock`).
+entry once (`utils.locks.build_once`).
 
 Frame policy: frames are kept causally when the platform moved >= subsample_m since the last kept frame
 (0 keeps all). Scans that are empty after cropping are skipped and counted in meta.json (`skipped_empty`).
@@ -24,7 +24,7 @@ from tqdm import tqdm
 from datasets.base import LidarSequence, aggregate
 from models.bev import bev_image
 from utils.config import config_hash
-from utils.locks import file_lock
+from utils.locks import build_once
 
 CACHE_VERSION = 1  # bump when the BEV code changes its output
 
@@ -63,10 +63,8 @@ def load_or_build(seq: LidarSequence, source: dict, bev: dict, cache_dir: Path,
     settings = {'source': source, 'bev': bev, 'version': CACHE_VERSION}
     safe = ''.join(c if c.isalnum() or c in '-_' else '_' for c in seq.name)[-60:]
     entry = Path(cache_dir) / 'bev' / f'{safe}-{config_hash(settings, 12)}'
-    if not (entry / 'meta.json').is_file():
-        with file_lock(Path(cache_dir) / 'locks' / f'bev-{entry.name}.lock'):  # bev/ holds entries only
-            if not (entry / 'meta.json').is_file():  # a concurrent run may have built it while we waited
-                _build(seq, settings, bev, entry, progress)
+    build_once(Path(cache_dir) / 'locks' / f'bev-{entry.name}.lock',  # bev/ holds entries only
+               lambda: (entry / 'meta.json').is_file(), lambda: _build(seq, settings, bev, entry, progress))
     return BevSequence(name=seq.name, images=np.load(entry / 'images.npy', mmap_mode='r'),
                        positions=np.load(entry / 'positions.npy'), times=np.load(entry / 'times.npy'))
 
