@@ -100,7 +100,7 @@ def main(argv=None) -> None:
 
     # ==== resume ====
     ckpt_dir = run_dir / 'checkpoints'
-    progress = {'env': 1, 'pos': 0, 'f1': [], 'r1': [], 'rows': [], 'elapsed_s': 0.0}
+    progress = {'env': 1, 'pos': 0, 'f1': [], 'r1': [], 'rows': [], 'mechanisms': [], 'elapsed_s': 0.0}
     if args.resume and (ckpt_dir / 'last.pth').is_file():
         state = torch_load(ckpt_dir / 'last.pth')
         ignore = ('progress', 'num_threads', 'device')  # may differ between the killed and the resumed run
@@ -151,6 +151,7 @@ def main(argv=None) -> None:
                     save('last.pth')
             bar.close()
             method.end_env(e)
+        progress['mechanisms'].append({'env': names[e], **method.counters})  # what each mechanism did
         evaluate(e)
         progress['env'], progress['pos'] = e + 1, 0
         save(f'env{e}.pth')
@@ -161,7 +162,8 @@ def main(argv=None) -> None:
     results = {'method': cfg['method']['name'], 'seed': cfg['seed'], 'protocol': cfg['protocol'],
                'memory_size': cfg['memory']['size'], 'envs': names, 'f1': f1.tolist(), 'recall_at_1': progress['r1'],
                'mf1': metrics.mean_f1(f1), 'forgetting': metrics.forgetting(f1), 'git': git_revision(),
-               'time_s': time.time() - t_start, 'evaluations': progress['rows'], 'config': cfg}
+               'time_s': time.time() - t_start, 'mechanisms': progress['mechanisms'],
+               'evaluations': progress['rows'], 'config': cfg}
     atomic_write_json(run_dir / 'results.json', results)
     (run_dir / 'done').write_text('ok\n')
     print(f'mF1 {100 * results["mf1"]:.2f}%  F {100 * results["forgetting"]:.2f}%  ({results["time_s"]:.0f} s)'

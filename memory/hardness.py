@@ -4,15 +4,16 @@ Items are the flattened STM: 2N frames, item i paired with i ^ 1. Positions of d
 in different coordinate frames, so items of different environments are treated as infinitely far apart:
 never within a radius, always valid negatives.
 
-PCA route (Eq. 7). The exact projection needs the 2N x 2N Gram matrix of the centred descriptors plus its
-eigendecomposition: at 2N = 1000, D = 8192 that is 16 GFLOP, about 270 ms on the project's 2-core CPU.
-`pca_project` instead uses the randomized range finder with subspace iteration (Halko, Martinsson & Tropp
-2011, Alg. 4.4, re-orthonormalising only the short side): l = D' + oversample Gaussian probes drawn from the
-injected rng, `power_iters` subspace iterations, then an exact eigendecomposition of an l x l matrix. Each
-pass over the data is one (2N x D) x (D x l) product; one power iteration makes four passes (2.4 GFLOP).
-The result is exact whenever D' + oversample >= min(2N, D), which covers every small case (and the tests).
-Fewer power iterations are faster but capture less of the top-D' variance, and the forgetting decisions
-(signs of h) are sensitive to that; see `power_iters` in `forgetting_step`.
+PCA (Eq. 7) is exact: the top-D' eigenvectors of the smaller of the Gram matrix Zc Zc^T (2N x 2N) and the
+covariance Zc^T Zc (D x D), from LAPACK's symmetric eigensolver restricted to those D' (MRRR, `syevr`). A
+randomized range finder is 5x faster at 2N = 500, D = 8192, but the forgetting decisions are sensitive to it:
+the singular values around the cut are nearly equal on real descriptors (sigma_64 / sigma_65 = 1.009 on
+KITTI BEVs), and one power iteration gave the exact pruning set in 5 of 12 random memories and the exact
+triplet set in 2 of 12. Measured on the project's 2-core CPU, one BLAS thread: 2N = 1000, D = 8192 about
+0.3 s for the Gram product and 0.3 s for the eigenvectors, once every `forget_every` frames.
+
+One formula scores a triplet everywhere (`triplet_hardness`): in the PCA space during a forgetting pass
+(Alg. 1), on the full descriptors when a triplet enters the LTM and when the LTM is consolidated.
 """
 from __future__ import annotations
 
@@ -23,48 +24,44 @@ import scipy.linalg
 from scipy.spatial.distance import cdist
 
 
-def pca_project(z: np.ndarray, d_out: int, rng: np.random.Generator, oversample: int = 10,
-                power_iters: int = 1, rtol: float = 1e-5) -> np.ndarray:
+def pca_project(z: np.ndarray, d_out: int, rtol: float = 1e-5, rel_tol: float = 1e-3) -> np.ndarray:
     """Centred PCA coordinates (n, d') float32 of descriptors `z` (n, D), d' = min(d_out, numerical rank).
 
-    Directions whose singular value is <= rtol * ||z||_F (Frobenius norm of the raw input) count as rank
-    deficiency, so identical descriptors or n < 2 give d' = 0: an (n, 0) array, whose pairwise distances are
-    all zero. Coordinates are Zc V (Zc = z - mean, V the top right singular vectors), so squared distances
-    between rows equal those of the projected descriptors.
+    Coordinates are Zc V (Zc = z - mean, V the top-d' right singular vectors), so squared distances between
+    rows equal those of the descriptors projected onto the top-d' principal subspace. The products run in
+    float32 (the descriptors' precision), the eigensolver in float64. Rank deficiency: a direction counts
+    only if its singular value exceeds rtol * ||z||_F (Frobenius norm of the raw input; identical descriptors
+    or n < 2 give d' = 0, an (n, 0) array whose pairwise distances are all zero) and rel_tol times the
+    largest one (a float32 Gram matrix resolves singular values down to ~sqrt(eps) of the largest; a
+    direction below 1e-3 of it carries < 1e-6 of its variance).
     """
     z = np.asarray(z, dtype=np.float32)
     if z.ndim != 2:
         raise ValueError(f"pca_project: z must be (n, D), got shape {z.shape}")
-    if d_out < 1 or oversample < 0 or power_iters < 0:
-        raise ValueError(f"pca_project: need d_out >= 1, oversample >= 0, power_iters >= 0, "
-                         f"got {d_out}, {oversample}, {power_iters}")
+    if d_out < 1:
+        raise ValueError(f"pca_project: need d_out >= 1, got {d_out}")
     n, dim = z.shape
-    n_probe = min(d_out + oversample, n, dim)
-    if n < 2 or n_probe == 0:
+    if n < 2 or dim == 0:
         return np.zeros((n, 0), dtype=np.float32)
-    mean = z.mean(axis=0)  # (D,)
+    zc = z - z.mean(axis=0)  # (n, D)
+    gram_side = n <= dim  # eigendecompose the smaller square matrix
+    square = (zc @ zc.T if gram_side else zc.T @ zc).astype(np.float64)  # (m, m), m = min(n, D)
+    m = len(square)
+    k = min(d_out, m)
+    eigval, eigvec = scipy.linalg.eigh(square, subset_by_index=[m - k, m - 1], driver="evr", check_finite=False)
+    eigval, eigvec = eigval[::-1], eigvec[:, ::-1]  # descending
+    sing = np.sqrt(np.maximum(eigval, 0.0))
+    keep = int(np.count_nonzero((sing > rtol * float(np.linalg.norm(z))) & (sing > rel_tol * sing[0])))
+    if gram_side:  # Zc Zc^T = U S^2 U^T and Zc V = U S
+        return (eigvec[:, :keep] * sing[:keep]).astype(np.float32)
+    return (zc @ eigvec[:, :keep].astype(np.float32)).astype(np.float32)  # Zc^T Zc = V S^2 V^T
 
-    # Products with the centred matrix without materialising it (saves one pass and 2N*D floats).
-    def zc_times(x: np.ndarray) -> np.ndarray:  # Zc @ x: (n, D) @ (D, l) -> (n, l)
-        return z @ x - (mean @ x)[None, :]
 
-    def yt_zc(y: np.ndarray) -> np.ndarray:  # y.T @ Zc: (l, n) @ (n, D) -> (l, D)
-        return y.T @ z - np.outer(y.sum(axis=0), mean)
-
-    def orthonormal_basis(y: np.ndarray) -> np.ndarray:  # (n, l); LAPACK is 2x faster on Fortran order
-        return scipy.linalg.qr(np.asfortranarray(y), mode="economic", overwrite_a=True, check_finite=False)[0]
-
-    q = orthonormal_basis(zc_times(rng.standard_normal((dim, n_probe), dtype=np.float32)))  # (n, l)
-    for _ in range(power_iters):
-        # Re-orthonormalise only on the short side: a QR of the (D, l) factor would cost as much as a pass.
-        q = orthonormal_basis(zc_times(yt_zc(q).T))
-    b = yt_zc(q).astype(np.float64)  # (l, D) = Q^T Zc, so Zc ~= Q B
-    eigval, eigvec = np.linalg.eigh(b @ b.T)  # B B^T = U S^2 U^T, ascending; float64 keeps small S^2
-    sing = np.sqrt(np.maximum(eigval[::-1], 0.0))
-    eigvec = eigvec[:, ::-1]
-    rank = int(np.count_nonzero(sing > rtol * float(np.linalg.norm(z))))
-    keep = min(d_out, rank)
-    return ((q @ eigvec[:, :keep]) * sing[:keep]).astype(np.float32)  # Q U S = Zc V
+def triplet_hardness(z_a: np.ndarray, z_p: np.ndarray, z_n: np.ndarray, margin: float) -> np.ndarray:
+    """h = margin + |z_a - z_p|^2 - |z_a - z_n|^2 (Eq. 11 for one negative) per row of (T, D) descriptors,
+    float64 (T,). Positive: the negative is closer than the positive plus the margin (a hard triplet)."""
+    z_a, z_p, z_n = (np.asarray(x, dtype=np.float64) for x in (z_a, z_p, z_n))
+    return margin + ((z_a - z_p) ** 2).sum(axis=1) - ((z_a - z_n) ** 2).sum(axis=1)
 
 
 def feature_sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -114,16 +111,14 @@ def hardness(z: np.ndarray, positions: np.ndarray, env: np.ndarray, margin: floa
     items = np.arange(n)
     partner = items ^ 1
     z64 = z.astype(np.float64)  # (2N, D'), D' small after PCA: float64 costs little
-    d_feat = feature_sq_dists(z64, z64)  # D_f (2N, 2N)
-    d_pos = d_feat[items, partner]  # (2N,)
     is_neg = position_sq_dists(positions, env, positions, env) > tau_neg_m ** 2  # Eq. 9; excludes i itself
     is_neg[items, partner] = False
-    d_neg = np.where(is_neg, d_feat, np.inf)  # Eq. 10
+    d_neg = np.where(is_neg, feature_sq_dists(z64, z64), np.inf)  # Eq. 10 (D_f masked)
     hardest = d_neg.argmin(axis=1) if n else np.zeros(0, dtype=np.int64)
-    closest = d_neg[items, hardest]
-    h = margin + d_pos - closest  # -inf where closest is +inf
-    hardest = np.where(np.isfinite(closest), hardest, -1).astype(np.int64)
-    return h, hardest
+    found = np.isfinite(d_neg[items, hardest])
+    h = np.full(n, -np.inf)  # no valid negative: the row max of S is -inf
+    h[found] = triplet_hardness(z64[found], z64[partner[found]], z64[hardest[found]], margin)
+    return h, np.where(found, hardest, -1).astype(np.int64)
 
 
 def pair_hardness(h: np.ndarray) -> np.ndarray:
@@ -135,33 +130,25 @@ def pair_hardness(h: np.ndarray) -> np.ndarray:
 
 
 class ForgettingResult(NamedTuple):
-    """Outcome of one forgetting step over 2N items / N pairs (indices refer to the STM before pruning)."""
+    """Outcome of one forgetting pass over 2N items / N pairs (indices refer to the STM before pruning)."""
 
-    prune_pairs: np.ndarray  # (P,) int64 pair indices to remove from the STM
-    anchors: np.ndarray  # (T,) int64 items i with h_i > tau_hard
-    positives: np.ndarray  # (T,) int64 their partners i ^ 1
-    negatives: np.ndarray  # (T,) int64 their hardest valid negatives j*_i
-    triplet_hardness: np.ndarray  # (T,) float64 h_i of those anchors
-    item_hardness: np.ndarray  # (2N,) float64 h
+    prune_pairs: np.ndarray  # (P,) int64 pair indices to remove from the STM (Alg. 1 line 12)
+    item_hardness: np.ndarray  # (2N,) float64 h_i in the PCA space, -inf where i has no valid negative
+    hardest: np.ndarray  # (2N,) int64 j*_i, the hardest valid negative of item i, -1 where none
     pair_hardness: np.ndarray  # (N,) float64
 
 
-def forgetting_step(desc: np.ndarray, positions: np.ndarray, env: np.ndarray, rng: np.random.Generator,
-                    margin: float, tau_neg_m: float, tau_hard: float, pca_dim: int,
-                    power_iters: int = 1) -> ForgettingResult:
-    """Algorithm 1: PCA (Eq. 7), hardness (Eq. 8-12), pairs to forget, hard triplets for the LTM.
+def forgetting_step(desc: np.ndarray, positions: np.ndarray, env: np.ndarray, margin: float,
+                    tau_neg_m: float, pca_dim: int) -> ForgettingResult:
+    """Algorithm 1 lines 5-12: exact PCA (Eq. 7), hardness (Eq. 8-12) and the pairs to forget.
 
-    desc (2N, D) cached STM descriptors, positions (2N, 3) m, env (2N,). A pair is pruned when its hardness
-    is finite and <= 0 (line 12). A pair whose items have no valid negative (h = -inf for both) cannot be
-    judged and is kept; a pair with one judged item is judged by that item alone. Hard triplets are
-    (i, i ^ 1, j*_i) for every item with h_i > tau_hard (line 13; with tau_hard >= 0 their pairs are kept).
-    Copy the triplets out of the STM (`ShortTermMemory.frames`) before `remove_pairs`, which re-indexes.
+    desc (2N, D) cached STM descriptors, positions (2N, 3) m, env (2N,). Every pair whose hardness is <= 0
+    is pruned (line 12), including a pair neither of whose items has a valid negative (h = -inf): such a pair
+    cannot form a triplet, so replaying it gives no loss. The candidate hard triplets of line 13 are
+    (i, i ^ 1, hardest[i]) for the items with item_hardness > tau_hard; the caller selects and copies them out
+    of the STM before `ShortTermMemory.remove_pairs`, which re-indexes.
     """
-    projected = pca_project(desc, pca_dim, rng, power_iters=power_iters)
-    h, hardest = hardness(projected, positions, env, margin, tau_neg_m)
+    h, hardest = hardness(pca_project(desc, pca_dim), positions, env, margin, tau_neg_m)
     per_pair = pair_hardness(h)
-    prune = np.flatnonzero(np.isfinite(per_pair) & (per_pair <= 0.0))
-    anchors = np.flatnonzero(h > tau_hard)
-    return ForgettingResult(prune_pairs=prune, anchors=anchors, positives=anchors ^ 1,
-                            negatives=hardest[anchors], triplet_hardness=h[anchors], item_hardness=h,
+    return ForgettingResult(prune_pairs=np.flatnonzero(per_pair <= 0.0), item_hardness=h, hardest=hardest,
                             pair_hardness=per_pair)

@@ -3,8 +3,12 @@
 Memory: er's reservoir of pairs over the whole stream (the episodic memory). One optimiser step:
 1. g_ref: gradient of the lazy triplet loss (Eq. 17) on a memory batch of methods.agem.ref_batch anchors
    drawn uniformly from the memory, positive = the stored partner, negatives mined inside the memory. The
-   memory stores pairs, so the reference loss has positives and g_ref is not trivially zero
-   (continual_learning.md §2).
+   memory stores pairs, so the reference loss has positives and g_ref is not trivially zero.
+   The memory is the reservoir over the whole stream, the current environment included: online there is
+   no task end at which to fill it, and a reservoir is the online form of episodic memory (the original,
+   facebookresearch/agem, fills its memory at each task end, so g_ref sees only earlier tasks). In the
+   first online environment every reference anchor is therefore current data, and g_ref protects what was
+   learned earlier in the same stream.
 2. g: gradient of the triplet loss on the current batch, at the same parameters: the newest ocl.batch_size
    pairs of the stream (Method.recent), negatives mined from current pairs + memory, as er does.
 3. Projection, with g and g_ref flattened over all parameters:
@@ -18,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-from methods.base import TripletBatch
+from memory.batches import TripletBatch
 from methods.er import ER
 from models.losses import lazy_triplet_loss
 
@@ -56,11 +60,11 @@ class AGEM(ER):
 
     def reference_gradient(self) -> torch.Tensor | None:
         """Flat gradient (P,) of the triplet loss on a memory batch; None while the memory cannot form one."""
-        pool = self.stm_pool()
+        pool = self.stm_items()
         if pool is None:
             return None
-        n = min(self.hp['ref_batch'] or self.ocl['batch_size'], len(pool.times))
-        ref = self.mine(pool, self.rng.choice(len(pool.times), size=n, replace=False), 'stm')
+        n = min(self.hp['ref_batch'] or self.ocl['batch_size'], len(pool))
+        ref = self.mine(pool, self.rng.choice(len(pool), size=n, replace=False), 'stm')
         if ref is None:
             return None
         self.model.train()

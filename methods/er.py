@@ -8,7 +8,7 @@ Batch of one optimiser step (B = ocl.batch_size, r = methods.er.replay_ratio):
   partner (source 'stm');
 - n_current = B - n_replay current anchors: the newer frame of each of the newest pairs of the stream
   (Method.recent, the "current batch"), positive = its partner (source 'current').
-r = 0.5 is the usual 1:1 of ER (mammoth `er.py`, continual_learning.md §2). Right after an environment
+r = 0.5 is the usual 1:1 of ER (mammoth `models/er.py`: minibatch = batch). Right after an environment
 boundary fewer than n_current new pairs exist; the batch then holds what exists (the replay count stays
 n_replay, the batch is not topped up from memory). Negatives of both parts are the memory.negatives hardest
 ones of the union pool current pairs + memory (the paper mines negatives for every method), and one lazy
@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from methods.base import Method, Pool, TripletBatch, merge_batches
+from memory.batches import TripletBatch, merge_batches
+from memory.items import Items
+from methods.base import Method
 
 
 class ER(Method):
@@ -30,19 +32,18 @@ class ER(Method):
 
     def mixed_batch(self, n_current: int, n_replay: int) -> TripletBatch | None:
         """Up to n_current newest stream pairs and n_replay memory anchors, negatives mined in their union."""
-        current, memory = self.recent_pool(), self.stm_pool()
+        current, memory = self.recent.items(), self.stm_items()
         pools = [p for p in (current, memory) if p is not None]
         if not pools:
             return None
-        pool = Pool.concat(pools)
+        pool = Items.concat(pools)  # the newest pairs are often in the STM too: mining knows them by frame id
         parts = []
         if current is not None:
             n = min(n_current, len(self.recent))
-            # recent_pool lays pair p out as items (2p: newer frame, 2p + 1: its partner), newest pair last.
+            # RecentPairs lays pair p out as items (2p: newer frame, 2p + 1: its partner), newest pair last.
             parts.append(self.mine(pool, 2 * np.arange(len(self.recent) - n, len(self.recent)), 'current'))
         if memory is not None:
-            offset = 0 if current is None else len(current.times)
-            n = min(n_replay, len(memory.times))
-            parts.append(self.mine(pool, offset + self.rng.choice(len(memory.times), size=n, replace=False),
-                                   'stm'))
+            offset = 0 if current is None else len(current)
+            n = min(n_replay, len(memory))
+            parts.append(self.mine(pool, offset + self.rng.choice(len(memory), size=n, replace=False), 'stm'))
         return merge_batches(parts)

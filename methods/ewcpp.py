@@ -8,7 +8,9 @@ mattered for earlier environments. With theta the network's parameters (flattene
   steps
       F <- alpha * mean(g^2 over those steps) + (1 - alpha) * F,
   which with update_every = 1 is avalanche RWalkPlugin's F_t = alpha g_t^2 + (1 - alpha) F_{t-1}. The
-  running F is never reset at boundaries (official code).
+  running F is never reset at boundaries; the partial window (the g^2 summed since the last EMA update) is
+  discarded at each boundary, as the official code (facebookresearch/agem) does at each task end, so an
+  environment's first Fisher update holds only its own gradients.
 - Boundary (end_env): F_hat = F / max_i F_i, the max over every parameter (avalanche RWalkPlugin; the
   official code's min-max scaling (F - F_min) / (F_max - F_min) differs only by F_min, ~0 for squared
   gradients), and theta* = theta.
@@ -23,7 +25,7 @@ from __future__ import annotations
 
 import torch
 
-from methods.base import TripletBatch
+from memory.batches import TripletBatch
 from methods.finetune import FineTune
 
 
@@ -58,6 +60,13 @@ class OnlineFisher:
             self.n_acc = 0
 
     @torch.no_grad()
+    def reset_window(self) -> None:
+        """Drop the g^2 accumulated since the last EMA update (at an environment boundary)."""
+        for a in self.acc:
+            a.zero_()
+        self.n_acc = 0
+
+    @torch.no_grad()
     def normalised(self) -> list[torch.Tensor]:
         """F / max F (all zeros while F is still zero everywhere)."""
         top = max(float(f.max()) for f in self.fisher)
@@ -85,6 +94,7 @@ class EWCpp(FineTune):
 
     def end_env(self, env: int) -> None:
         super().end_env(env)
+        self.fisher.reset_window()
         self.importance = self.fisher.normalised()
         self.anchor = [p.detach().clone() for p in self.params]
 

@@ -13,11 +13,13 @@ the union pool). Added to the triplet loss (Eq. 17), over the descriptors of eve
 m = methods.incloud.margin (InCloud 0.0002), lambda = methods.incloud.weight. InCloud's constraint relaxation
 decays lambda over training epochs; an online stream has no epochs, so lambda is constant.
 
-Teacher: a deep copy at each environment boundary in eval() with requires_grad False (lwf.frozen_copy),
-the offline model being the first; it never updates BatchNorm statistics.
+Teacher: a deep copy at each environment boundary with requires_grad False (lwf.frozen_copy), the offline
+model being the first. It runs in the student's mode and never updates its BatchNorm statistics
+(lwf.TeacherMixin), so the term is exactly 0 until the student's weights move.
 
-Memory, without the public code's defects (continual_learning.md §1.3): InCloud's memory is meant to hold
-an equal share per environment, but its eviction always hits environment 0 (#1). Here the memory is the
+Memory, without the public code's defects (csiro-robotics/InCloud `datasets/memory.py`; MICL's copy of it,
+npu-ius-lab/MICL, says it "has some bugs"): InCloud's memory is meant to hold an equal share per
+environment, but a list indexed with a boolean makes its eviction always hit environment 0. Here the memory is the
 reservoir of pairs with class-balanced reservoir sampling over environments (CBRS, Chrysakis & Moens 2020)
 applied online, pair by pair: while there is room every pair is stored; once full, a pair of environment c
   - evicts a uniformly drawn pair of the currently largest environment(s) when c holds fewer pairs than
@@ -26,7 +28,8 @@ applied online, pair by pair: while there is room every pair is stored; once ful
     j < m_c, the pairs of c stored, it replaces the j-th of them).
 So the memory converges to an equal share per seen environment (256 pairs: 128/128 -> 86/85/85 ->
 64/64/64/64) and is uniform within each. Forgetting is not tracked here: every method's F comes from the
-saved F1 matrix (metrics.forgetting), not from InCloud's buggy running tracker (#2).
+saved F1 matrix (metrics.forgetting), not from InCloud's running tracker (`eval/metrics.py:
+IncrementalTracker`, which leaves the value one step after an environment's introduction out of its max).
 """
 from __future__ import annotations
 
@@ -34,8 +37,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from memory.short_term import Frame, ShortTermMemory
-from methods.base import TripletBatch
+from memory.batches import TripletBatch
+from memory.items import Items
+from memory.short_term import ShortTermMemory
 from methods.er import ER
 from methods.lwf import TeacherMixin
 
@@ -72,13 +76,13 @@ class BalancedPairMemory(ShortTermMemory):
         self.rng = rng
         self.seen: dict[int, int] = {}  # environment id -> pairs of it offered so far (n_c)
 
-    def add_pair(self, query: Frame, positive: Frame) -> int | None:
-        env = int(query.env)
+    def add_pair(self, pair: Items) -> int | None:
+        env = int(pair.env[0])
         self.seen[env] = self.seen.get(env, 0) + 1
         if self.n_pairs < self.capacity_pairs:
-            return super().add_pair(query, positive)
+            return super().add_pair(pair)
         self.n_offered += 1
-        pair_env = self.env[0::2]  # (k,) environment of each stored pair
+        pair_env = self.items.env[0::2]  # (k,) environment of each stored pair
         counts = np.bincount(pair_env, minlength=env + 1)
         if counts[env] < counts.max():
             victim = int(self.rng.choice(np.flatnonzero(counts[pair_env] == counts.max())))
@@ -87,7 +91,7 @@ class BalancedPairMemory(ShortTermMemory):
             if j >= counts[env]:
                 return None
             victim = int(np.flatnonzero(pair_env == env)[j])
-        self.replace_pair(victim, query, positive)
+        self.replace_pair(victim, pair)
         return victim
 
     def state_dict(self) -> dict:

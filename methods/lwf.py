@@ -12,10 +12,13 @@ the softmax taken over the D descriptor dimensions, `batchmean` reduction, no T^
 L = L_triplet (Eq. 17) + L_lwf. lambda = methods.lwf.weight, T = methods.lwf.temperature.
 
 Teacher: a deep copy of the network taken at each environment boundary (begin_env; run_ocl.py calls it for
-env >= 1, so the offline model is the first teacher), in eval() with requires_grad False. It never updates
-BatchNorm statistics (InCloud's released code leaves its "frozen" model in train mode,
-continual_learning.md §1.3 #6). The student runs in train mode (batch statistics), so the term is small but
-non-zero at the first step of an environment even before the weights move.
+env >= 1, so the offline model is the first teacher), with requires_grad False. It runs in the student's
+mode: during a training step both normalise with the batch's BatchNorm statistics, so the term is exactly
+0 until the student's weights move and then measures their drift. (A teacher in eval mode against a student
+in train mode differs by the batch-vs-running statistics alone: InCloud's term was 0.83 against a triplet
+loss of 0.33 at the first step of an environment.) Its BatchNorm layers do not track statistics, so its
+running statistics never move: InCloud's released code leaves its "frozen" model in train mode, where they
+would.
 
 Scale note: on unit-norm descriptors the softmax over D dims is almost uniform, and the KL is about
 |f_new - f_old|^2 / (2 T^2 D); the term is weak for large D unless lambda grows accordingly.
@@ -28,17 +31,22 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from methods.base import TripletBatch
+from memory.batches import TripletBatch
 from methods.finetune import FineTune
 from models.bev import to_network_input
 
 
 def frozen_copy(model: torch.nn.Module) -> torch.nn.Module:
-    """A deep copy in eval mode with every parameter's requires_grad False: a teacher that never changes."""
+    """A deep copy with every parameter's requires_grad False whose BatchNorm layers do not track running
+    statistics: a teacher that never changes, in eval mode (running statistics) or in train mode (the
+    batch's statistics, with no buffer update)."""
     teacher = copy.deepcopy(model).eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
         p.grad = None  # deepcopy copies the student's last gradients too
+    for m in teacher.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.track_running_stats = False  # buffers kept (eval mode uses them), never updated
     return teacher
 
 
@@ -67,9 +75,13 @@ class TeacherMixin:
         self.teacher = frozen_copy(self.model)
 
     def teacher_descriptors(self, images: np.ndarray) -> torch.Tensor:
-        """(n, S, S) uint8 -> (n, D) descriptors of the teacher (eval mode: running BN statistics), no grad."""
+        """(n, S, S) uint8 -> (n, D) descriptors of the teacher in the student's current mode, no grad."""
         with torch.no_grad():
-            return self.teacher(to_network_input(images).to(self.device))
+            self.teacher.train(self.model.training)
+            try:
+                return self.teacher(to_network_input(images).to(self.device))
+            finally:
+                self.teacher.eval()
 
     def extra_state(self) -> dict:
         return {'teacher': None if self.teacher is None else self.teacher.state_dict()}

@@ -14,10 +14,10 @@ import pytest
 import torch
 
 from datasets.stream import Frame
-from memory.short_term import Frame as MemFrame
 from methods import METHODS, get_method
 from methods.agem import project_gradient
-from methods.base import TripletBatch
+from memory.batches import TripletBatch
+from memory.items import Items
 from methods.ewcpp import OnlineFisher, ewc_penalty
 from methods.incloud import BalancedPairMemory, angle_potentials, angular_distillation
 from methods.lwf import kl_distillation
@@ -25,6 +25,7 @@ from models.bevplace import BEVPlace
 from models.losses import lazy_triplet_loss
 from utils.config import ConfigError, load_config
 from utils.io import atomic_torch_save, torch_load
+from tests.items_helpers import make_items
 
 S = 32  # image side, px
 SMALL = ['memory.size=24', 'memory.negatives=2', 'memory.tau_neg_m=3.0', 'memory.refresh_every=8',
@@ -148,7 +149,7 @@ def test_finetune_trains_on_the_current_environment_only():
     m.begin_env(2)
     assert len(m.stm) == 0 and m.stm.n_offered == 0
     stream(m, 2, 6)
-    assert set(m.stm.env.tolist()) == {2}
+    assert set(m.stm.items.env.tolist()) == {2}
     batch = m.make_batch()
     assert len(batch.anchor) == m.ocl['batch_size'] and set(batch.source) == {'stm'}
     env2 = {f.image.tobytes() for f in loop_frames(2, 6, seed=0)}
@@ -158,11 +159,11 @@ def test_finetune_trains_on_the_current_environment_only():
 @pytest.mark.parametrize('ratio, n_replay', [(0.25, 1), (0.5, 2), (1.0, 4)])
 def test_er_batch_follows_the_replay_ratio(ratio, n_replay):
     m = after_first_env('er', f'methods.er.replay_ratio={ratio}')
-    assert set(m.stm.env.tolist()) == {1, 2}  # the reservoir spans the stream: never cleared
+    assert set(m.stm.items.env.tolist()) == {1, 2}  # the reservoir spans the stream: never cleared
     batch = m.make_batch()
     b = m.ocl['batch_size']
     assert (batch.source == 'stm').sum() == n_replay and (batch.source == 'current').sum() == b - n_replay
-    newest = [pair[0].image.tobytes() for pair in list(m.recent)[len(m.recent) - (b - n_replay):]]
+    newest = [im.tobytes() for im in m.recent.items().images[0::2][len(m.recent) - (b - n_replay):]]
     assert [batch.images[i].tobytes() for i in batch.anchor[batch.source == 'current']] == newest
 
 
@@ -211,6 +212,29 @@ def test_online_fisher_follows_the_ema_on_a_toy_model():
     assert fisher.n_acc == 0
     norm = fisher.normalised()[0].numpy().ravel()
     assert norm.max() == pytest.approx(1.0) and np.allclose(norm, expected / expected.max(), rtol=1e-5)
+
+
+def test_online_fisher_window_is_reset_at_a_boundary():
+    # 15 steps of g = 1, a boundary, then g = 3 (alpha 0.9, an EMA update every 10 steps). The official code
+    # resets the partial window at each task end: after 10 more steps F = 0.1 * 0.9 + 0.9 * 9 = 8.19 (mixing
+    # the 5 old steps into the window would give 0.1 * 0.9 + 0.9 * 5 = 4.59 after 5 steps).
+    p = torch.zeros(1)
+    fisher = OnlineFisher([p], alpha=0.9, update_every=10)
+    for _ in range(15):
+        fisher.accumulate([torch.ones(1)])
+    assert float(fisher.fisher[0]) == pytest.approx(0.9) and fisher.n_acc == 5
+    fisher.reset_window()
+    for step in range(10):
+        fisher.accumulate([torch.full((1,), 3.0)])
+        if step == 4:
+            assert float(fisher.fisher[0]) == pytest.approx(0.9)  # no update with half a window
+    assert float(fisher.fisher[0]) == pytest.approx(8.19)
+    m = make_method('ewcpp', 'methods.ewcpp.update_every=4')
+    m.begin_env(1)
+    stream(m, 1, 10)
+    assert m.fisher.n_acc > 0  # a partial window is open ...
+    m.end_env(1)
+    assert m.fisher.n_acc == 0 and all(float(a.abs().sum()) == 0 for a in m.fisher.acc)  # ... and dropped
 
 
 def test_ewcpp_penalty_starts_at_the_boundary_and_the_fisher_sees_the_triplet_gradient_alone():
@@ -319,18 +343,34 @@ def test_angular_distillation_by_hand():
 
 
 @pytest.mark.parametrize('name, term', [('lwf', 'lwf'), ('incloud', 'incloud')])
-def test_distillation_is_zero_for_identical_networks_and_positive_after_a_perturbation(name, term):
+@pytest.mark.parametrize('train_mode', [True, False])
+def test_distillation_is_zero_for_identical_networks_and_positive_after_a_perturbation(name, term, train_mode):
     m = make_method(name)
     m.begin_env(1)
     images = np.stack([f.image for f in loop_frames(1, 6, seed=3)])
-    batch = TripletBatch(images=images, anchor=np.array([0]), positive=np.array([1]),
-                         negatives=np.array([[2, 3]]), valid=np.ones((1, 2), bool), source=np.array(['stm']))
-    m.model.eval()  # the student in eval mode too, so identical weights give identical descriptors
-    assert reg(m, batch, term) == pytest.approx(0.0, abs=1e-9)
+    batch = TripletBatch(items=make_items(np.zeros(6), images=images, image_shape=(S, S)), anchor=np.array([0]),
+                         positive=np.array([1]), negatives=np.array([[2, 3]]), valid=np.ones((1, 2), bool),
+                         source=np.array(['stm']), branch=np.array([2], np.int8))
+    m.model.train(train_mode)  # the teacher follows the student's mode: batch statistics in train mode
+    assert reg(m, batch, term) == pytest.approx(0.0, abs=1e-12)
     with torch.no_grad():
         for p in m.model.parameters():
             p.mul_(1 + 0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(2)))
     assert reg(m, batch, term) > 1e-6
+
+
+@pytest.mark.parametrize('name, term', [('lwf', 'lwf'), ('incloud', 'incloud')])
+def test_distillation_term_is_zero_at_the_first_step_of_an_environment(name, term):
+    # Student == teacher right after the boundary: the term measures drift, so it starts at exactly 0
+    # (with the teacher in eval mode it was 0.83 for InCloud, from BatchNorm statistics alone).
+    m = after_first_env(name, n2=0)
+    logs = {}
+    for f in loop_frames(2, 8, seed=0):
+        if (logs := m.observe([f])):
+            break
+    assert logs[term] == 0.0
+    later = [m.observe([f]).get(term, 0.0) for f in loop_frames(2, 8, seed=0, start=8)]
+    assert max(later) > 0  # once the weights have moved
 
 
 @pytest.mark.parametrize('name', ['lwf', 'incloud'])
@@ -350,10 +390,9 @@ def test_teacher_is_a_frozen_copy_taken_at_each_boundary(name):
 
 # ---- InCloud's balanced memory ----
 
-def _pair(env: int, i: int) -> tuple[MemFrame, MemFrame]:
-    f = MemFrame(image=np.zeros((2, 2), np.uint8), position=np.zeros(3), time=float(i), env=env,
-                 desc=np.zeros(1, np.float32))
-    return f, f
+def _pair(env: int, i: int) -> Items:
+    return make_items(np.zeros(2), times=[i, i], env=[env, env], frame_id=[2 * i, 2 * i + 1], partner=[1, 0],
+                      image_shape=(2, 2))
 
 
 def fill_balanced(seed: int) -> tuple[BalancedPairMemory, list[list[int]]]:
@@ -361,8 +400,8 @@ def fill_balanced(seed: int) -> tuple[BalancedPairMemory, list[list[int]]]:
     counts = []
     for env in range(4):
         for i in range(400):
-            mem.add_pair(*_pair(env, i))
-        counts.append(sorted(np.bincount(mem.env[0::2]).tolist()))
+            mem.add_pair(_pair(env, i))
+        counts.append(sorted(np.bincount(mem.items.env[0::2]).tolist()))
     return mem, counts
 
 
@@ -370,7 +409,7 @@ def test_balanced_memory_gives_each_environment_an_equal_share():
     mem, counts = fill_balanced(0)
     assert counts == [[256], [128, 128], [85, 85, 86], [64, 64, 64, 64]]
     assert mem.n_offered == 1600 and mem.seen == {0: 400, 1: 400, 2: 400, 3: 400}
-    times = mem.times[0::2][mem.env[0::2] == 3]
+    times = mem.items.times[0::2][mem.items.env[0::2] == 3]
     assert times.max() >= 200  # reservoir within an environment: late pairs get in, not only the first 64
     again, _ = fill_balanced(0)
-    assert np.array_equal(mem.times, again.times) and np.array_equal(mem.env, again.env)
+    assert np.array_equal(mem.items.times, again.items.times) and np.array_equal(mem.items.env, again.items.env)

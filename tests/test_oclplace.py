@@ -1,34 +1,37 @@
 """OCLPlace's memory flow (methods/oclplace.py): Alg. 1 passes feed the LTM once per triplet, with full-space
-scores, and the end-of-environment consolidation keeps the LTM within its budget (ablation too)."""
+scores, the end-of-environment consolidation keeps the LTM within its budget (ablation too), and replay
+batches over STM + LTM mine K distinct negative frames."""
 import numpy as np
 import pytest
 import torch
 
-from memory.short_term import Frame as MemFrame
+from memory.hardness import triplet_hardness
+from memory.long_term import ANCHOR, NEGATIVE, POSITIVE
 from methods.oclplace import OCLPlace
 from models.bevplace import BEVPlace
+from tests.items_helpers import frame, pair
 from utils.config import load_config
 
 
-def _method(overrides=()):
+def _method(overrides=(), pairs=20):
     cfg = load_config(None, ['memory.size=100', 'ocl.batch_size=4', 'ocl.eval_batch=16', 'memory.negatives=2',
                              'methods.oclplace.pca_dim=8', 'methods.oclplace.tau_hard=-1.0', *overrides])
     model = BEVPlace(rotations=2, width=8, num_clusters=4, generator=torch.Generator().manual_seed(0))
     rng = np.random.default_rng(0)
     m = OCLPlace(model, cfg, (16, 16), torch.device('cpu'), rng)
-    # 20 pairs along a line, 20 m apart, random descriptors: every item has valid (confusable) negatives
-    for k in range(20):
-        pair = []
+    # pairs along a line, 20 m apart, random descriptors: every item has valid (confusable) negatives
+    for k in range(pairs):
+        two = []
         for j in range(2):
             z = rng.standard_normal(m.dim).astype(np.float32)
-            pair.append(MemFrame(rng.integers(0, 255, (16, 16), dtype=np.uint8), np.array([20.0 * k + j, 0, 0]),
-                                 float(2 * k + j), 1, z / np.linalg.norm(z)))
-        m.stm.add_pair(*pair)
+            two.append(frame(2 * k + j, x=20.0 * k + j, env=1, image=rng.integers(0, 255, (16, 16)),
+                             desc=z / np.linalg.norm(z)))
+        m.stm.add_pair(pair(*two))
     return m
 
 
 def _keys(ltm):
-    return [(int(e[0]), float(t[0]), int(e[2]), float(t[2])) for e, t in zip(ltm.env, ltm.times)]
+    return [tuple(t) for t in ltm.items.frame_id.reshape(-1, 3).tolist()]
 
 
 @pytest.mark.parametrize('hardness', [True, False])
@@ -38,15 +41,16 @@ def test_repeated_passes_store_each_triplet_once(hardness):
     m.forget_and_consolidate()
     first = len(m.ltm)
     assert first > 0 and len(set(_keys(m.ltm))) == first
-    m.forget_and_consolidate()  # same STM and descriptors: the same triplets come back (a randomized PCA may
-    assert len(set(_keys(m.ltm))) == len(m.ltm) >= first  # pick other negatives too: those are new triplets)
+    assert m.counters['ltm_inserted'] == first and m.counters['forget_passes'] == 1
+    m.forget_and_consolidate()  # same STM and descriptors, exact PCA: the same triplets come back
+    assert len(set(_keys(m.ltm))) == len(m.ltm) == first if hardness else len(m.ltm) >= first
 
 
 def test_insertion_scores_use_full_descriptors():
     m = _method(['methods.oclplace.memory_forgetting=false'])
     m.forget_and_consolidate()
-    z = m.ltm.desc.astype(np.float64)
-    full = m.mem['margin'] + ((z[:, 0] - z[:, 1]) ** 2).sum(1) - ((z[:, 0] - z[:, 2]) ** 2).sum(1)
+    z = m.ltm.items.desc
+    full = triplet_hardness(z[ANCHOR::3], z[POSITIVE::3], z[NEGATIVE::3], m.mem['margin'])
     assert np.allclose(m.ltm.hardness, full, atol=1e-5)
 
 
@@ -56,8 +60,32 @@ def test_end_of_environment_budget_and_re_embedding(hardness):
                  'methods.oclplace.ltm_budget=5', 'methods.oclplace.memory_forgetting=false'])
     m.forget_and_consolidate()
     assert len(m.ltm) > 5
-    before = m.ltm.desc.copy()
+    before = m.ltm.items.desc.copy()
     m.end_env(1)
-    assert len(m.ltm) == 5
+    assert len(m.ltm) == 5 and m.counters['ltm_budget_dropped'] > 0
     # random descriptors were replaced by the network's: the LTM was re-embedded in both modes
-    assert not np.isin(m.ltm.desc[:, 0, 0], before[:, 0, 0]).all()
+    assert not np.isin(m.ltm.items.desc[:, 0], before[:, 0]).all()
+
+
+def test_forgetting_prunes_pairs_without_valid_negatives():
+    # Every pair within tau_neg = 10 m of every other: no item can form a triplet, and Alg. 1 line 12
+    # prunes every pair (h = -inf <= 0); nothing enters the LTM.
+    m = _method(['memory.tau_neg_m=1000.0'], pairs=4)
+    m.forget_and_consolidate()
+    assert len(m.stm) == 0 and len(m.ltm) == 0 and m.counters['pairs_pruned'] == 4
+
+
+def test_replay_batches_over_stm_and_ltm_have_distinct_negative_frames():
+    # The LTM holds copies of STM frames; without frame ids most anchors' K negatives repeat a frame.
+    m = _method(['memory.negatives=3', 'ocl.batch_size=16', 'methods.oclplace.memory_forgetting=false'])
+    m.forget_and_consolidate()
+    assert len(m.ltm) > 0
+    for _ in range(5):
+        batch = m.make_batch()
+        assert set(batch.source) == {'stm', 'ltm'}
+        fid = batch.items.frame_id
+        for a, p, negs, ok in zip(batch.anchor, batch.positive, batch.negatives, batch.valid):
+            assert ok.all() and len(set(fid[negs].tolist())) == 3
+            assert fid[p] != fid[a] and fid[a] not in fid[negs] and fid[p] not in fid[negs]
+        m.count_batch(batch)
+    assert m.counters['negatives'] == 3 * m.counters['anchors'] == m.counters['anchors_with_k_negatives'] * 3

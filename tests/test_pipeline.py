@@ -88,6 +88,9 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', '--resume')
     a, b = (json.loads((d / 'results.json').read_text()) for d in (full, killed))
     assert a['f1'] == b['f1'] and a['recall_at_1'] == b['recall_at_1']
+    assert a['mechanisms'] == b['mechanisms']  # counters are part of the checkpointed state
+    assert [m['env'] for m in a['mechanisms']] == ['city', 'aerial'] and a['mechanisms'][0]['frames'] > 0
+    assert all(m['anchors'] > 0 and m['forget_passes'] > 0 for m in a['mechanisms'])
     assert 'resumed at environment 1' in (killed / 'log.txt').read_text()
     # an online-protocol checkpoint evaluates directly, with the network and images it was trained with
     run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth',
