@@ -16,12 +16,13 @@ import argparse
 import sys
 from pathlib import Path
 
+import metrics
 from datasets.base import DatasetError
 from datasets.protocol import load_environments
-from models.bevplace import load_weights
+from models.bevplace import build_model, load_weights
 from utils.config import ConfigError, load_config, split_args
 from utils.io import atomic_write_json, git_revision, torch_load
-from utils.runtime import build_model, evaluate_environments, resolve_device
+from utils.runtime import resolve_device
 
 
 def parse_args(argv=None):
@@ -64,7 +65,7 @@ def main(argv=None) -> None:
     print(f'{ckpt}: {load_weights(model, ckpt)}')
 
     envs = load_environments(cfg)
-    rows = evaluate_environments(model, envs, device, cfg['ocl']['eval_batch'], cfg['progress'])
+    rows = metrics.evaluate_environments(model, envs, device, cfg['ocl']['eval_batch'], cfg['progress'])
     print(format_table(rows))
     out = Path(args.out) if args.out else ckpt.with_name(ckpt.stem + '_eval.json')
     atomic_write_json(out, {'checkpoint': str(ckpt), 'protocol': cfg['protocol'], 'model': cfg['model'],

@@ -1,4 +1,5 @@
-"""Loop-closure and continual-learning metrics (OCLPlace Sec. V-E, Eq. 18-22), as pure numpy functions.
+"""Loop-closure and continual-learning metrics (OCLPlace Sec. V-E, Eq. 18-22), as pure numpy functions;
+`evaluate_environments` embeds the test sequences of each environment with a model and scores them.
 
 Loop closure on one sequence (Eq. 18-20), online protocol (reference/bevplace.md §4.2):
   * Frames are in time order. For query i the *searchable* frames are those with
@@ -322,6 +323,24 @@ def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray
                      "exclusion_s": float(exclusion_s), "planar": bool(planar),
                      "distance": "l2", "sweep": "exact"},
     }
+
+
+
+def evaluate_environments(model, envs, device, batch: int, progress: bool = False) -> list[dict]:
+    """Loop-closure results per environment: mean max-F1 / R@1 over its test sequences, plus each one."""
+    # Imported here, not at the top: the rest of this module is numpy-only, and the evaluation benchmark
+    # measures the peak RSS of a process that imports it (torch alone adds about 250 MB).
+    from models.bevplace import embed_images
+    rows = []
+    for env in envs:
+        per_seq = []
+        for seq in env.tests:
+            desc = embed_images(model, seq.images, device, batch, progress, desc=f"eval {env.name}")
+            res = evaluate_sequence(desc, seq.positions, seq.times, **env.eval)
+            per_seq.append({"sequence": seq.name, **res})
+        rows.append({"env": env.name, "max_f1": float(np.mean([r["max_f1"] for r in per_seq])),
+                     "recall_at_1": float(np.mean([r["recall_at_1"] for r in per_seq])), "sequences": per_seq})
+    return rows
 
 
 # ==== continual learning over the step x environment matrix ====

@@ -30,12 +30,11 @@ from datasets.base import DatasetError
 from datasets.protocol import environment_names, load_environments
 from datasets.stream import Stream
 from methods import get_method
-from models.bevplace import load_weights
+from models.bevplace import build_model, load_weights
 from utils.config import ConfigError, config_hash, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
 from utils.locks import build_once
-from utils.runtime import (build_model, evaluate_environments, resolve_device, start_run,
-                           stream_blas_limits)
+from utils.runtime import resolve_device, start_run, stream_blas_limits
 from utils.seed import rng_state, seed_everything, set_rng_state
 
 
@@ -122,7 +121,7 @@ def main(argv=None) -> None:
     def evaluate(step: int) -> None:
         # a method that never trains (source_only) keeps the offline model: its first row is every row
         rows = progress['rows'][0] if progress['rows'] and not method.trains else \
-            evaluate_environments(method.model, envs, device, cfg['ocl']['eval_batch'])
+            metrics.evaluate_environments(method.model, envs, device, cfg['ocl']['eval_batch'])
         progress['f1'].append([r['max_f1'] for r in rows])
         progress['r1'].append([r['recall_at_1'] for r in rows])
         progress['rows'].append(rows)

@@ -25,14 +25,15 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import metrics
 from datasets.base import DatasetError
 from datasets.protocol import environment_names, load_environments
 from models.bev import to_network_input
-from models.bevplace import init_netvlad_kmeans, load_torchvision_resnet34, load_weights
+from models.bevplace import build_model, init_netvlad_kmeans, load_torchvision_resnet34, load_weights
 from models.losses import lazy_triplet_loss
 from utils.config import ConfigError, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
-from utils.runtime import build_model, evaluate_environments, resolve_device, start_run
+from utils.runtime import resolve_device, start_run
 from utils.seed import rng_state, seed_everything, set_rng_state
 
 
@@ -178,7 +179,7 @@ def main(argv=None) -> None:
         line = f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  tuples {len(tuples)}'
         every = pc['eval_every']
         if epoch == pc['epochs'] - 1 or (every and (epoch + 1) % every == 0):
-            rows = evaluate_environments(model, [env], device, cfg['ocl']['eval_batch'])
+            rows = metrics.evaluate_environments(model, [env], device, cfg['ocl']['eval_batch'])
             rec.update(test_max_f1=rows[0]['max_f1'], test_recall_at_1=rows[0]['recall_at_1'])
             line += f'  {env.name} test max-F1 {rec["test_max_f1"]:.3f}  R@1 {rec["test_recall_at_1"]:.3f}'
         history.append(rec)

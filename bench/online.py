@@ -20,8 +20,9 @@ import torch
 from datasets.stream import Frame
 from memory.short_term import Frame as MemFrame
 from methods.oclplace import OCLPlace
+from models.bevplace import build_model
 from utils.config import load_config
-from utils.runtime import build_model, stream_blas_limits
+from utils.runtime import stream_blas_limits
 from utils.seed import seed_everything
 
 PRESETS = {'paper': [], 'cpu': ['configs/cpu.yaml']}

@@ -21,6 +21,7 @@ Differences from the official forward, none of which changes eval-mode outputs b
 PRESETS (keyword arguments of BEVPlace):
   'paper': rotations=8, width=64, num_clusters=64 -> 8192-D, the official network (201 x 201 images);
   'cpu':   rotations=4, width=16, num_clusters=16 -> 512-D, for CPU runs on 65 x 65 images (1.25 m/px).
+`build_model(cfg['model'])` builds the network of a config; `embed_images` gives the descriptors of uint8 BEVs.
 """
 from __future__ import annotations
 
@@ -28,9 +29,13 @@ import math
 import pickle
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from tqdm import tqdm
+
+from models.bev import to_network_input
 
 PRESETS = {'paper': dict(rotations=8, width=64, num_clusters=64),
            'cpu': dict(rotations=4, width=16, num_clusters=16)}
@@ -180,6 +185,25 @@ class BEVPlace(nn.Module):
         out1, out2 = self.rem(x, dense)
         desc = self.pooling(out1)
         return (out1, out2, desc) if dense else desc
+
+
+def build_model(model_cfg: dict) -> BEVPlace:
+    return BEVPlace(rotations=model_cfg['rotations'], width=model_cfg['width'],
+                    num_clusters=model_cfg['num_clusters'])
+
+
+@torch.no_grad()
+def embed_images(model: BEVPlace, images: np.ndarray, device: torch.device, batch: int = 32,
+                 progress: bool = False, desc: str = 'embed') -> np.ndarray:
+    """Global descriptors (N, D) float32 of uint8 BEV images (N, S, S), in eval mode, `batch` at a time."""
+    was_training = model.training
+    model.eval()
+    out = []
+    for s in tqdm(range(0, len(images), batch), desc=desc, disable=not progress, leave=False, unit='batch'):
+        x = to_network_input(np.asarray(images[s:s + batch])).to(device)
+        out.append(model(x).float().cpu().numpy())
+    model.train(was_training)
+    return np.concatenate(out) if out else np.zeros((0, model.descriptor_dim), np.float32)
 
 
 # ---- weights: official / this repo's checkpoints, torchvision ImageNet trunk, k-means NetVLAD init ----

@@ -7,8 +7,8 @@ import torch
 from bench.bev import hdl64_like_scan
 from bench.descriptor import official_forward
 from models.bev import density_image, to_network_input
-from models.bevplace import (PRESETS, BEVPlace, CheckpointError, init_netvlad_kmeans, load_torchvision_resnet34,
-                             load_weights)
+from models.bevplace import (PRESETS, BEVPlace, CheckpointError, build_model, embed_images, init_netvlad_kmeans,
+                             load_torchvision_resnet34, load_weights)
 
 BN = ('weight', 'bias', 'running_mean', 'running_var', 'num_batches_tracked')
 
@@ -85,6 +85,18 @@ def test_fast_forward_matches_official_forward():
     torch.testing.assert_close(fast.norm(dim=1), torch.ones(2))
     with torch.no_grad():  # affine matrices follow the input dtype
         torch.testing.assert_close(model.double()(x[:1].double()).float(), fast[:1], atol=1e-5, rtol=0)
+
+
+def test_embed_images_batches_in_eval_mode_and_restores_the_mode():
+    model = build_model(PRESETS['cpu']).train()
+    assert model.descriptor_dim == 512
+    images = bev_batch(3, 5, pixel_m=1.25)
+    desc = embed_images(model, images, torch.device('cpu'), batch=2)
+    assert model.training and desc.shape == (3, 512) and desc.dtype == np.float32
+    with torch.no_grad():
+        ref = model.eval()(to_network_input(images)).numpy()
+    np.testing.assert_allclose(desc, ref, atol=1e-5, rtol=0)
+    assert embed_images(model, images[:0], torch.device('cpu')).shape == (0, 512)
 
 
 def test_channels_last_gives_the_same_descriptor():

@@ -1,4 +1,4 @@
-"""What the three entry scripts share: run folder + log, device, model construction, embedding, evaluation."""
+"""What the three entry scripts share: run folder + log, thread limits, device."""
 from __future__ import annotations
 
 import platform
@@ -10,11 +10,7 @@ import numpy as np
 import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS now, so that set_threads caps it as well)
 import torch
 from threadpoolctl import threadpool_limits
-from tqdm import tqdm
 
-import metrics
-from models.bev import to_network_input
-from models.bevplace import BEVPlace
 from utils.config import save_config
 from utils.io import git_revision
 
@@ -80,36 +76,3 @@ def resolve_device(cfg: dict) -> torch.device:
         raise SystemExit('error: device=cuda but CUDA is not available (use device=auto or device=cpu)')
     return torch.device('cuda' if cfg['device'] != 'cpu' and torch.cuda.is_available() else 'cpu')
 
-
-def build_model(model_cfg: dict) -> BEVPlace:
-    return BEVPlace(rotations=model_cfg['rotations'], width=model_cfg['width'],
-                    num_clusters=model_cfg['num_clusters'])
-
-
-@torch.no_grad()
-def embed_images(model: torch.nn.Module, images: np.ndarray, device: torch.device, batch: int = 32,
-                 progress: bool = False, desc: str = 'embed') -> np.ndarray:
-    """Global descriptors (N, D) float32 of uint8 BEV images (N, S, S), in eval mode, `batch` at a time."""
-    was_training = model.training
-    model.eval()
-    out = []
-    for s in tqdm(range(0, len(images), batch), desc=desc, disable=not progress, leave=False, unit='batch'):
-        x = to_network_input(np.asarray(images[s:s + batch])).to(device)
-        out.append(model(x).float().cpu().numpy())
-    model.train(was_training)
-    dim = model.pooling.centroids.numel()
-    return np.concatenate(out) if out else np.zeros((0, dim), np.float32)
-
-
-def evaluate_environments(model, envs, device, batch: int, progress: bool = False) -> list[dict]:
-    """Loop-closure results per environment: mean max-F1 / R@1 over its test sequences, plus each one."""
-    rows = []
-    for env in envs:
-        per_seq = []
-        for seq in env.tests:
-            desc = embed_images(model, seq.images, device, batch, progress, desc=f'eval {env.name}')
-            res = metrics.evaluate_sequence(desc, seq.positions, seq.times, **env.eval)
-            per_seq.append({'sequence': seq.name, **res})
-        rows.append({'env': env.name, 'max_f1': float(np.mean([r['max_f1'] for r in per_seq])),
-                     'recall_at_1': float(np.mean([r['recall_at_1'] for r in per_seq])), 'sequences': per_seq})
-    return rows
