@@ -4,7 +4,7 @@
     python bench.py --quick      # fewer repeats and sizes, ~3-5 min
     python bench.py --only bev,eval --out bench.json
 
-Sections (each a module of bench/ with `run(quick) -> dict`):
+Sections (each a module of the benchmarks/ package with `run(quick) -> dict`):
   eval        max-F1 evaluation time for N = 4 541 and peak memory for N = 30 000 (8192-D), scaling over N
   bev         BEV density/height image, ms per 120 000-point scan vs an np.unique pipeline; scaling over scan size
   descriptor  BEVPlace++ images/s (paper and CPU presets, batch 1 and 32) vs a faithful official forward
@@ -26,8 +26,8 @@ from utils.io import atomic_write_json, git_revision
 
 # eval first: with --quick it reports this process's peak RSS, which the online section's paper-preset
 # training batch (several GB of activations) would otherwise dominate
-SECTIONS = {'eval': 'bench.eval_bench', 'bev': 'bench.bev', 'descriptor': 'bench.descriptor',
-            'online': 'bench.online'}
+SECTIONS = {'eval': 'benchmarks.eval_bench', 'bev': 'benchmarks.bev', 'descriptor': 'benchmarks.descriptor',
+            'online': 'benchmarks.online'}
 
 
 def machine() -> dict:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from bench.bev import hdl64_like_scan
-from bench.descriptor import official_forward
+from benchmarks.bev import hdl64_like_scan
+from benchmarks.descriptor import official_forward
 from models.bev import density_image, to_network_input
 from models.bevplace import (PRESETS, BEVPlace, CheckpointError, build_model, embed_images, init_netvlad_kmeans,
                              load_torchvision_resnet34, load_weights)

@@ -8,7 +8,7 @@ both forwards share weights; their global descriptors must agree to 1e-4.
 Measured: images/s at batch 1 and 32 (fp32, eval mode, no grad) for the paper preset (201 x 201, 8 rotations)
 and the CPU preset (65 x 65, 4 rotations); channels_last for the fast model, and on CUDA bf16 autocast too.
 
-    python -c "import bench.descriptor as b; print(b.run(quick=True))"
+    python -c "import benchmarks.descriptor as b; print(b.run(quick=True))"
 """
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ Descriptors are random unit vectors (the cost does not depend on their content),
 alongside is meaningless; the trajectory is a car circling a block at 10 Hz, which gives later laps
 real revisits.
 
-    python -m bench.eval_bench [--quick] [--json PATH]     or     python bench/eval_bench.py ...
+    python -m benchmarks.eval_bench [--quick] [--json PATH]     or     python benchmarks/eval_bench.py ...
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-if __package__ in (None, ""):  # run as `python bench/eval_bench.py`: put the repo root on the path
+if __package__ in (None, ""):  # run as `python benchmarks/eval_bench.py`: put the repo root on the path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import metrics  # noqa: E402
 

@@ -6,7 +6,7 @@ front of the facade, rays over a facade top or through a gap returning beyond 40
 Both pipelines run single-threaded (numpy's elementwise ops, bincount and unique use one core); the
 reference is the obvious implementation of the same semantics, so the outputs must be identical.
 
-    python -c "import bench.bev as b; print(b.run(quick=True))"
+    python -c "import benchmarks.bev as b; print(b.run(quick=True))"
 """
 from __future__ import annotations
 
