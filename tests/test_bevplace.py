@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.bev import hdl64_like_scan
 from models.bev import density_image, to_network_input
 from models.bevplace import (PRESETS, BEVPlace, CheckpointError, build_model, embed_images, init_netvlad_kmeans,
                              load_torchvision_resnet34, load_weights)
 from tests.reference_bevplace import official_forward
+from tests.scans import hdl64_like_scan
 
 BN = ('weight', 'bias', 'running_mean', 'running_var', 'num_batches_tracked')
 
