@@ -1,57 +1,11 @@
-"""BEV density / height images (paper Eq. 3-6, BEVPlace++ geometry) against hand-computed pixels and a slow
-per-point reference written directly from reference/bevplace.md §1."""
-import math
-
+"""BEV density / height images (paper Eq. 3-6, BEVPlace++ geometry) against hand-computed pixels and, on random
+scans, against the reference implementation of tests/reference_bev.py."""
 import numpy as np
 import pytest
 import torch
 
 from models.bev import bev_image, density_image, height_image, to_network_input, voxel_centroids
-
-
-def reference_bev(points, kind, range_m=40., voxel_m=0.4, pixel_m=0.4, cap=10, height_clip_m=20.,
-                  z_range_m=None):
-    """Obviously-correct, slow version: Python loops over points, dicts for voxels and pixels."""
-    z_lim = range_m if z_range_m is None else z_range_m
-    kept = [(float(p[0]), float(p[1]), float(p[2])) for p in points
-            if abs(float(p[0])) < range_m and abs(float(p[1])) < range_m and abs(float(p[2])) < z_lim]
-    c = round(range_m / pixel_m)
-    size = 2 * c + 1
-    image = np.zeros((size, size), np.uint8)
-    if not kept:
-        return image
-    anchor = [min(p[a] for p in kept) - 0.5 * voxel_m for a in range(3)]
-    sums = {}
-    for p in kept:  # Open3D: sequential sums in point order
-        key = tuple(math.floor((p[a] - anchor[a]) / voxel_m) for a in range(3))
-        s = sums.setdefault(key, [0.0, 0.0, 0.0, 0])
-        for a in range(3):
-            s[a] += p[a]
-        s[3] += 1
-    centroids = [(s[0] / s[3], s[1] / s[3], s[2] / s[3]) for _, s in sorted(sums.items())]
-    pixels = {}
-    z_min = min(q[2] for q in centroids)
-    for q in centroids:
-        rc = (c - math.floor(q[0] / pixel_m), c - math.floor(q[1] / pixel_m))
-        pixels.setdefault(rc, []).append(q[2] - z_min)
-    if kind == 'density':
-        counts = {rc: min(len(h), cap) for rc, h in pixels.items()}
-        top = max(counts.values())
-        for rc, n in counts.items():
-            image[rc] = round(255 * n / top)  # Python round() is half-to-even, like np.rint
-        return image
-    means = {}
-    for rc, hs in pixels.items():
-        total = 0.0
-        for h in hs:
-            total += h
-        means[rc] = total / len(hs)
-    h_max = min(max(means.values()), height_clip_m)
-    if h_max <= 0:
-        return image
-    for rc, m in means.items():
-        image[rc] = round(255 * min(max(m / h_max, 0.0), 1.0))
-    return image
+from tests.reference_bev import reference_bev
 
 
 def stack(x, y, n, z0=0.0):
