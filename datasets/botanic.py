@@ -1,7 +1,8 @@
 """BotanicGarden (wheeled robot in a botanic garden, Velodyne VLP-16) as a LidarSequence.
 
 Step 4 of the OCLPlace protocol (paper §IV-A, Table I): train on 1005_00, test on 1006_01 and 1008_03. Format
-facts are from datasets.md §6 (robot-pesg/BotanicGarden README, evalio's loader). Needs `pip install rosbags`.
+facts are from the robot-pesg/BotanicGarden README and contagon/evalio's loader (botanic_garden.py). Needs
+`pip install rosbags`.
 
 Layout (files directly in <root>, or in <root>/<sequence>/)::
 

@@ -1,7 +1,8 @@
 """HeLiPR (KAIST campus, the Velodyne VLP-16 of the sensor rig) as a LidarSequence.
 
 Step 3 of the OCLPlace protocol (paper §IV-A, Table I): train on KAIST04, test on KAIST06 (about 5 months later).
-Format facts are from datasets.md §5 (HeLiPR-File-Player, HeLiPR-Pointcloud-Toolbox, kiss-icp, evalio).
+Format facts are from minwoo0611/HeLiPR-File-Player (src/ROSThread.cpp), minwoo0611/HeLiPR-Pointcloud-Toolbox,
+PRBonn/kiss-icp's HeLiPR loader and contagon/evalio.
 
 Layout, per sequence as distributed::
 

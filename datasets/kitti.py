@@ -1,6 +1,7 @@
 """KITTI odometry on disk: the loader of the paper's first environment (Sec. V-A, Table I) and its writer.
 
-Layout (reference/datasets.md §3), with NN a 2-digit sequence and NNNNNN a 6-digit scan number:
+Layout (KITTI odometry devkit, as utiasSTARS/pykitti pykitti/odometry.py reads it), with NN a 2-digit sequence and
+NNNNNN a 6-digit scan number:
 
     <root>/sequences/NN/velodyne/NNNNNN.bin   float32 x, y, z, reflectance per point (16 B), LiDAR frame
     <root>/sequences/NN/calib.txt             'P0:' .. 'P3:' and 'Tr:' lines, 12 floats each (3x4, row-major)
@@ -24,7 +25,7 @@ from datasets.base import DatasetError
 POINT_DTYPE = np.dtype('<f4')  # 4 per point: x, y, z, reflectance
 POINT_BYTES = 4 * POINT_DTYPE.itemsize
 
-# Velodyne -> rectified cam0 (3x4, row-major) of the real calib.txt files (reference/datasets.md §3).
+# Velodyne -> rectified cam0 (3x4, row-major): the `Tr:` lines of KITTI odometry's own calib.txt files.
 KITTI_TR_00 = np.array([
     4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02,
     -7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02,

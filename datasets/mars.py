@@ -2,8 +2,8 @@
 
 Step 6 of the OCLPlace protocol (paper §IV-A, Table I): train on AMtown02, test on AMtown01, each BEV built from
 the latest 10 frames (paper §IV-A) with a height image. The aggregation itself is `datasets.base.aggregate(seq,
-i, 10)`, which moves frames i-9..i into frame i with these poses. Format facts are from datasets.md §8-§9
-(FAST-LIVO2's MARS-LVIG config and CustomMsg header). Needs `pip install rosbags`.
+i, 10)`, which moves frames i-9..i into frame i with these poses. Format facts are from hku-mars/FAST-LIVO2
+(config/MARS_LVIG.yaml, include/livox_ros_driver/CustomMsg.h). Needs `pip install rosbags`.
 
 Layout, as distributed::
 

@@ -1,7 +1,7 @@
 """NCLT (University of Michigan North Campus, Velodyne HDL-32E on a Segway) as a LidarSequence.
 
 Step 2 of the OCLPlace protocol (paper §IV-A, Table I): train on 2013-02-23, test on 2012-09-28 and 2012-11-16.
-Format facts are from datasets.md §4 (the official read_vel_sync.py and the kiss-icp / nclt2ros readers).
+Format facts are from NCLT's official read_vel_sync.py and the PRBonn/kiss-icp and bierschi/nclt2ros readers.
 
 Layout (either the reorganised one or the download's own; the ground-truth CSV in any of the three places)::
 

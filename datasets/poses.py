@@ -1,4 +1,4 @@
-"""Pose and scan-stamp helpers shared by the real-dataset loaders (datasets.md §4-§8).
+"""Pose and scan-stamp helpers shared by the real-dataset loaders (each loader's docstring names its sources).
 
 The OCLPlace protocol (paper §IV-A, Table I) labels revisits from ground-truth positions, so every loader turns
 its native pose file into `(N, 4, 4)` float64 world <- sensor matrices and matches them to scan stamps:

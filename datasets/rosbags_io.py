@@ -1,4 +1,4 @@
-"""ROS1-bag access for the BotanicGarden and MARS-LVIG loaders, without a ROS install (datasets.md §6, §8, §9).
+"""ROS1-bag access for the BotanicGarden and MARS-LVIG loaders, without a ROS install (ternaris/rosbags).
 
 Both datasets of the OCLPlace protocol (paper Table I, steps 4 and 6) ship their LiDAR as ROS1 bags. This module
 reads them with `rosbags` (an optional dependency, imported only when a bag is opened):

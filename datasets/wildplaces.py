@@ -1,7 +1,7 @@
 """Wild-Places (handheld VLP-16 in the Venman and Karawatha forests, Brisbane) as a LidarSequence.
 
 Step 5 of the OCLPlace protocol (paper §IV-A, Table I): train on Venman V-01, test on V-04 and Karawatha K-04
-(14 months apart). Format facts are from datasets.md §7 (csiro-robotics/Wild-Places README and scripts).
+(14 months apart). Format facts are from the csiro-robotics/Wild-Places README and scripts.
 
 Layout, v3.0 (Nov 2025) or v1.0/v2.0 (the sequence folder inside its forest folder)::
 
@@ -16,7 +16,7 @@ equals its file stem exactly (1:1, no nearest search); `times` are those strings
 
 A cloud is a pre-aggregated, downsampled submap, not a single sweep, so it must not be aggregated further.
 Its points are returned as stored and taken to be in the submap's local frame (world <- local is the CSV pose);
-Wild-Places does not state this (datasets.md §7), so check once on real data that a submap's centroid lies near
+Wild-Places' README and scripts do not state this, so check once on real data that a submap's centroid lies near
 the origin rather than near its CSV position.
 
 Skip policy (counts in `.skipped`, logged at INFO):

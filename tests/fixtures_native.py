@@ -1,9 +1,10 @@
-"""Writers of tiny LiDAR datasets in each dataset's exact native on-disk format (datasets.md §12).
+"""Writers of tiny LiDAR datasets in each dataset's exact native on-disk format.
 
 No wheel ships real scans, so the loader tests write tens of points per scan at test time. Record layouts are
-written out here from the format descriptions (datasets.md §4-§9), independently of the loaders' own dtypes, so a
-wrong loader dtype fails the tests instead of agreeing with itself. ROS1 bags are real bags written with
-rosbags.rosbag1.Writer and the Noetic typestore; the bag writers import rosbags lazily (callers skip without it).
+written out here from each dataset's format description (its sources are named in the loader's docstring),
+independently of the loaders' own dtypes, so a wrong loader dtype fails the tests instead of agreeing with itself.
+ROS1 bags are real bags written with rosbags.rosbag1.Writer and the Noetic typestore; the bag writers import
+rosbags lazily (callers skip without it).
 """
 from __future__ import annotations
 

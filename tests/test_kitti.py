@@ -1,4 +1,4 @@
-"""KITTI odometry loader and writer (datasets/kitti.py) on native-format fixtures (reference/datasets.md §12)."""
+"""KITTI odometry loader and writer (datasets/kitti.py) on native-format fixtures (tests/fixtures_native.py)."""
 from __future__ import annotations
 
 import os
