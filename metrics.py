@@ -1,7 +1,8 @@
 """Loop-closure and continual-learning metrics (OCLPlace Sec. V-E, Eq. 18-22), as pure numpy functions;
 `evaluate_environments` embeds the test sequences of each environment with a model and scores them.
 
-Loop closure on one sequence (Eq. 18-20), online protocol (reference/bevplace.md §4.2):
+Loop closure on one sequence (Eq. 18-20), online protocol (the single-session convention of LoGG3D-Net,
+csiro-robotics/LoGG3D-Net evaluation/eval_sequence.py, and InCloud, eval/eval_singlesession.py):
   * Frames are in time order. For query i the *searchable* frames are those with
     times[j] < times[i] - exclusion_s (strictly older than the exclusion window).
   * The top-1 candidate is the searchable frame nearest in plain L2 descriptor distance d.
@@ -20,7 +21,8 @@ Loop closure on one sequence (Eq. 18-20), online protocol (reference/bevplace.md
 
 Continual learning over the (T, T) matrix F1[i, j] = score on environment j after training step i
 (row 0 = after offline training on environment 0): mF1 (Eq. 21), forgetting (Eq. 22 with
-L_t = steps after t was learned, reference/continual_learning.md §4) and backward transfer.
+L_t = steps after t was learned, as Chaudhry et al. 2018 define it in words; the official A-GEM code,
+facebookresearch/agem utils/utils.py compute_fgt, also takes the steps before t) and backward transfer.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Run a list of configs x seeds through run_ocl.py: locally with N worker processes, or on SLURM (submitit).
 
-Each (config, seed) is one run in runs/<sweep>/<config stem>/s<seed>/ (DomainBed's sweep.py, STYLE.md §3.10):
+Each (config, seed) is one run in runs/<sweep>/<config stem>/s<seed>/ (DomainBed's sweep.py):
 run_ocl.py writes its resolved config, log, checkpoints, results.json and finally `done` there. A relaunch
 skips every run that has `done` and resumes the others from their last checkpoint; `--clean` deletes the
 incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI), hence 5 seeds by default.

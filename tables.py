@@ -1,7 +1,7 @@
 """Table II (methods x memory size M) and Table III (OCLPlace ablations) from finished runs only.
 
-Reads every results.json below the given folders whose run has a `done` file (DomainBed's collect_results,
-STYLE.md §3.9) and reports mF1 (Eq. 21) and forgetting F (Eq. 22) in percent as mean ± std over seeds (std:
+Reads every results.json below the given folders whose run has a `done` file (DomainBed's reporting.load_records
++ collect_results) and reports mF1 (Eq. 21) and forgetting F (Eq. 22) in percent as mean ± std over seeds (std:
 sample standard deviation, ddof = 1; the paper does not say which). The best value of each column is bold
 (highest mF1, lowest F). Rows follow the paper; one table per protocol (synthetic, real) found in the runs.
 

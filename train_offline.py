@@ -1,6 +1,6 @@
 """Offline pre-training of BEVPlace++ on the first environment's training sequence (the paper's KITTI 00 step).
 
-The BEVPlace++ recipe (shared/reference/bevplace.md §3): positives closer than pretrain.pos_radius_m,
+The BEVPlace++ recipe (official main.py, zjuluolun/BEVPlace2): positives closer than pretrain.pos_radius_m,
 negatives farther than pretrain.neg_radius_m; each epoch re-embeds every training frame (randomly rotated)
 and takes, per query, one random positive and the pretrain.negatives nearest negatives in descriptor space;
 lazy triplet loss; Adam; random rotation of every training image. Model selection: the last epoch (no test

@@ -10,7 +10,7 @@ progress: true               # bool; tqdm progress bars
 
 protocol: synthetic          # synthetic | real: which environment block below the run uses
 
-bev:                         # BEVPlace++ geometry (shared/reference/bevplace.md §1); per-env keys refine it
+bev:                         # BEVPlace++ geometry (official datasets/gen_bev_images.py); per-env keys refine it
   range_m: 40.0              # float, m; crop |x|, |y| < range_m before voxelising
   voxel_m: 0.4               # float, m; voxel-centroid downsampling size
   pixel_m: 0.4               # float, m/px; image is 2*round(range/pixel)+1 pixels square (201)
@@ -112,7 +112,7 @@ synthetic:                   # the embedded LiDAR world (datasets/synthetic); pr
     aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0}}
 
 # Evaluation settings of the real datasets (the paper states none): revisit radius 5 m and a 20 m false-
-# positive radius with a grey zone between (LoGG3D-Net / InCloud convention, shared/reference/bevplace.md §4.2);
+# positive radius with a grey zone between (LoGG3D-Net eval_sequence.py / InCloud eval_singlesession.py);
 # exclusion 30 s on KITTI (LoGG3D-Net), 90 s on the others (InCloud's MulRan protocol), 300 s on Wild-Places
 # (its intra-sequence evaluation); MARS-LVIG uses 10 m because the UAV sees a wider footprint. Frames are
 # subsampled every 1 m of travel (the paper gives no rate; FreSCo/HeLiPR use 2-5 m keyframes).

@@ -1,6 +1,7 @@
 """BEV images of a LiDAR scan: point density (paper Sec. IV-A, Eq. 3) and mean height (Eq. 4-6).
 
-Geometry follows BEVPlace++'s generator exactly (reference/bevplace.md §1), in this order:
+Geometry follows BEVPlace++'s generator exactly (official code zjuluolun/BEVPlace2, datasets/gen_bev_images.py;
+voxels as Open3D's VoxelDownSample, isl-org/Open3D cpp/open3d/geometry/PointCloud.cpp), in this order:
   1. strict crop |x| < range_m, |y| < range_m, |z| < z_range_m (before voxelising);
   2. Open3D `voxel_down_sample` semantics: the grid is anchored per scan at min_bound - 0.5*voxel_m, a point
      goes to voxel floor((p - anchor) / voxel_m), each occupied voxel yields the mean of its points (summed
@@ -198,7 +199,7 @@ def bev_image(points: np.ndarray, kind: str = 'density', **geometry) -> np.ndarr
 def to_network_input(images: np.ndarray | torch.Tensor) -> torch.Tensor:
     """(B, H, W) uint8 BEV images -> (B, 3, H, W) float32 network input: value / 256, repeated to 3 channels.
 
-    BEVPlace++ divides by 256 (not 255) and applies no ImageNet mean/std (reference/bevplace.md §1).
+    The official BEVPlace++ code (zjuluolun/BEVPlace2) divides by 256 (not 255) and applies no ImageNet mean/std.
     A tensor input keeps its device.
     """
     if isinstance(images, np.ndarray):

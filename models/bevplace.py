@@ -1,6 +1,6 @@
 """BEVPlace++ backbone (REIN = REM + NetVLAD), the network OCLPlace trains (paper Sec. V-B, ref. [4]).
 
-Follows the official `REIN.py` (reference/bevplace.md §2):
+Follows the official `REIN.py` (zjuluolun/BEVPlace2):
   REM    for each rotation theta_i = -i*360/rotations deg: bicubic warp of the input (affine_grid/grid_sample,
          align_corners=True, zero padding), the shared ResNet-34 trunk conv1..layer2, a bicubic back-rotation at
          the feature size; element-wise max over rotations; an identity bicubic resampling to (H//4, W//4)
@@ -291,7 +291,7 @@ def _kmeans(x: torch.Tensor, k: int, iters: int, generator: torch.Generator) -> 
 @torch.no_grad()
 def init_netvlad_kmeans(model: BEVPlace, images: torch.Tensor, n_descriptors: int = 10000, iters: int = 100,
                         generator: torch.Generator | None = None, batch: int = 16) -> float:
-    """NetVLAD init by the official 'vladv1' recipe (reference/bevplace.md §2); returns alpha.
+    """NetVLAD init by pytorch-NetVLAD's 'vladv1' recipe, as the official main.py (getClusters) does; returns alpha.
 
     images: (N, 3, H, W) network inputs (the official code uses 400 random training images). From each image
     ceil(n_descriptors / N) random out1 locations are sampled (unit local features), k-means with

@@ -1,4 +1,4 @@
-"""Lazy triplet loss (paper Sec. IV-D, Eq. 17; BEVPlace++ training, reference/bevplace.md §3).
+"""Lazy triplet loss (paper Sec. IV-D, Eq. 17; the official BEVPlace++ training code, zjuluolun/BEVPlace2).
 
 L_q = max_j [margin + |z_q - z_p|_2 - |z_q - z_nj|_2]_+ with plain (non-squared) L2 distances, averaged over
 the batch. Unlike PointNetVLAD's lazy triplet, distances are not squared.

@@ -28,7 +28,7 @@ def bn(prefix, c):
 
 
 def official_keys():
-    """reference/bevplace.md §2.1, row by row."""
+    """The official REIN state dict: torchvision resnet34 children[:-4] as rem.encoder.<0..5>, NetVLAD as pooling."""
     keys = {'rem.encoder.0.weight': (64, 3, 7, 7), **bn('rem.encoder.1', 64)}
     for b in range(3):
         keys.update({f'rem.encoder.4.{b}.conv{i}.weight': (64, 64, 3, 3) for i in (1, 2)})
@@ -58,7 +58,7 @@ def test_state_dict_is_the_official_98_keys():
     assert len(expected) == 98
     state = BEVPlace().state_dict()
     assert {k: tuple(v.shape) for k, v in state.items()} == expected
-    assert sum(p.numel() for p in BEVPlace().parameters()) == 1_364_288  # bevplace.md §2 analytic count
+    assert sum(p.numel() for p in BEVPlace().parameters()) == 1_364_288  # analytic: trunk 1 347 904 + NetVLAD 16 384
 
 
 def test_construction_is_seeded_and_leaves_global_rng_alone():
