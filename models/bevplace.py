@@ -1,6 +1,6 @@
 """BEVPlace++ backbone (REIN = REM + NetVLAD), the network OCLPlace trains (paper Sec. V-B, ref. [4]).
 
-Follows the official `REIN.py` (reference/bevplace.md §2):
+Follows the official `REIN.py` (zjuluolun/BEVPlace2):
   REM    for each rotation theta_i = -i*360/rotations deg: bicubic warp of the input (affine_grid/grid_sample,
          align_corners=True, zero padding), the shared ResNet-34 trunk conv1..layer2, a bicubic back-rotation at
          the feature size; element-wise max over rotations; an identity bicubic resampling to (H//4, W//4)
@@ -21,6 +21,7 @@ Differences from the official forward, none of which changes eval-mode outputs b
 PRESETS (keyword arguments of BEVPlace):
   'paper': rotations=8, width=64, num_clusters=64 -> 8192-D, the official network (201 x 201 images);
   'cpu':   rotations=4, width=16, num_clusters=16 -> 512-D, for CPU runs on 65 x 65 images (1.25 m/px).
+`build_model(cfg['model'])` builds the network of a config; `embed_images` gives the descriptors of uint8 BEVs.
 """
 from __future__ import annotations
 
@@ -28,9 +29,13 @@ import math
 import pickle
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from tqdm import tqdm
+
+from models.bev import to_network_input
 
 PRESETS = {'paper': dict(rotations=8, width=64, num_clusters=64),
            'cpu': dict(rotations=4, width=16, num_clusters=16)}
@@ -182,6 +187,25 @@ class BEVPlace(nn.Module):
         return (out1, out2, desc) if dense else desc
 
 
+def build_model(model_cfg: dict) -> BEVPlace:
+    return BEVPlace(rotations=model_cfg['rotations'], width=model_cfg['width'],
+                    num_clusters=model_cfg['num_clusters'])
+
+
+@torch.no_grad()
+def embed_images(model: BEVPlace, images: np.ndarray, device: torch.device, batch: int = 32,
+                 progress: bool = False, desc: str = 'embed') -> np.ndarray:
+    """Global descriptors (N, D) float32 of uint8 BEV images (N, S, S), in eval mode, `batch` at a time."""
+    was_training = model.training
+    model.eval()
+    out = []
+    for s in tqdm(range(0, len(images), batch), desc=desc, disable=not progress, leave=False, unit='batch'):
+        x = to_network_input(np.asarray(images[s:s + batch])).to(device)
+        out.append(model(x).float().cpu().numpy())
+    model.train(was_training)
+    return np.concatenate(out) if out else np.zeros((0, model.descriptor_dim), np.float32)
+
+
 # ---- weights: official / this repo's checkpoints, torchvision ImageNet trunk, k-means NetVLAD init ----
 
 def _load_file(path: str | Path):
@@ -267,7 +291,7 @@ def _kmeans(x: torch.Tensor, k: int, iters: int, generator: torch.Generator) -> 
 @torch.no_grad()
 def init_netvlad_kmeans(model: BEVPlace, images: torch.Tensor, n_descriptors: int = 10000, iters: int = 100,
                         generator: torch.Generator | None = None, batch: int = 16) -> float:
-    """NetVLAD init by the official 'vladv1' recipe (reference/bevplace.md §2); returns alpha.
+    """NetVLAD init by pytorch-NetVLAD's 'vladv1' recipe, as the official main.py (getClusters) does; returns alpha.
 
     images: (N, 3, H, W) network inputs (the official code uses 400 random training images). From each image
     ceil(n_descriptors / N) random out1 locations are sampled (unit local features), k-means with
