@@ -9,6 +9,7 @@ Sections (each a module of the benchmarks/ package with `run(quick) -> dict`):
   bev         BEV density/height image, ms per 120 000-point scan vs an np.unique pipeline; scaling over scan size
   descriptor  BEVPlace++ images/s (paper and CPU presets, batch 1 and 32) vs a faithful official forward
   online      one OCLPlace step at M = 1000, K = 3: embed / train / memory split, scans/s, real-time factor
+  negatives   distinct frames among an anchor's K negatives through OCLPlace's path (M = 500, 600 frames)
 Targets are checked inside the sections and reported as booleans; nothing here is a unit test.
 """
 from __future__ import annotations
@@ -27,7 +28,7 @@ from utils.io import atomic_write_json, git_revision
 # eval first: with --quick it reports this process's peak RSS, which the online section's paper-preset
 # training batch (several GB of activations) would otherwise dominate
 SECTIONS = {'eval': 'benchmarks.eval_bench', 'bev': 'benchmarks.bev', 'descriptor': 'benchmarks.descriptor',
-            'online': 'benchmarks.online'}
+            'online': 'benchmarks.online', 'negatives': 'benchmarks.negatives'}
 
 
 def machine() -> dict:

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from datasets.stream import Frame
-from memory.short_term import Frame as MemFrame
+from memory.items import Items
 from methods.oclplace import OCLPlace
 from models.bevplace import build_model
 from utils.config import load_config
@@ -62,12 +62,12 @@ def _measure(preset: str, steps: int, device: torch.device, memory_size: int, fo
     fill = _frames(cfg['memory']['size'] + 2, size, rng)
     dim = method.dim
 
-    def mem_frame(f):
-        z = rng.standard_normal(dim).astype(np.float32)
-        return MemFrame(f.image, f.position, f.time, f.env, z / np.linalg.norm(z))
-
-    for q, p in zip(fill[0::2], fill[1::2]):
-        method.stm.add_pair(mem_frame(q), mem_frame(p))
+    z = rng.standard_normal((len(fill), dim)).astype(np.float32)
+    items = Items.of_frames(fill, z / np.linalg.norm(z, axis=1, keepdims=True), first_id=0)
+    items.partner = np.arange(len(fill)) ^ 1
+    for p in range(len(fill) // 2):
+        method.stm.add_pair(items.take([2 * p, 2 * p + 1]))
+    method.frames_seen = len(fill)  # the streamed frames below get new frame ids
     # The pass changes the STM and the LTM, so each repeat runs on a copy of the filled memory (its rng
     # included: the final pass on `method` makes the same decisions); the median is robust to one slow pass.
     forget_s = float(np.median([_timed(copy.deepcopy(method).forget_and_consolidate)
@@ -82,7 +82,7 @@ def _measure(preset: str, steps: int, device: torch.device, memory_size: int, fo
         method.observe([f])
     per = {k: v / steps for k, v in method.timers.items()}
     # Refresh and consolidation embed in batches: time a 64-image batch and scale to the memory sizes.
-    probe = method.stm.images[:64]
+    probe = method.stm.items.images[:64]
     per_image = _timed(lambda: method.embed(probe)) / len(probe)
     refresh_s = per_image * len(method.stm)        # every stored STM image
     consolidate_s = per_image * 3 * ltm_n          # the LTM's 3 images per triplet

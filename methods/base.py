@@ -29,7 +29,7 @@ from memory.items import Items
 from memory.mining import BRANCH_NAMES
 from memory.short_term import PairFormer, RecentPairs, ShortTermMemory
 from models.bev import to_network_input
-from utils.runtime import embed_images  # MERGE: models.bevplace
+from models.bevplace import embed_images
 from models.losses import lazy_triplet_loss
 
 # Per-environment mechanism counters (sums; results.json "mechanisms", one dict per online environment).
