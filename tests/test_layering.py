@@ -1,5 +1,6 @@
-"""utils/ is the leaf of the import graph: its modules import the standard library, third-party packages and each
-other, never another part of the project (models, metrics, datasets, methods, memory, the scripts, ...)."""
+"""Layering of the import graph. utils/ is the leaf: its modules import the standard library, third-party packages
+and each other, never another part of the project (models, metrics, datasets, methods, memory, the scripts,
+...). memory/ and methods/ work on memory items and never read datasets/ or the evaluation code."""
 import ast
 from pathlib import Path
 
@@ -32,4 +33,11 @@ def test_utils_imports_no_other_project_module():
     forbidden = project_modules() - {'utils'}
     offending = {str(p.relative_to(ROOT)): sorted(imported_top_levels(p) & forbidden)
                  for p in sorted((ROOT / 'utils').rglob('*.py'))}
+    assert {f: names for f, names in offending.items() if names} == {}
+
+
+def test_memory_and_methods_import_neither_datasets_nor_evaluation():
+    forbidden = {'datasets', 'metrics', 'eval', 'run_ocl', 'train_offline', 'tables', 'plots'}
+    offending = {str(p.relative_to(ROOT)): sorted(imported_top_levels(p) & forbidden)
+                 for d in ('memory', 'methods') for p in sorted((ROOT / d).rglob('*.py'))}
     assert {f: names for f, names in offending.items() if names} == {}
