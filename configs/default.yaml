@@ -1,59 +1,59 @@
 # oclplace: every key the code reads, with its unit and allowed values. Experiment files hold only deltas
 # (README.md, "Configuration"); CLI overrides look like `ocl.lr=1e-4`. Values here are the paper's (Sec. V-F).
 
-seed: 0                      # int; seeds python, numpy and torch through utils.seed.seed_everything
+seed: 0                      # int >= 0; seeds python, numpy and torch through utils.seed.seed_everything
 device: auto                 # auto | cpu | cuda  (auto = cuda when available)
 run_dir: runs/default        # str; resolved config, log, checkpoints and results of this run go here
 cache_dir: .cache            # str; synthetic world, BEV caches and shared pre-trained checkpoints
-num_threads: 0               # int; torch CPU threads, 0 = torch's default
+num_threads: 0               # int >= 0; torch CPU threads, 0 = torch's default
 progress: true               # bool; tqdm progress bars
 
 protocol: synthetic          # synthetic | real: which environment block below the run uses
 
 bev:                         # BEVPlace++ geometry (official datasets/gen_bev_images.py); per-env keys refine it
-  range_m: 40.0              # float, m; crop |x|, |y| < range_m before voxelising
-  voxel_m: 0.4               # float, m; voxel-centroid downsampling size
-  pixel_m: 0.4               # float, m/px; image is 2*round(range/pixel)+1 pixels square (201)
-  density_cap: 10            # int; points per pixel at which the density image saturates (Eq. 3)
-  height_clip_m: 20.0        # float, m; H_max clip of the height image (Eq. 6)
+  range_m: 40.0              # float > 0, m; crop |x|, |y| < range_m before voxelising
+  voxel_m: 0.4               # float > 0, m; voxel-centroid downsampling size
+  pixel_m: 0.4               # float > 0, m/px; image is 2*round(range/pixel)+1 pixels square (201)
+  density_cap: 10            # int >= 1; points per pixel at which the density image saturates (Eq. 3)
+  height_clip_m: 20.0        # float > 0, m; H_max clip of the height image (Eq. 6)
 
 model:                       # BEVPlace++ (REM + ResNet-34 conv1..layer2 + NetVLAD)
-  rotations: 8               # int; REM rotations (multiples of -360/rotations degrees)
-  width: 64                  # int; channels of conv1/layer1 (layer2 = 2*width); 64 = official network
-  num_clusters: 64           # int; NetVLAD clusters; descriptor dim = num_clusters * 2 * width (8192)
+  rotations: 8               # int >= 1; REM rotations (multiples of -360/rotations degrees)
+  width: 64                  # int >= 1; channels of conv1/layer1 (layer2 = 2*width); 64 = official network
+  num_clusters: 64           # int >= 1; NetVLAD clusters; descriptor dim = num_clusters * 2 * width (8192)
   imagenet: ''               # str; torchvision resnet34 ImageNet state dict file for the trunk ('' = random)
 
 pretrain:                    # train_offline.py: BEVPlace++ recipe on the first environment's train sequence
   checkpoint: ''             # str; skip training and start the online protocol from this file (ours or official)
   run_dir: runs/pretrain     # str; where train_offline.py writes (its own folder: run_ocl.py runs use run_dir)
-  epochs: 8                  # int; passes over all queries, negatives re-mined from fresh descriptors each epoch
-  lr: 1.0e-4                 # float; Adam learning rate, no decay, no schedule
-  batch_tuples: 4            # int; (query, positive, negatives) tuples per optimiser step
-  negatives: 10              # int; hardest negatives per query (lazy triplet max over them)
-  pos_radius_m: 5.0          # float, m; positives closer than this (query excluded)
-  neg_radius_m: 7.0          # float, m; negatives farther than this (official code; paper text says 5)
-  margin: 0.3                # float; lazy triplet margin
+  epochs: 8                  # int >= 0; passes over all queries, negatives re-mined from fresh descriptors each epoch
+  lr: 1.0e-4                 # float > 0; Adam learning rate, no decay, no schedule
+  batch_tuples: 4            # int >= 1; (query, positive, negatives) tuples per optimiser step
+  negatives: 10              # int >= 1; hardest negatives per query (lazy triplet max over them)
+  pos_radius_m: 5.0          # float > 0, m; positives closer than this (query excluded)
+  neg_radius_m: 7.0          # float > 0, m; negatives farther than this (official code; paper text says 5)
+  margin: 0.3                # float >= 0; lazy triplet margin
   rotate_aug: true           # bool; random rotation of every training image in [0, 360) degrees
   kmeans_init: true          # bool; NetVLAD centroids from k-means on local features before training
-  max_queries: 0             # int; cap on queries per epoch (0 = all)
-  eval_every: 1              # int; epochs between test-set evaluations in the log (0 = last epoch only)
+  max_queries: 0             # int >= 0; cap on queries per epoch (0 = all)
+  eval_every: 1              # int >= 0; epochs between test-set evaluations in the log (0 = last epoch only)
 
 ocl:                         # run_ocl.py: the online protocol (Sec. V-D)
-  stream_batch: 1            # int; frames delivered per observe() call
-  steps_per_batch: 1         # int; optimiser steps after each stream batch (once the memory can form a batch)
-  batch_size: 8              # int; training triplets per optimiser step (current + replay)
-  lr: 1.0e-4                 # float; Adam learning rate of the online updates
-  ckpt_every: 100            # int; stream frames between mid-environment checkpoints (0 = boundaries only)
-  eval_batch: 32             # int; images per forward pass when embedding test sequences
+  stream_batch: 1            # int >= 1; frames delivered per observe() call
+  steps_per_batch: 1         # int >= 1; optimiser steps after each stream batch (once the memory can form a batch)
+  batch_size: 8              # int >= 1; training triplets per optimiser step (current + replay)
+  lr: 1.0e-4                 # float > 0; Adam learning rate of the online updates
+  ckpt_every: 100            # int >= 0; stream frames between mid-environment checkpoints (0 = boundaries only)
+  eval_batch: 32             # int >= 1; images per forward pass when embedding test sequences
 
 memory:                      # shared by every method that stores data (Sec. IV-B, V-F)
-  size: 500                  # int; M, items in the short-term memory (M/2 query-positive pairs), per LTM unit
-  tau_min_m: 0.5             # float, m; a pair needs tau_min <= |p_q - p_p|
-  tau_pos_m: 5.0             # float, m; ... <= tau_pos (also the positive radius of mining, Eq. 14)
-  tau_neg_m: 10.0            # float, m; negatives lie beyond this (Eq. 9, negative mining)
-  negatives: 3               # int; K hardest negatives per anchor
-  margin: 0.3                # float; delta of the lazy triplet loss (Eq. 17) and of the hardness score (Eq. 11)
-  refresh_every: 200         # int; frames between re-embeddings of the stored images (feature refreshing)
+  size: 500                  # int >= 2, even; M, items in the STM (M/2 query-positive pairs), per LTM unit
+  tau_min_m: 0.5             # float >= 0, m; a pair needs tau_min <= |p_q - p_p|
+  tau_pos_m: 5.0             # float > 0, m; ... <= tau_pos (also the positive radius of mining, Eq. 14)
+  tau_neg_m: 10.0            # float >= 0, m; negatives lie beyond this (Eq. 9, negative mining)
+  negatives: 3               # int >= 1; K hardest negatives per anchor
+  margin: 0.3                # float >= 0; delta of the lazy triplet loss (Eq. 17) and of the hardness score (Eq. 11)
+  refresh_every: 200         # int >= 1; frames between re-embeddings of the stored images (feature refreshing)
 
 method:
   name: oclplace             # str; a key of methods/__init__.py METHODS (source_only, finetune, er, ...)
@@ -62,48 +62,48 @@ methods:                     # one block per method; a method reads only its own
   source_only: {}            # no online learning: the offline model is evaluated after every step
   finetune: {}               # Sec. V-C; STM cleared at each boundary, ocl.batch_size STM anchors, no extra keys
   lwf:                       # Sec. V-C [26]; KL(softmax(f_old/T) || softmax(f_new/T)) over descriptor dims
-    weight: 100.0            # float; lambda of the KL term (InCloud config/default.yaml incremental.weight)
+    weight: 100.0            # float >= 0; lambda of the KL term (InCloud config/default.yaml incremental.weight)
     temperature: 2.0         # float > 0; softmax temperature T (InCloud losses/inc_loss.py LwF; avalanche T=2)
   ewcpp:                     # Sec. V-C [27]; penalty weight * sum F_hat (theta - theta*)^2, F_hat = F / max F
-    weight: 1000.0           # float; lambda. agem's EWC uses 10 (RWalk 1), but with unit-norm descriptors the
+    weight: 1000.0           # float >= 0; lambda. agem's EWC uses 10 (RWalk 1), but with unit-norm descriptors the
                              # penalty is then ~1e-3 and EWC++ equals finetune; measured on the CPU-preset demo
                              # protocol (seed 0): 1000 gives mF1 38.9 / F 2.0 vs finetune 40.8 / 12.1
     alpha: 0.9               # float in (0, 1]; EMA weight of the newest mean g^2 (agem FISHER_EMA_DECAY)
-    update_every: 10         # int, optimiser steps; g^2 averaged over this many steps per EMA update
+    update_every: 10         # int >= 1, optimiser steps; g^2 averaged over this many steps per EMA update
                              # (agem FISHER_UPDATE_AFTER; 1 = avalanche RWalkPlugin's per-step update)
   agem:                      # Sec. V-C [28]; projection against a memory-batch gradient, current batch = recent
-    ref_batch: 0             # int; memory anchors of g_ref (0 = ocl.batch_size: equal settings, not the
+    ref_batch: 0             # int >= 0; memory anchors of g_ref (0 = ocl.batch_size: equal settings, not the
                              # official 256, which would make A-GEM see 32x more data per step)
   er:                        # Sec. V-C [29]; reservoir memory of pairs over the whole stream
     replay_ratio: 0.5        # float in [0, 1]; share of replay anchors in each batch (1:1, mammoth er.py)
   incloud:                   # Sec. V-C [18]; ER + structure-aware angular distillation, env-balanced memory
     replay_ratio: 0.5        # float in [0, 1]; as er (the paper integrates InCloud's loss with ER)
-    weight: 110.0            # float; lambda (InCloud scripts/train_MinkLoc3D_InCloud_*step.sh; 100 in its
+    weight: 110.0            # float >= 0; lambda (InCloud scripts/train_MinkLoc3D_InCloud_*step.sh; 100 in its
                              # config/default.yaml); constant: no epochs, so no constraint relaxation
-    margin: 0.0002           # float; m subtracted from each SmoothL1 angle term (InCloud config/default.yaml)
+    margin: 0.0002           # float >= 0; m subtracted from each SmoothL1 angle term (InCloud config/default.yaml)
   oclplace:                  # Sec. IV
     tau_hard: 0.15           # float; hardness above which a triplet goes to the LTM (Alg. 1 line 13)
-    pca_dim: 64              # int; D', PCA dimension of the hardness computation (Eq. 7)
-    forget_every: 50         # int; frames between memory-forgetting passes (Alg. 1)
-    gamma_s: 30.0            # float, s; minimum time gap of a loop-closure positive (Eq. 15)
+    pca_dim: 64              # int >= 1; D', PCA dimension of the hardness computation (Eq. 7)
+    forget_every: 50         # int >= 1; frames between memory-forgetting passes (Alg. 1)
+    gamma_s: 30.0            # float >= 0, s; minimum time gap of a loop-closure positive (Eq. 15)
     ltm_share: 0.5           # float in [0, 1]; share of each training batch drawn from the LTM
-    ltm_budget: 0            # int; global LTM budget in triplets after each environment (0 = memory.size)
+    ltm_budget: 0            # int >= 0; global LTM budget in triplets after each environment (0 = memory.size)
     loop_aware_mining: true  # bool; off: the positive is always the stored partner (plain pair replay)
     memory_forgetting: true  # bool; off: the STM is a pure reservoir (no hardness pruning)
     hardness_consolidation: true  # bool; off: the LTM is filled with uniformly drawn STM triplets and the
                                   # budgeted pass downsamples uniformly instead of by hardness
 
 synthetic:                   # the embedded LiDAR world (datasets/synthetic); protocol order below
-  order: [roads, campus, city, garden, forest, aerial]
+  order: [roads, campus, city, garden, forest, aerial]  # non-empty, each environment once
   world:                     # generation settings passed to datasets.synthetic.generate_world
-    seed: 0                  # int; the world's own seed (independent of the run seed)
-    length_scale: 1.0        # float; multiplier on trajectory lengths (tests use ~0.1)
-    frame_spacing_m: 2.0     # float, m; travel between saved scans
+    seed: 0                  # int >= 0; the world's own seed (independent of the run seed)
+    length_scale: 1.0        # float > 0; multiplier on trajectory lengths (tests use ~0.1)
+    frame_spacing_m: 2.0     # float > 0, m; travel between saved scans
     azimuth_scale: 1.0       # float in (0, 1]; fraction of each sensor's native horizontal resolution
     noise_scale: 1.0         # float >= 0; multiplier on each sensor's range noise (0 = exact ranges)
     dropout_prob: 0.01       # float in [0, 1); share of returns lost at random
-    workers: 2               # int; processes generating environments in parallel
-  environments:
+    workers: 2               # int >= 1; processes generating environments in parallel
+  environments:              # z_range_m > 0 or null, aggregate >= 1, eval radii and exclusion_s >= 0
     roads:   {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
     campus:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
     city:    {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
@@ -118,8 +118,9 @@ synthetic:                   # the embedded LiDAR world (datasets/synthetic); pr
 # subsampled every 1 m of travel (the paper gives no rate; FreSCo/HeLiPR use 2-5 m keyframes).
 real:                        # the paper's datasets in their native layouts (README "Real datasets")
   data_root: ''              # str; folder holding kitti/, nclt/, helipr/, botanic/, wildplaces/, mars/
-  order: [kitti, nclt, helipr, botanic, wildplaces, mars]
-  environments:              # loader: kitti | nclt | helipr | botanic | wildplaces | mars; path below data_root
+  order: [kitti, nclt, helipr, botanic, wildplaces, mars]  # non-empty, each environment once
+  environments:              # loader: kitti | nclt | helipr | botanic | wildplaces | mars; path below data_root;
+                             # subsample_m >= 0 and the rest as under synthetic.environments
     kitti:      {loader: kitti,      path: kitti,      train: '00',         test: ['02', '08'],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 30.0}}
     nclt:       {loader: nclt,       path: nclt,       train: '2013-02-23', test: ['2012-09-28', '2012-11-16'], bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
     helipr:     {loader: helipr,     path: helipr,     train: KAIST04,      test: [KAIST06],                    bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}

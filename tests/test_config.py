@@ -2,7 +2,7 @@
 import pytest
 import yaml
 
-from utils.config import ConfigError, load_config, save_config, split_args
+from utils.config import RANGES, ConfigError, _find, _in_range, load_config, save_config, split_args
 
 
 def test_defaults_load_and_are_typed():
@@ -29,6 +29,19 @@ def test_delta_file_with_base_chain_and_overrides(tmp_path):
     ('device=gpu', ["'device'", 'auto, cpu, cuda']),
     ('synthetic.environments.aerial.bev=hight', ['density, height']),
     ('synthetic.order=[roads, moon]', ["'moon'"]),
+    ('synthetic.order=[]', ['synthetic.order', 'at least one']),
+    ('synthetic.order=[roads, city, roads]', ["'roads' twice"]),
+    ('memory.refresh_every=0', ["'memory.refresh_every'", '>= 1']),
+    ('methods.oclplace.forget_every=0', ["'methods.oclplace.forget_every'", '>= 1']),
+    ('memory.size=7', ["'memory.size'", 'even']),
+    ('ocl.batch_size=0', ["'ocl.batch_size'", '>= 1']),
+    ('ocl.stream_batch=0', ["'ocl.stream_batch'", '>= 1']),
+    ('ocl.ckpt_every=-1', ["'ocl.ckpt_every'", '>= 0']),
+    ('methods.er.replay_ratio=2.0', ["'methods.er.replay_ratio'", 'in [0, 1]']),
+    ('num_threads=-2', ["'num_threads'", '>= 0']),
+    ('memory.tau_min_m=6', ['tau_min_m <= tau_pos_m']),
+    ('synthetic.environments.roads.eval.revisit_radius_m=-1', ["'synthetic.environments.roads.eval.revisit_radius_m'"]),
+    ('real.environments.kitti.eval.exclusion_s=-30', ["'real.environments.kitti.eval.exclusion_s'", '>= 0']),
     ('nonsense', ['key.sub=value']),
 ])
 def test_bad_overrides_are_one_line_errors(override, words):
@@ -36,6 +49,21 @@ def test_bad_overrides_are_one_line_errors(override, words):
         load_config(None, [override])
     msg = str(e.value)
     assert '\n' not in msg and all(w in msg for w in words), msg
+
+
+def test_every_range_rule_names_existing_keys_and_the_defaults_obey_it():
+    cfg = load_config()
+    for pattern, rule in RANGES.items():
+        found = _find(cfg, pattern)
+        assert found, f'{pattern} matches no key of default.yaml'
+        assert all(node[leaf] is None or _in_range(node[leaf], rule) for _, node, leaf in found), pattern
+
+
+def test_range_bounds_are_inclusive_or_exclusive_as_written():
+    assert _in_range(0, '>= 0') and not _in_range(0, '> 0')
+    assert _in_range(1, 'in (0, 1]') and not _in_range(0, 'in (0, 1]')
+    assert _in_range(0, 'in [0, 1)') and not _in_range(1, 'in [0, 1)')
+    assert _in_range(4, '>= 2 and even') and not _in_range(5, '>= 2 and even') and not _in_range(0, '>= 2 and even')
 
 
 def test_bad_files_name_the_file_and_line(tmp_path):

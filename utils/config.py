@@ -10,6 +10,8 @@ Rules (nanoGPT's strict configurator, without exec):
 - Types must match the default: int for int, int or float for float, bool for bool, str for str, list for
   list, mapping for mapping. A default of null marks an optional value: null, a number or a string.
 - CLI overrides are `dotted.key=value`, the value parsed as YAML (`1e-4`, `true`, `[a, b]`).
+- Choices (CHOICES), ranges (RANGES) and the environment orders (non-empty, each environment once, each one
+  defined) are checked on the merged config, before any script does work.
 Any violation raises ConfigError with one line naming the file (or `command line`) and the dotted key.
 """
 from __future__ import annotations
@@ -125,20 +127,82 @@ CHOICES = {
     'real.environments.*.loader': ('kitti', 'nclt', 'helipr', 'botanic', 'wildplaces', 'mars'),
 }
 
+# Allowed ranges of numeric keys ('*' as in CHOICES; null values, where allowed, are not checked). Each rule
+# is one or more words: '>= 1', '> 0', 'in [0, 1]' (brackets include the bound, parentheses exclude it), 'even'.
+RANGES = {
+    'seed': '>= 0', 'num_threads': '>= 0',
+    'bev.range_m': '> 0', 'bev.voxel_m': '> 0', 'bev.pixel_m': '> 0', 'bev.density_cap': '>= 1',
+    'bev.height_clip_m': '> 0',
+    'model.rotations': '>= 1', 'model.width': '>= 1', 'model.num_clusters': '>= 1',
+    'pretrain.epochs': '>= 0', 'pretrain.lr': '> 0', 'pretrain.batch_tuples': '>= 1', 'pretrain.negatives': '>= 1',
+    'pretrain.pos_radius_m': '> 0', 'pretrain.neg_radius_m': '> 0', 'pretrain.margin': '>= 0',
+    'pretrain.max_queries': '>= 0', 'pretrain.eval_every': '>= 0',
+    'ocl.stream_batch': '>= 1', 'ocl.steps_per_batch': '>= 1', 'ocl.batch_size': '>= 1', 'ocl.lr': '> 0',
+    'ocl.ckpt_every': '>= 0', 'ocl.eval_batch': '>= 1',
+    'memory.size': '>= 2 and even', 'memory.tau_min_m': '>= 0', 'memory.tau_pos_m': '> 0', 'memory.tau_neg_m': '>= 0',
+    'memory.negatives': '>= 1', 'memory.margin': '>= 0', 'memory.refresh_every': '>= 1',
+    'methods.*.weight': '>= 0', 'methods.*.replay_ratio': 'in [0, 1]',
+    'methods.lwf.temperature': '> 0', 'methods.ewcpp.alpha': 'in (0, 1]', 'methods.ewcpp.update_every': '>= 1',
+    'methods.agem.ref_batch': '>= 0', 'methods.incloud.margin': '>= 0',
+    'methods.oclplace.pca_dim': '>= 1', 'methods.oclplace.forget_every': '>= 1', 'methods.oclplace.gamma_s': '>= 0',
+    'methods.oclplace.ltm_share': 'in [0, 1]', 'methods.oclplace.ltm_budget': '>= 0',
+    'synthetic.world.seed': '>= 0', 'synthetic.world.length_scale': '> 0', 'synthetic.world.frame_spacing_m': '> 0',
+    'synthetic.world.azimuth_scale': 'in (0, 1]', 'synthetic.world.noise_scale': '>= 0',
+    'synthetic.world.dropout_prob': 'in [0, 1)', 'synthetic.world.workers': '>= 1',
+    '*.environments.*.z_range_m': '> 0', '*.environments.*.aggregate': '>= 1',
+    'real.environments.*.subsample_m': '>= 0',
+    '*.environments.*.eval.revisit_radius_m': '>= 0', '*.environments.*.eval.fp_radius_m': '>= 0',
+    '*.environments.*.eval.exclusion_s': '>= 0',
+}
 
-def _check_choices(cfg: dict) -> None:
+
+def _find(cfg: dict, pattern: str) -> list[tuple[str, dict, str]]:
+    """(dotted key, its parent mapping, leaf) for every key of cfg that the dotted pattern matches."""
+    nodes = [('', cfg)]
+    *parents, leaf = pattern.split('.')
+    for part in parents:
+        nodes = [(f'{p}{k}.', v) for p, n in nodes for k, v in n.items() if part in ('*', k) and isinstance(v, dict)]
+    return [(p + k, n, k) for p, n in nodes for k in n if leaf in ('*', k)]
+
+
+def _in_range(value: float, rule: str) -> bool:
+    """Whether value meets every condition of a RANGES rule."""
+    for cond in rule.split(' and '):
+        if cond == 'even':
+            ok = value % 2 == 0
+        elif cond.startswith('>= '):
+            ok = value >= float(cond[3:])
+        elif cond.startswith('> '):
+            ok = value > float(cond[2:])
+        else:  # 'in [lo, hi)'
+            lo, hi = (float(b) for b in cond[4:-1].split(','))
+            ok = (lo <= value if cond[3] == '[' else lo < value) and (value <= hi if cond[-1] == ']' else value < hi)
+        if not ok:
+            return False
+    return True
+
+
+def _check_values(cfg: dict) -> None:
     for pattern, allowed in CHOICES.items():
-        nodes = [('', cfg)]
-        *parents, leaf = pattern.split('.')
-        for part in parents:
-            nodes = [(f'{p}{k}.', v) for p, n in nodes for k, v in n.items() if part in ('*', k)]
-        for p, n in nodes:
-            if n.get(leaf) not in allowed:
-                raise ConfigError(f'key {p + leaf!r} must be one of {", ".join(allowed)}, got {n.get(leaf)!r}')
+        for key, node, leaf in _find(cfg, pattern):
+            if node[leaf] not in allowed:
+                raise ConfigError(f'key {key!r} must be one of {", ".join(allowed)}, got {node[leaf]!r}')
+    for pattern, rule in RANGES.items():
+        for key, node, leaf in _find(cfg, pattern):
+            if node[leaf] is not None and not _in_range(node[leaf], rule):
+                raise ConfigError(f'key {key!r} must be {rule}, got {node[leaf]!r}')
+    if cfg['memory']['tau_min_m'] > cfg['memory']['tau_pos_m']:
+        raise ConfigError(f'keys memory.tau_min_m ({cfg["memory"]["tau_min_m"]}) and memory.tau_pos_m '
+                          f'({cfg["memory"]["tau_pos_m"]}) must satisfy tau_min_m <= tau_pos_m')
     for name in ('synthetic', 'real'):
-        for env in cfg[name]['order']:
+        order = cfg[name]['order']
+        if not order:
+            raise ConfigError(f'key {name}.order must name at least one environment')
+        for i, env in enumerate(order):
             if env not in cfg[name]['environments']:
                 raise ConfigError(f'key {name}.order names {env!r}, which is not in {name}.environments')
+            if env in order[:i]:
+                raise ConfigError(f'key {name}.order names {env!r} twice')
 
 
 def split_args(items: list[str]) -> tuple[list[str], list[str]]:
@@ -157,7 +221,7 @@ def load_config(paths: str | Path | list | None = None, overrides: list[str] = (
         for k in reversed(keys):
             delta = {k: delta}
         cfg = merge(cfg, delta, 'command line')
-    _check_choices(cfg)
+    _check_values(cfg)
     return cfg
 
 
