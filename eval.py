@@ -21,7 +21,7 @@ from datasets.base import DatasetError
 from datasets.protocol import load_environments
 from models.bevplace import build_model, load_weights
 from utils.config import ConfigError, load_config, split_args
-from utils.io import atomic_write_json, git_revision, torch_load
+from utils.io import CheckpointError, atomic_write_json, git_revision, torch_load
 from utils.runtime import resolve_device
 
 
@@ -47,14 +47,14 @@ def main(argv=None) -> None:
     files, overrides = split_args(args.args)
     cfg = load_config(files, overrides)
     ckpt = Path(args.checkpoint)
-    if not ckpt.is_file():
-        raise ConfigError(f'{ckpt}: checkpoint not found')
     # Our checkpoints carry their config: build the network they were trained with and make the images it
     # was trained on (global BEV geometry and each environment's kind, z crop and aggregation). Official
     # checkpoints are the paper network on the default geometry.
     stored = torch_load(ckpt)
     if isinstance(stored, dict) and isinstance(stored.get('config'), dict):
         trained = stored['config']
+        if not all(isinstance(trained.get(k), dict) for k in ('model', 'bev')):
+            raise CheckpointError(f'{ckpt}: its config is not a config of this repository (no model or bev block)')
         cfg['model'], cfg['bev'] = trained['model'], trained['bev']
         for name, env in cfg[cfg['protocol']]['environments'].items():
             old = trained.get(cfg['protocol'], {}).get('environments', {}).get(name)

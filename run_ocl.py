@@ -32,7 +32,7 @@ from datasets.stream import Stream
 from methods import get_method
 from models.bevplace import build_model, load_weights
 from utils.config import ConfigError, config_hash, load_config, split_args
-from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
+from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
 from utils.runtime import resolve_device, start_run, stream_blas_limits
 from utils.seed import rng_state, seed_everything, set_rng_state
@@ -71,18 +71,38 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     return out / 'model.pth'
 
 
+def check_before_work(cfg: dict, resume: bool) -> dict | None:
+    """What the config and the files it names decide, checked before the run folder, the data and the offline
+    pre-training (hours at paper scale) exist. Returns the checkpoint to resume from, if any."""
+    get_method(cfg['method']['name'])
+    if cfg['pretrain']['checkpoint']:  # missing, unreadable or not this network: found now, not after the data
+        load_weights(build_model(cfg['model']), cfg['pretrain']['checkpoint'])
+    last = Path(cfg['run_dir']) / 'checkpoints' / 'last.pth'
+    if not (resume and last.is_file()):
+        return None
+    state = load_checkpoint(last, ('method', 'rng', 'progress', 'config'))
+    ignore = ('progress', 'num_threads', 'device')  # may differ between the killed and the resumed run
+    stored = state['config'] if isinstance(state['config'], dict) else {}
+    changed = sorted(k for k in cfg if k not in ignore and cfg[k] != stored.get(k))
+    if changed:
+        raise ConfigError(f'{last}: --resume with a different config (changed: {", ".join(changed)}); use '
+                          'another run_dir or the same settings')
+    return state
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     files, overrides = split_args(args.args)
     cfg = load_config(files, overrides)
-
-    # ==== run folder, seed, device ====
     if (Path(cfg['run_dir']) / 'done').is_file():  # checked first: a finished run's files stay untouched
         print(f'{cfg["run_dir"]} is finished already (delete its done file to run again)')
         return
+    state = check_before_work(cfg, args.resume)
+    device = resolve_device(cfg)
+
+    # ==== run folder, seed ====
     run_dir = start_run(cfg, 'run_ocl.py')
     rng = seed_everything(cfg['seed'])
-    device = resolve_device(cfg)
     t_start = time.time()
 
     # ==== data: every environment, BEV caches built on first use ====
@@ -100,13 +120,7 @@ def main(argv=None) -> None:
     # ==== resume ====
     ckpt_dir = run_dir / 'checkpoints'
     progress = {'env': 1, 'pos': 0, 'f1': [], 'r1': [], 'rows': [], 'mechanisms': [], 'elapsed_s': 0.0}
-    if args.resume and (ckpt_dir / 'last.pth').is_file():
-        state = torch_load(ckpt_dir / 'last.pth')
-        ignore = ('progress', 'num_threads', 'device')  # may differ between the killed and the resumed run
-        changed = sorted(k for k in cfg if k not in ignore and cfg[k] != state['config'].get(k))
-        if changed:
-            raise ConfigError(f'{ckpt_dir / "last.pth"}: --resume with a different config (changed: '
-                              f'{", ".join(changed)}); use another run_dir or the same settings')
+    if state is not None:
         method.load_state_dict(state['method'])
         set_rng_state(rng, state['rng'])
         progress = state['progress']

@@ -26,13 +26,12 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import metrics
-from datasets.base import DatasetError
 from datasets.protocol import environment_names, load_environments
 from models.bev import to_network_input
 from models.bevplace import build_model, init_netvlad_kmeans, load_torchvision_resnet34, load_weights
 from models.losses import lazy_triplet_loss
 from utils.config import ConfigError, load_config, split_args
-from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
+from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.runtime import resolve_device, start_run
 from utils.seed import rng_state, seed_everything, set_rng_state
 
@@ -111,12 +110,19 @@ def main(argv=None) -> None:
     if args.init:
         cfg['pretrain']['checkpoint'] = args.init
     pc = cfg['pretrain']
+    # files checked before the run folder and the data exist
+    if pc['checkpoint']:
+        load_weights(build_model(cfg['model']), pc['checkpoint'])
+    ckpt_path = Path(pc['run_dir']) / 'checkpoint.pth'
+    ck = None
+    if args.resume and ckpt_path.is_file():
+        ck = load_checkpoint(ckpt_path, ('model', 'optimizer', 'rng', 'torch_gen', 'epoch', 'history'))
+    device = resolve_device(cfg)
 
-    # ==== run folder, seed, device ====
+    # ==== run folder, seed ====
     run_dir = start_run(cfg, 'train_offline.py', pc['run_dir'])
     rng = seed_everything(cfg['seed'])
     gen = torch.Generator().manual_seed(cfg['seed'])
-    device = resolve_device(cfg)
 
     # ==== data: the first environment of the protocol ====
     env = load_environments(cfg, names=environment_names(cfg)[:1])[0]
@@ -127,9 +133,8 @@ def main(argv=None) -> None:
     # ==== model and optimiser ====
     model = build_model(cfg['model']).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=pc['lr'])
-    ckpt_path, start_epoch, history = run_dir / 'checkpoint.pth', 0, []
-    if args.resume and ckpt_path.is_file():
-        ck = torch_load(ckpt_path)
+    start_epoch, history = 0, []
+    if ck is not None:
         model.load_state_dict(ck['model'])
         opt.load_state_dict(ck['optimizer'])
         set_rng_state(rng, ck['rng'])
@@ -200,5 +205,5 @@ def main(argv=None) -> None:
 if __name__ == '__main__':
     try:
         main()
-    except (ConfigError, DatasetError) as e:
+    except ValueError as e:  # ConfigError, DatasetError, CheckpointError: one line naming the key or file
         sys.exit(f'error: {e}')

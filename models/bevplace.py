@@ -26,7 +26,6 @@ PRESETS (keyword arguments of BEVPlace):
 from __future__ import annotations
 
 import math
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -36,15 +35,12 @@ from torch import nn
 from tqdm import tqdm
 
 from models.bev import to_network_input
+from utils.io import CheckpointError, torch_load
 
 PRESETS = {'paper': dict(rotations=8, width=64, num_clusters=64),
            'cpu': dict(rotations=4, width=16, num_clusters=16)}
 
 _BN_MOMENTUM = 0.1  # torchvision / official per-pass BatchNorm momentum
-
-
-class CheckpointError(ValueError):
-    """A weights file cannot be loaded into the model; the message names the file."""
 
 
 class BasicBlock(nn.Module):
@@ -208,14 +204,6 @@ def embed_images(model: BEVPlace, images: np.ndarray, device: torch.device, batc
 
 # ---- weights: official / this repo's checkpoints, torchvision ImageNet trunk, k-means NetVLAD init ----
 
-def _load_file(path: str | Path):
-    try:
-        return torch.load(path, map_location='cpu', weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError) as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f'{path}: cannot be read with torch.load(weights_only=True): {first}') from None
-
-
 def _check_fit(own: dict, given: dict, path: str | Path, what: str) -> None:
     missing = sorted(own.keys() - given.keys())
     unexpected = sorted(given.keys() - own.keys())
@@ -234,7 +222,7 @@ def load_weights(model: BEVPlace, path: str | Path) -> dict:
     this repository's checkpoints ({'model': state_dict, ...} from train_offline.py, {'method': {'model': ...}}
     from run_ocl.py) and a bare state dict.
     """
-    ckpt = _load_file(path)
+    ckpt = torch_load(path)
     if not isinstance(ckpt, dict):
         raise CheckpointError(f'{path}: expected a dict, got {type(ckpt).__name__}')
     if isinstance(ckpt.get('method'), dict) and 'model' in ckpt['method']:  # an online-protocol checkpoint
@@ -257,7 +245,7 @@ def load_torchvision_resnet34(model: BEVPlace, path: str | Path) -> None:
     Only conv1, bn1, layer1 and layer2 are used. Files saved before BatchNorm tracked num_batches_tracked
     lack those counters; they are then left at 0.
     """
-    state = _load_file(path)
+    state = torch_load(path)
     if not isinstance(state, dict):
         raise CheckpointError(f'{path}: expected a state dict, got {type(state).__name__}')
     rename = {'conv1.': '0.', 'bn1.': '1.', 'layer1.': '4.', 'layer2.': '5.'}

@@ -158,3 +158,66 @@ def test_concurrent_runs_train_the_shared_offline_model_once(tmp_path, monkeypat
     with ThreadPoolExecutor(2) as pool:
         paths = list(pool.map(lambda _: run_ocl.pretrained_checkpoint(cfg, ['configs/debug.yaml'], []), range(2)))
     assert len(trainings) == 1 and paths[0] == paths[1]
+
+
+# ==== bad input: one line naming the key or the file, before any work ====
+
+@pytest.fixture
+def debug_model(tmp_path):
+    """A debug-size model.pth as train_offline.py writes it (weights and config), without training."""
+    from models.bevplace import build_model
+    from utils.config import load_config
+    from utils.io import atomic_torch_save
+    cfg = load_config(['configs/debug.yaml'])
+    path = tmp_path / 'model.pth'
+    atomic_torch_save(path, {'model': build_model(cfg['model']).state_dict(), 'config': cfg})
+    return path
+
+
+def truncated(path: Path, out: Path) -> Path:
+    out.write_bytes(path.read_bytes()[:1000])
+    return out
+
+
+def test_truncated_checkpoint_is_one_line_naming_the_file(debug_model, tmp_path):
+    bad = run('eval.py', 'configs/debug.yaml', '--checkpoint', truncated(debug_model, tmp_path / 't.pth'), check=False)
+    assert bad.returncode == 1 and bad.stderr.count('\n') == 1, bad.stderr
+    assert bad.stderr.startswith(f'error: {tmp_path / "t.pth"}: cannot be read')
+
+
+def test_checkpoint_errors_name_the_file_and_leave_nothing_behind(debug_model, tmp_path):
+    import eval as eval_script
+    import run_ocl
+    import train_offline
+    from utils.io import CheckpointError, atomic_torch_save
+    foreign = tmp_path / 'foreign.pth'
+    atomic_torch_save(foreign, {'model': torch.load(debug_model, weights_only=True)['model'], 'config': {'foo': 1}})
+    with pytest.raises(CheckpointError, match=r'foreign\.pth: its config is not a config of this repository'):
+        eval_script.main(['configs/debug.yaml', '--checkpoint', str(foreign)])
+    run_dir, pre_dir = tmp_path / 'run', tmp_path / 'pre'
+    with pytest.raises(CheckpointError, match=r'/nope\.pth: checkpoint not found'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run_dir}', 'pretrain.checkpoint=/nope.pth'])
+    with pytest.raises(CheckpointError, match=r'/nope\.pth: checkpoint not found'):
+        train_offline.main(['configs/debug.yaml', f'pretrain.run_dir={pre_dir}', '--init', '/nope.pth'])
+    assert not run_dir.exists() and not pre_dir.exists()
+    (run_dir / 'checkpoints').mkdir(parents=True)
+    truncated(debug_model, run_dir / 'checkpoints' / 'last.pth')
+    with pytest.raises(CheckpointError, match=r'last\.pth: cannot be read'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run_dir}', '--resume'])
+    truncated(debug_model, tmp_path / 'checkpoint.pth')
+    with pytest.raises(CheckpointError, match=r'checkpoint\.pth: cannot be read'):
+        train_offline.main(['configs/debug.yaml', f'pretrain.run_dir={tmp_path}', '--resume'])
+    (run_dir / 'checkpoints' / 'last.pth').write_bytes(debug_model.read_bytes())  # a train_offline.py file
+    with pytest.raises(CheckpointError, match=r'last\.pth: not a checkpoint of the expected kind \(missing method'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run_dir}', '--resume'])
+    assert sorted(p.name for p in run_dir.iterdir()) == ['checkpoints']  # no config.yaml, no log.txt
+
+
+def test_config_errors_come_before_the_run_folder(tmp_path):
+    import run_ocl
+    from utils.config import ConfigError
+    with pytest.raises(ConfigError, match='unknown method'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', 'method.name=nope'])
+    with pytest.raises(ConfigError, match="'memory.size' must be >= 2 and even"):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', 'memory.size=5'])
+    assert not (tmp_path / 'run').exists()

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import subprocess
 import tempfile
 from pathlib import Path
@@ -53,8 +54,28 @@ def atomic_torch_save(path: Path, obj: Any) -> None:
     _atomic(path, lambda f: torch.save(_to_torch(obj), f))
 
 
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, unreadable or not what the caller needs; the message names the file."""
+
+
 def torch_load(path: Path) -> Any:
-    return torch.load(path, map_location='cpu', weights_only=True)
+    """torch.load on the CPU with weights_only; a missing, truncated or foreign file is a CheckpointError."""
+    try:
+        return torch.load(path, map_location='cpu', weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f'{path}: checkpoint not found') from None
+    except (OSError, pickle.UnpicklingError, RuntimeError, EOFError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f'{path}: cannot be read with torch.load(weights_only=True): {first}') from None
+
+
+def load_checkpoint(path: Path, keys: tuple[str, ...]) -> dict:
+    """torch_load of one of this repository's checkpoints: a dict holding at least `keys`."""
+    ckpt = torch_load(path)
+    missing = [k for k in keys if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise CheckpointError(f'{path}: not a checkpoint of the expected kind (missing {", ".join(missing)})')
+    return ckpt
 
 
 def git_revision() -> str:
