@@ -13,16 +13,14 @@ distinct top-1 distance. An environment's score is the mean over its test sequen
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import metrics
-from datasets.base import DatasetError
 from datasets.protocol import load_environments
 from models.bevplace import build_model, load_weights
-from utils.config import ConfigError, load_config, split_args
+from utils.config import load_config, split_args
 from utils.io import CheckpointError, atomic_write_json, git_revision, torch_load
-from utils.runtime import resolve_device
+from utils.runtime import resolve_device, script_main
 
 
 def parse_args(argv=None):
@@ -74,7 +72,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == '__main__':
-    try:
-        main()
-    except (ConfigError, DatasetError, ValueError) as e:
-        sys.exit(f'error: {e}')
+    script_main(main)

@@ -26,7 +26,6 @@ import numpy as np
 from tqdm import tqdm
 
 import metrics
-from datasets.base import DatasetError
 from datasets.protocol import environment_names, load_environments
 from datasets.stream import Stream
 from methods import get_method
@@ -34,7 +33,7 @@ from models.bevplace import build_model, load_weights
 from utils.config import ConfigError, config_hash, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
-from utils.runtime import resolve_device, start_run, stream_blas_limits
+from utils.runtime import resolve_device, script_main, start_run, stream_blas_limits
 from utils.seed import rng_state, seed_everything, set_rng_state
 
 
@@ -184,7 +183,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == '__main__':
-    try:
-        main()
-    except (ConfigError, DatasetError, ValueError) as e:
-        sys.exit(f'error: {e}')
+    script_main(main)

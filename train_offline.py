@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +31,7 @@ from models.bevplace import build_model, init_netvlad_kmeans, load_torchvision_r
 from models.losses import lazy_triplet_loss
 from utils.config import ConfigError, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
-from utils.runtime import resolve_device, start_run
+from utils.runtime import resolve_device, script_main, start_run
 from utils.seed import rng_state, seed_everything, set_rng_state
 
 
@@ -203,7 +202,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == '__main__':
-    try:
-        main()
-    except ValueError as e:  # ConfigError, DatasetError, CheckpointError: one line naming the key or file
-        sys.exit(f'error: {e}')
+    script_main(main)

@@ -221,3 +221,32 @@ def test_config_errors_come_before_the_run_folder(tmp_path):
     with pytest.raises(ConfigError, match="'memory.size' must be >= 2 and even"):
         run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', 'memory.size=5'])
     assert not (tmp_path / 'run').exists()
+
+
+def test_failures_and_ctrl_c_are_one_line(capsys):
+    from utils.runtime import script_main
+
+    def disk_full():
+        raise OSError(28, 'No space left on device', 'runs/x/results.json')
+
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    with pytest.raises(SystemExit) as e:
+        script_main(disk_full)
+    assert e.value.code == "error: [Errno 28] No space left on device: 'runs/x/results.json'"
+    with pytest.raises(SystemExit) as e:
+        script_main(ctrl_c)
+    assert e.value.code == 130 and capsys.readouterr().err == 'interrupted (Ctrl-C)\n'
+
+
+def test_ctrl_c_of_a_script_exits_130_without_traceback(cache, tmp_path):
+    cmd = [sys.executable, 'train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}',
+           f'pretrain.run_dir={tmp_path}', 'pretrain.epochs=50']
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while 'epoch' not in ((tmp_path / 'log.txt').read_text() if (tmp_path / 'log.txt').is_file() else ''):
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(60) == 130 and proc.stderr.read() == 'interrupted (Ctrl-C)\n'

@@ -1,10 +1,11 @@
-"""What the three entry scripts share: run folder + log, thread limits, device."""
+"""What the three entry scripts share: run folder + log, thread limits, device, one-line failures."""
 from __future__ import annotations
 
 import platform
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS now, so that set_threads caps it as well)
@@ -76,3 +77,17 @@ def resolve_device(cfg: dict) -> torch.device:
         raise SystemExit('error: device=cuda but CUDA is not available (use device=auto or device=cpu)')
     return torch.device('cuda' if cfg['device'] != 'cpu' and torch.cuda.is_available() else 'cpu')
 
+
+
+def script_main(main: Callable[[], None]) -> None:
+    """Run a script's main. A known error (a bad config, data set or checkpoint: ValueError) and a failed
+    write (OSError, e.g. a full disk) end with one line `error: ...` and exit code 1, Ctrl-C with one line
+    and 130 (128 + SIGINT, as a shell reports it). Files are written atomically, so nothing half-written
+    stays; --resume continues from the last checkpoint."""
+    try:
+        main()
+    except KeyboardInterrupt:
+        print('interrupted (Ctrl-C)', file=sys.stderr)
+        sys.exit(130)
+    except (ValueError, OSError) as e:
+        sys.exit(f'error: {e}')
