@@ -15,11 +15,18 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _umask() -> int:
+    mask = os.umask(0)  # reading the umask means setting it
+    os.umask(mask)
+    return mask
+
+
 def _atomic(path: Path, write) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; results are readable like any file the user writes
         with os.fdopen(fd, 'wb') as f:
             write(f)
             f.flush()
