@@ -17,6 +17,9 @@ seed) into <cache_dir>/pretrained/<hash>/ and every method and run with those se
 from __future__ import annotations
 
 import argparse
+import ctypes
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -46,6 +49,18 @@ def parse_args(argv=None):
     return p.parse_intermixed_args(argv)
 
 
+def die_with_parent(parent: int):
+    """preexec_fn for a child that must not outlive this process, even when it is SIGKILLed: Linux sends the
+    child SIGTERM when its parent dies (PR_SET_PDEATHSIG), so an orphaned train_offline.py never trains on
+    beside the restarted run. Elsewhere a no-op."""
+    def preexec() -> None:
+        if sys.platform.startswith('linux'):
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+            if os.getppid() != parent:  # the parent died before prctl took effect
+                os._exit(1)
+    return preexec
+
+
 def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> Path:
     """The offline model for this config: pretrain.checkpoint, or a shared one trained on first use."""
     if cfg['pretrain']['checkpoint']:
@@ -62,7 +77,7 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
         print(f'no offline model for these settings yet: running train_offline.py into {out}')
         cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), *files, *overrides,
                f'pretrain.run_dir={out}', f'progress={str(cfg["progress"]).lower()}']
-        if subprocess.run(cmd).returncode != 0:
+        if subprocess.run(cmd, preexec_fn=die_with_parent(os.getpid())).returncode != 0:
             raise SystemExit(f'error: offline training failed (log: {out / "log.txt"})')
 
     # concurrent runs of these settings (the methods of one seed) train it once

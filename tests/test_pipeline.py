@@ -85,7 +85,10 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     assert not (killed / 'results.json').exists()
     bad = ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', 'memory.size=30', '--resume', check=False)
     assert bad.returncode != 0 and 'different config (changed: memory)' in bad.stderr
+    stale = killed / 'checkpoints' / '.last.pth.x1y2z3.tmp'  # as a SIGKILL mid-write leaves it
+    stale.write_bytes(b'partial')
     ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', '--resume')
+    assert not stale.exists()
     a, b = (json.loads((d / 'results.json').read_text()) for d in (full, killed))
     assert a['f1'] == b['f1'] and a['recall_at_1'] == b['recall_at_1']
     assert a['mechanisms'] == b['mechanisms']  # counters are part of the checkpointed state
@@ -146,7 +149,7 @@ def test_concurrent_runs_train_the_shared_offline_model_once(tmp_path, monkeypat
     cfg = load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path}'])
     trainings = []
 
-    def fake_train_offline(cmd):
+    def fake_train_offline(cmd, **kw):
         trainings.append(cmd)
         out = Path(next(a for a in cmd if a.startswith('pretrain.run_dir=')).split('=', 1)[1])
         time.sleep(0.3)  # the other run arrives meanwhile
@@ -250,3 +253,52 @@ def test_ctrl_c_of_a_script_exits_130_without_traceback(cache, tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(60) == 130 and proc.stderr.read() == 'interrupted (Ctrl-C)\n'
+
+
+def holder(folder: Path) -> subprocess.Popen:
+    """A process that holds the folder's lock until it is killed."""
+    proc = subprocess.Popen([sys.executable, '-c', 'import sys; from utils.locks import hold_folder; '
+                             'hold_folder(sys.argv[1], "holder.py"); print("held", flush=True); sys.stdin.read()',
+                             str(folder)], cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline() == 'held\n'
+    return proc
+
+
+def test_a_busy_run_folder_stops_a_second_run(tmp_path):
+    import run_ocl
+    from utils.locks import FolderBusy, hold_folder
+    proc = holder(tmp_path / 'run')
+    try:
+        with pytest.raises(FolderBusy, match=rf'run is in use by pid {proc.pid} \(holder.py\)'):
+            run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}'])
+        assert not (tmp_path / 'run' / 'config.yaml').exists() and not (tmp_path / 'run' / 'log.txt').exists()
+    finally:
+        proc.kill()
+        proc.wait()
+    hold_folder(tmp_path / 'run', 'test')  # free again once the holder is gone, however it ended
+
+
+def alive(pid: int) -> bool:
+    try:
+        return 'State:\tZ' not in Path(f'/proc/{pid}/status').read_text()  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+def test_sigkill_of_run_ocl_ends_its_pre_training_child(cache, tmp_path):
+    cmd = [sys.executable, 'run_ocl.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={tmp_path}',
+           'seed=11', 'pretrain.epochs=100']  # a pre-training of its own, long enough to be killed in
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = next(line for line in proc.stdout if 'running train_offline.py into' in line)
+    lock = Path(line.rsplit(' into ', 1)[1].strip()) / '.lock'
+    deadline = time.time() + 120
+    while not (lock.is_file() and lock.read_text().startswith('pid')):
+        assert time.time() < deadline
+        time.sleep(0.05)
+    child = int(lock.read_text().split()[1])
+    proc.kill()
+    proc.wait()
+    deadline = time.time() + 30
+    while alive(child):
+        assert time.time() < deadline, 'train_offline.py outlived its killed parent'
+        time.sleep(0.05)

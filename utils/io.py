@@ -38,6 +38,15 @@ def _atomic(path: Path, write) -> None:
         raise
 
 
+def remove_stale_temps(folder: Path) -> list[Path]:
+    """Delete the temporary files that a killed writer left in folder (a checkpoint's can be hundreds of MB).
+    Only for the folder's lock holder: anyone else's temporary file may still be in use."""
+    stale = sorted(Path(folder).glob('.*.tmp'))
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     _atomic(path, lambda f: f.write(text.encode()))
 

@@ -1,7 +1,9 @@
-"""Cache locks: concurrent runs that need the same build-on-first-use cache entry build it once."""
+"""Locks: concurrent runs that need the same build-on-first-use cache entry build it once, and a run folder
+has one writer at a time."""
 from __future__ import annotations
 
 import fcntl
+import os
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
@@ -28,3 +30,32 @@ def build_once(lock: Path, is_built: Callable[[], bool], build: Callable[[], Non
     with file_lock(lock):
         if not is_built():  # built by another run while we waited
             build()
+
+
+class FolderBusy(ValueError):
+    """Another process holds the run folder; the message names it."""
+
+
+_held = []  # the open lock files of this process's folders: a lock lasts as long as its file stays open
+
+
+def hold_folder(folder: Path, script: str) -> None:
+    """Lock <folder>/.lock for the rest of this process, or raise FolderBusy naming the process that holds it.
+
+    Two scripts writing one folder would mix their results, configs and logs; the lock file records the
+    holder's pid and script, and the kernel releases the lock when the holder exits, however it exits.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    f = open(folder / '.lock', 'a+')
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or 'another process'
+        f.close()
+        raise FolderBusy(f'{folder} is in use by {holder}; wait for it to end or use another folder') from None
+    f.truncate(0)
+    f.write(f'pid {os.getpid()} ({script})\n')
+    f.flush()
+    _held.append(f)

@@ -13,7 +13,8 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from utils.config import save_config
-from utils.io import git_revision
+from utils.io import git_revision, remove_stale_temps
+from utils.locks import hold_folder
 
 
 class Tee:
@@ -60,15 +61,18 @@ def stream_blas_limits() -> threadpool_limits:
 
 
 def start_run(cfg: dict, script: str, run_dir: str | Path | None = None) -> Path:
-    """Create the run folder (default cfg['run_dir']), tee the log, save the resolved config and print what
-    runs where."""
+    """Create and lock the run folder (default cfg['run_dir']; FolderBusy when another process holds it), remove
+    what a killed run left half-written, tee the log, save the resolved config and print what runs where."""
     run_dir = Path(run_dir or cfg['run_dir'])
-    run_dir.mkdir(parents=True, exist_ok=True)
+    hold_folder(run_dir, script)
+    stale = remove_stale_temps(run_dir) + remove_stale_temps(run_dir / 'checkpoints')
     sys.stdout = Tee(run_dir / 'log.txt', sys.stdout)
     save_config(cfg, run_dir / 'config.yaml')
     set_threads(cfg['num_threads'])
     print(f'[{time.strftime("%Y-%m-%d %H:%M:%S")}] {script} git={git_revision()} python={platform.python_version()}'
           f' torch={torch.__version__} numpy={np.__version__} threads={torch.get_num_threads()} run_dir={run_dir}')
+    if stale:
+        print(f'removed {len(stale)} temporary file(s) of a killed run: {", ".join(p.name for p in stale)}')
     return run_dir
 
 
