@@ -6,9 +6,14 @@ within eval.revisit_radius_m; accepted matches within that radius are true posit
 positives (grey zone up to eval.fp_radius_m, when set, is not counted); max F1 over an exact sweep of every
 distinct top-1 distance. An environment's score is the mean over its test sequences.
 
-    python eval.py --checkpoint runs/pretrain/model.pth
-    python eval.py configs/cpu.yaml --checkpoint runs/x/model.pth --out results/eval.json
-    python eval.py --checkpoint model_best.pth.tar protocol=real real.data_root=/data   # official weights
+    python eval.py --checkpoint runs/demo/oclplace/checkpoints/env5.pth   # on the protocol the run used
+    python eval.py --checkpoint runs/pretrain/model.pth synthetic.order=[roads]   # ... with an override
+    python eval.py configs/cpu.yaml --checkpoint model_best.pth.tar protocol=real real.data_root=/data   # official
+
+A checkpoint of this repository stores its config: it is evaluated with the network, images, protocol and
+world it was trained for, and config files and key=value given here change that config (never the network or
+the images). Official checkpoints store none: default.yaml plus the files and overrides given. The results
+JSON goes next to the checkpoint (<name>_eval.json) unless --out says otherwise.
 """
 from __future__ import annotations
 
@@ -18,7 +23,7 @@ from pathlib import Path
 import metrics
 from datasets.protocol import load_environments
 from models.bevplace import build_model, load_weights
-from utils.config import load_config, split_args
+from utils.config import ConfigError, load_config, merge, split_args
 from utils.io import CheckpointError, atomic_write_json, git_revision, torch_load
 from utils.runtime import resolve_device, script_main
 
@@ -40,24 +45,36 @@ def format_table(rows: list[dict]) -> str:
     return '\n'.join(lines)
 
 
+def eval_config(ckpt: Path, trained: dict | None, files: list[str], overrides: list[str]) -> dict:
+    """The config to evaluate with: the checkpoint's own (`trained`) or default.yaml, then files and overrides.
+
+    The network and the images it was trained on (global BEV geometry and each environment's kind, z crop and
+    aggregation) always come from the checkpoint: other images would not fit its weights.
+    """
+    if not isinstance(trained, dict):
+        return load_config(files, overrides)
+    try:
+        base = merge(load_config(), trained, str(ckpt))
+    except ConfigError as e:
+        raise CheckpointError(f'{ckpt}: its config is not a config of this repository ({e})') from None
+    cfg = load_config(files, overrides, base=base)
+    cfg['model'], cfg['bev'] = base['model'], base['bev']
+    for name, env in cfg[cfg['protocol']]['environments'].items():
+        old = base[cfg['protocol']]['environments'].get(name)
+        if old:
+            env.update({k: old[k] for k in ('bev', 'z_range_m', 'aggregate')})
+    print(f'evaluating on the protocol stored in {ckpt.name}: {cfg["protocol"]} '
+          f'({", ".join(cfg[cfg["protocol"]]["order"])}); config files and key=value given here override it')
+    return cfg
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     files, overrides = split_args(args.args)
-    cfg = load_config(files, overrides)
     ckpt = Path(args.checkpoint)
-    # Our checkpoints carry their config: build the network they were trained with and make the images it
-    # was trained on (global BEV geometry and each environment's kind, z crop and aggregation). Official
-    # checkpoints are the paper network on the default geometry.
     stored = torch_load(ckpt)
-    if isinstance(stored, dict) and isinstance(stored.get('config'), dict):
-        trained = stored['config']
-        if not all(isinstance(trained.get(k), dict) for k in ('model', 'bev')):
-            raise CheckpointError(f'{ckpt}: its config is not a config of this repository (no model or bev block)')
-        cfg['model'], cfg['bev'] = trained['model'], trained['bev']
-        for name, env in cfg[cfg['protocol']]['environments'].items():
-            old = trained.get(cfg['protocol'], {}).get('environments', {}).get(name)
-            if old:
-                env.update({k: old[k] for k in ('bev', 'z_range_m', 'aggregate') if k in old})
+    trained = stored.get('config') if isinstance(stored, dict) else None
+    cfg = eval_config(ckpt, trained, files, overrides)
     device = resolve_device(cfg)
     model = build_model(cfg['model']).to(device)
     print(f'{ckpt}: {load_weights(model, ckpt)}')

@@ -95,12 +95,15 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     assert [m['env'] for m in a['mechanisms']] == ['city', 'aerial'] and a['mechanisms'][0]['frames'] > 0
     assert all(m['anchors'] > 0 and m['forget_passes'] > 0 for m in a['mechanisms'])
     assert 'resumed at environment 1' in (killed / 'log.txt').read_text()
-    # an online-protocol checkpoint evaluates directly, with the network and images it was trained with
-    run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth',
-        '--out', tmp_path / 'eval.json', 'progress=false', 'synthetic.order=[roads, city, aerial]',
-        'synthetic.world.length_scale=0.1', 'synthetic.world.azimuth_scale=0.1')
-    rows = json.loads((tmp_path / 'eval.json').read_text())['environments']
-    assert [r['env'] for r in rows] == ['roads', 'city', 'aerial']
+    # an online-protocol checkpoint evaluates on the network, images, protocol and world it was trained with
+    res = run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth')
+    assert 'evaluating on the protocol stored in env2.pth: synthetic (roads, city, aerial)' in res.stdout
+    rows = json.loads((killed / 'checkpoints' / 'env2_eval.json').read_text())['environments']
+    assert [r['max_f1'] for r in rows] == b['f1'][-1]  # the run's own last row
+    # overrides still apply on top of the stored protocol
+    run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth', 'synthetic.order=[city]',
+        '--out', tmp_path / 'eval.json')
+    assert [r['env'] for r in json.loads((tmp_path / 'eval.json').read_text())['environments']] == ['city']
 
 
 def test_num_threads_caps_torch_and_the_blas_pools_of_numpy_and_scipy():

@@ -210,9 +210,10 @@ def split_args(items: list[str]) -> tuple[list[str], list[str]]:
     return [i for i in items if '=' not in i], [i for i in items if '=' in i]
 
 
-def load_config(paths: str | Path | list | None = None, overrides: list[str] = ()) -> dict:
-    """default.yaml, then each delta file (with its _base_ chain) in order, then dotted overrides."""
-    cfg = _read_yaml(DEFAULT_PATH)
+def load_config(paths: str | Path | list | None = None, overrides: list[str] = (), base: dict | None = None) -> dict:
+    """default.yaml (or `base`, a config that load_config made), then each delta file (with its _base_ chain) in
+    order, then dotted overrides."""
+    cfg = copy.deepcopy(base) if base is not None else _read_yaml(DEFAULT_PATH)
     for path in [paths] if isinstance(paths, (str, Path)) else (paths or []):
         cfg = _apply_file(cfg, Path(path))
     for item in overrides:
