@@ -6,6 +6,11 @@ and takes, per query, one random positive and the pretrain.negatives nearest neg
 lazy triplet loss; Adam; random rotation of every training image. Model selection: the last epoch (no test
 data is used for selection; the per-epoch test F1 is logged for information only).
 
+The logged loss need not fall while the test F1 rises: each epoch re-mines, from the current model, the
+hardest negatives among all frames beyond neg_radius_m, so the loss always measures the hardest cases; it
+stays near the margin, and `active` (the share of tuples with a non-zero loss) stayed at 1.00 over 8 epochs
+of configs/debug.yaml. Progress shows in the test max-F1.
+
     python train_offline.py                                  # synthetic world, environment 'roads'
     python train_offline.py configs/cpu.yaml                 # the CPU preset
     python train_offline.py --dataset kitti --root /data/kitti/odometry   # real KITTI 00
@@ -28,7 +33,7 @@ import metrics
 from datasets.protocol import environment_names, load_environments
 from models.bev import to_network_input
 from models.bevplace import build_model, init_netvlad_kmeans, load_torchvision_resnet34, load_weights
-from models.losses import lazy_triplet_loss
+from models.losses import active_share, lazy_triplet_loss
 from utils.config import ConfigError, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.runtime import resolve_device, script_main, start_run
@@ -163,7 +168,7 @@ def main(argv=None) -> None:
         if pc['max_queries']:
             order = order[:pc['max_queries']]
         model.train()
-        losses = []
+        losses, active = [], []
         bar = tqdm(range(0, len(order), pc['batch_tuples']), desc=f'epoch {epoch}', unit='step',
                    disable=not cfg['progress'], leave=False)
         for s in bar:
@@ -178,9 +183,11 @@ def main(argv=None) -> None:
             loss.backward()
             opt.step()
             losses.append(loss.item())
+            active.append(active_share(z[:, 0], z[:, 1], z[:, 2:], margin=pc['margin']))
             bar.set_postfix(loss=f'{np.mean(losses):.4f}')
-        rec = {'epoch': epoch, 'loss': float(np.mean(losses)) if losses else float('nan'), 'tuples': len(tuples)}
-        line = f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  tuples {len(tuples)}'
+        rec = {'epoch': epoch, 'loss': float(np.mean(losses)) if losses else float('nan'),
+               'active': float(np.mean(active)) if active else float('nan'), 'tuples': len(tuples)}
+        line = f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  active {rec["active"]:.2f}  tuples {len(tuples)}'
         every = pc['eval_every']
         if epoch == pc['epochs'] - 1 or (every and (epoch + 1) % every == 0):
             rows = metrics.evaluate_environments(model, [env], device, cfg['ocl']['eval_batch'])

@@ -36,3 +36,11 @@ def lazy_triplet_loss(q: torch.Tensor, p: torch.Tensor, n: torch.Tensor, margin:
     if neg_mask is not None:
         hinge = hinge.masked_fill(~neg_mask, 0.0)  # hinge >= 0, so 0 never beats a valid negative's term
     return hinge.max(dim=1).values.mean()
+
+
+@torch.no_grad()
+def active_share(q: torch.Tensor, p: torch.Tensor, n: torch.Tensor, margin: float = 0.3) -> float:
+    """Share of the batch's triplets with a non-zero lazy triplet loss (the only ones with a gradient); shapes as
+    lazy_triplet_loss, without a mask. Logged beside the loss, which averages over all triplets."""
+    hinge = margin + _l2(q - p)[:, None] - _l2(q[:, None, :] - n)  # (B, K)
+    return float((hinge.max(dim=1).values > 0).float().mean())

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from models.losses import lazy_triplet_loss
+from models.losses import active_share, lazy_triplet_loss
 
 
 def t(*rows):
@@ -63,3 +63,11 @@ def test_bad_shapes_raise():
         lazy_triplet_loss(torch.zeros(2, 4), torch.zeros(2, 4), torch.zeros(2, 4))
     with pytest.raises(ValueError, match='neg_mask'):
         lazy_triplet_loss(torch.zeros(2, 4), torch.zeros(2, 4), torch.zeros(2, 3, 4), neg_mask=torch.ones(2, 3))
+
+
+def test_active_share_counts_triplets_with_a_loss():
+    # row 0: 0.3 + 0.5 - 1.0 < 0 (inactive); row 1: the positive is farther than the negative (active)
+    q, p = t([0.0, 0.0], [0.0, 0.0]), t([0.3, 0.4], [1.0, 0.0])
+    n = t([[0.6, 0.8]], [[0.5, 0.0]])
+    assert active_share(q, p, n, margin=0.3) == 0.5
+    assert active_share(q, p, n, margin=0.6) == 1.0  # row 0: 0.6 + 0.5 - 1.0 > 0

@@ -38,6 +38,8 @@ def test_train_offline_then_eval(cache, tmp_path):
     run('train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}', f'pretrain.run_dir={b}')
     sa, sb = (torch.load(d / 'model.pth', weights_only=True)['model'] for d in (a, b))
     assert all(torch.equal(sa[k], sb[k]) for k in sa)  # same config and seed -> same weights
+    epochs = json.loads((a / 'results.json').read_text())['epochs']
+    assert all(0 <= e['active'] <= 1 for e in epochs) and ' active ' in (a / 'log.txt').read_text()
     res = run('eval.py', 'configs/debug.yaml', f'cache_dir={cache}', '--checkpoint', a / 'model.pth',
               '--out', tmp_path / 'eval.json')
     rows = json.loads((tmp_path / 'eval.json').read_text())['environments']
