@@ -40,6 +40,7 @@ def test_delta_file_with_base_chain_and_overrides(tmp_path):
     ('methods.er.replay_ratio=2.0', ["'methods.er.replay_ratio'", 'in [0, 1]']),
     ('num_threads=-2', ["'num_threads'", '>= 0']),
     ('memory.tau_min_m=6', ['tau_min_m <= tau_pos_m']),
+    ('cache_dir=', ["'cache_dir'", 'folder']),
     ('synthetic.environments.roads.eval.revisit_radius_m=-1', ["'synthetic.environments.roads.eval.revisit_radius_m'"]),
     ('real.environments.kitti.eval.exclusion_s=-30', ["'real.environments.kitti.eval.exclusion_s'", '>= 0']),
     ('nonsense', ['key.sub=value']),

@@ -156,6 +156,10 @@ RANGES = {
 }
 
 
+# Folders the scripts write into: '' would mean the current directory, filling it with caches and run files.
+FOLDERS = ('run_dir', 'cache_dir', 'pretrain.run_dir')
+
+
 def _find(cfg: dict, pattern: str) -> list[tuple[str, dict, str]]:
     """(dotted key, its parent mapping, leaf) for every key of cfg that the dotted pattern matches."""
     nodes = [('', cfg)]
@@ -191,6 +195,10 @@ def _check_values(cfg: dict) -> None:
         for key, node, leaf in _find(cfg, pattern):
             if node[leaf] is not None and not _in_range(node[leaf], rule):
                 raise ConfigError(f'key {key!r} must be {rule}, got {node[leaf]!r}')
+    for pattern in FOLDERS:
+        for key, node, leaf in _find(cfg, pattern):
+            if not node[leaf].strip():
+                raise ConfigError(f'key {key!r} must name a folder, got {node[leaf]!r}')
     if cfg['memory']['tau_min_m'] > cfg['memory']['tau_pos_m']:
         raise ConfigError(f'keys memory.tau_min_m ({cfg["memory"]["tau_min_m"]}) and memory.tau_pos_m '
                           f'({cfg["memory"]["tau_pos_m"]}) must satisfy tau_min_m <= tau_pos_m')
