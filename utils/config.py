@@ -127,8 +127,9 @@ CHOICES = {
     'real.environments.*.loader': ('kitti', 'nclt', 'helipr', 'botanic', 'wildplaces', 'mars'),
 }
 
-# Allowed ranges of numeric keys ('*' as in CHOICES; null values, where allowed, are not checked). Each rule
-# is one or more words: '>= 1', '> 0', 'in [0, 1]' (brackets include the bound, parentheses exclude it), 'even'.
+# Allowed ranges of numeric keys ('*' as in CHOICES; null values, where allowed, are not checked). A rule is
+# one or more conditions joined by ' and ': '>= 1', '> 0', 'in [0, 1)' (a bracket includes its bound, a
+# parenthesis excludes it), 'even'. The error message quotes the rule.
 RANGES = {
     'seed': '>= 0', 'num_threads': '>= 0',
     'bev.range_m': '> 0', 'bev.voxel_m': '> 0', 'bev.pixel_m': '> 0', 'bev.density_cap': '>= 1',
@@ -154,7 +155,6 @@ RANGES = {
     '*.environments.*.eval.revisit_radius_m': '>= 0', '*.environments.*.eval.fp_radius_m': '>= 0',
     '*.environments.*.eval.exclusion_s': '>= 0',
 }
-
 
 # Folders the scripts write into: '' would mean the current directory, filling it with caches and run files.
 FOLDERS = ('run_dir', 'cache_dir', 'pretrain.run_dir')
