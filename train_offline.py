@@ -6,6 +6,11 @@ and takes, per query, one random positive and the pretrain.negatives nearest neg
 lazy triplet loss; Adam; random rotation of every training image. Model selection: the last epoch (no test
 data is used for selection; the per-epoch test F1 is logged for information only).
 
+The logged loss need not fall while the test F1 rises: each epoch re-mines, from the current model, the
+hardest negatives among all frames beyond neg_radius_m, so the loss always measures the hardest cases; it
+stays near the margin, and `active` (the share of tuples with a non-zero loss) stayed at 1.00 over 8 epochs
+of configs/debug.yaml. Progress shows in the test max-F1.
+
     python train_offline.py                                  # synthetic world, environment 'roads'
     python train_offline.py configs/cpu.yaml                 # the CPU preset
     python train_offline.py --dataset kitti --root /data/kitti/odometry   # real KITTI 00
@@ -17,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +30,13 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import metrics
-from datasets.base import DatasetError
 from datasets.protocol import environment_names, load_environments
 from models.bev import to_network_input
 from models.bevplace import build_model, init_netvlad_kmeans, load_torchvision_resnet34, load_weights
-from models.losses import lazy_triplet_loss
+from models.losses import active_share, lazy_triplet_loss
 from utils.config import ConfigError, load_config, split_args
-from utils.io import atomic_torch_save, atomic_write_json, git_revision, torch_load
-from utils.runtime import resolve_device, start_run
+from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
+from utils.runtime import resolve_device, script_main, start_run
 from utils.seed import rng_state, seed_everything, set_rng_state
 
 
@@ -111,12 +114,19 @@ def main(argv=None) -> None:
     if args.init:
         cfg['pretrain']['checkpoint'] = args.init
     pc = cfg['pretrain']
+    # files checked before the run folder and the data exist
+    if pc['checkpoint']:
+        load_weights(build_model(cfg['model']), pc['checkpoint'])
+    ckpt_path = Path(pc['run_dir']) / 'checkpoint.pth'
+    ck = None
+    if args.resume and ckpt_path.is_file():
+        ck = load_checkpoint(ckpt_path, ('model', 'optimizer', 'rng', 'torch_gen', 'epoch', 'history'))
+    device = resolve_device(cfg)
 
-    # ==== run folder, seed, device ====
+    # ==== run folder, seed ====
     run_dir = start_run(cfg, 'train_offline.py', pc['run_dir'])
     rng = seed_everything(cfg['seed'])
     gen = torch.Generator().manual_seed(cfg['seed'])
-    device = resolve_device(cfg)
 
     # ==== data: the first environment of the protocol ====
     env = load_environments(cfg, names=environment_names(cfg)[:1])[0]
@@ -127,9 +137,8 @@ def main(argv=None) -> None:
     # ==== model and optimiser ====
     model = build_model(cfg['model']).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=pc['lr'])
-    ckpt_path, start_epoch, history = run_dir / 'checkpoint.pth', 0, []
-    if args.resume and ckpt_path.is_file():
-        ck = torch_load(ckpt_path)
+    start_epoch, history = 0, []
+    if ck is not None:
         model.load_state_dict(ck['model'])
         opt.load_state_dict(ck['optimizer'])
         set_rng_state(rng, ck['rng'])
@@ -159,7 +168,7 @@ def main(argv=None) -> None:
         if pc['max_queries']:
             order = order[:pc['max_queries']]
         model.train()
-        losses = []
+        losses, active = [], []
         bar = tqdm(range(0, len(order), pc['batch_tuples']), desc=f'epoch {epoch}', unit='step',
                    disable=not cfg['progress'], leave=False)
         for s in bar:
@@ -174,9 +183,11 @@ def main(argv=None) -> None:
             loss.backward()
             opt.step()
             losses.append(loss.item())
+            active.append(active_share(z[:, 0], z[:, 1], z[:, 2:], margin=pc['margin']))
             bar.set_postfix(loss=f'{np.mean(losses):.4f}')
-        rec = {'epoch': epoch, 'loss': float(np.mean(losses)) if losses else float('nan'), 'tuples': len(tuples)}
-        line = f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  tuples {len(tuples)}'
+        rec = {'epoch': epoch, 'loss': float(np.mean(losses)) if losses else float('nan'),
+               'active': float(np.mean(active)) if active else float('nan'), 'tuples': len(tuples)}
+        line = f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  active {rec["active"]:.2f}  tuples {len(tuples)}'
         every = pc['eval_every']
         if epoch == pc['epochs'] - 1 or (every and (epoch + 1) % every == 0):
             rows = metrics.evaluate_environments(model, [env], device, cfg['ocl']['eval_batch'])
@@ -198,7 +209,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == '__main__':
-    try:
-        main()
-    except (ConfigError, DatasetError) as e:
-        sys.exit(f'error: {e}')
+    script_main(main)

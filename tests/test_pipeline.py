@@ -38,6 +38,8 @@ def test_train_offline_then_eval(cache, tmp_path):
     run('train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}', f'pretrain.run_dir={b}')
     sa, sb = (torch.load(d / 'model.pth', weights_only=True)['model'] for d in (a, b))
     assert all(torch.equal(sa[k], sb[k]) for k in sa)  # same config and seed -> same weights
+    epochs = json.loads((a / 'results.json').read_text())['epochs']
+    assert all(0 <= e['active'] <= 1 for e in epochs) and ' active ' in (a / 'log.txt').read_text()
     res = run('eval.py', 'configs/debug.yaml', f'cache_dir={cache}', '--checkpoint', a / 'model.pth',
               '--out', tmp_path / 'eval.json')
     rows = json.loads((tmp_path / 'eval.json').read_text())['environments']
@@ -85,19 +87,25 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     assert not (killed / 'results.json').exists()
     bad = ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', 'memory.size=30', '--resume', check=False)
     assert bad.returncode != 0 and 'different config (changed: memory)' in bad.stderr
+    stale = killed / 'checkpoints' / '.last.pth.x1y2z3.tmp'  # as a SIGKILL mid-write leaves it
+    stale.write_bytes(b'partial')
     ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', '--resume')
+    assert not stale.exists()
     a, b = (json.loads((d / 'results.json').read_text()) for d in (full, killed))
     assert a['f1'] == b['f1'] and a['recall_at_1'] == b['recall_at_1']
     assert a['mechanisms'] == b['mechanisms']  # counters are part of the checkpointed state
     assert [m['env'] for m in a['mechanisms']] == ['city', 'aerial'] and a['mechanisms'][0]['frames'] > 0
     assert all(m['anchors'] > 0 and m['forget_passes'] > 0 for m in a['mechanisms'])
     assert 'resumed at environment 1' in (killed / 'log.txt').read_text()
-    # an online-protocol checkpoint evaluates directly, with the network and images it was trained with
-    run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth',
-        '--out', tmp_path / 'eval.json', 'progress=false', 'synthetic.order=[roads, city, aerial]',
-        'synthetic.world.length_scale=0.1', 'synthetic.world.azimuth_scale=0.1')
-    rows = json.loads((tmp_path / 'eval.json').read_text())['environments']
-    assert [r['env'] for r in rows] == ['roads', 'city', 'aerial']
+    # an online-protocol checkpoint evaluates on the network, images, protocol and world it was trained with
+    res = run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth')
+    assert 'evaluating on the protocol stored in env2.pth: synthetic (roads, city, aerial)' in res.stdout
+    rows = json.loads((killed / 'checkpoints' / 'env2_eval.json').read_text())['environments']
+    assert [r['max_f1'] for r in rows] == b['f1'][-1]  # the run's own last row
+    # overrides still apply on top of the stored protocol
+    run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth', 'synthetic.order=[city]',
+        '--out', tmp_path / 'eval.json')
+    assert [r['env'] for r in json.loads((tmp_path / 'eval.json').read_text())['environments']] == ['city']
 
 
 def test_num_threads_caps_torch_and_the_blas_pools_of_numpy_and_scipy():
@@ -146,7 +154,7 @@ def test_concurrent_runs_train_the_shared_offline_model_once(tmp_path, monkeypat
     cfg = load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path}'])
     trainings = []
 
-    def fake_train_offline(cmd):
+    def fake_train_offline(cmd, **kw):
         trainings.append(cmd)
         out = Path(next(a for a in cmd if a.startswith('pretrain.run_dir=')).split('=', 1)[1])
         time.sleep(0.3)  # the other run arrives meanwhile
@@ -158,3 +166,144 @@ def test_concurrent_runs_train_the_shared_offline_model_once(tmp_path, monkeypat
     with ThreadPoolExecutor(2) as pool:
         paths = list(pool.map(lambda _: run_ocl.pretrained_checkpoint(cfg, ['configs/debug.yaml'], []), range(2)))
     assert len(trainings) == 1 and paths[0] == paths[1]
+
+
+# ==== bad input: one line naming the key or the file, before any work ====
+
+@pytest.fixture
+def debug_model(tmp_path):
+    """A debug-size model.pth as train_offline.py writes it (weights and config), without training."""
+    from models.bevplace import build_model
+    from utils.config import load_config
+    from utils.io import atomic_torch_save
+    cfg = load_config(['configs/debug.yaml'])
+    path = tmp_path / 'model.pth'
+    atomic_torch_save(path, {'model': build_model(cfg['model']).state_dict(), 'config': cfg})
+    return path
+
+
+def truncated(path: Path, out: Path) -> Path:
+    out.write_bytes(path.read_bytes()[:1000])
+    return out
+
+
+def test_truncated_checkpoint_is_one_line_naming_the_file(debug_model, tmp_path):
+    bad = run('eval.py', 'configs/debug.yaml', '--checkpoint', truncated(debug_model, tmp_path / 't.pth'), check=False)
+    assert bad.returncode == 1 and bad.stderr.count('\n') == 1, bad.stderr
+    assert bad.stderr.startswith(f'error: {tmp_path / "t.pth"}: cannot be read')
+
+
+def test_checkpoint_errors_name_the_file_and_leave_nothing_behind(debug_model, tmp_path):
+    import eval as eval_script
+    import run_ocl
+    import train_offline
+    from utils.io import CheckpointError, atomic_torch_save
+    foreign = tmp_path / 'foreign.pth'
+    atomic_torch_save(foreign, {'model': torch.load(debug_model, weights_only=True)['model'], 'config': {'foo': 1}})
+    with pytest.raises(CheckpointError, match=r'foreign\.pth: its config is not a config of this repository'):
+        eval_script.main(['configs/debug.yaml', '--checkpoint', str(foreign)])
+    run_dir, pre_dir = tmp_path / 'run', tmp_path / 'pre'
+    with pytest.raises(CheckpointError, match=r'/nope\.pth: checkpoint not found'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run_dir}', 'pretrain.checkpoint=/nope.pth'])
+    with pytest.raises(CheckpointError, match=r'/nope\.pth: checkpoint not found'):
+        train_offline.main(['configs/debug.yaml', f'pretrain.run_dir={pre_dir}', '--init', '/nope.pth'])
+    assert not run_dir.exists() and not pre_dir.exists()
+    (run_dir / 'checkpoints').mkdir(parents=True)
+    truncated(debug_model, run_dir / 'checkpoints' / 'last.pth')
+    with pytest.raises(CheckpointError, match=r'last\.pth: cannot be read'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run_dir}', '--resume'])
+    truncated(debug_model, tmp_path / 'checkpoint.pth')
+    with pytest.raises(CheckpointError, match=r'checkpoint\.pth: cannot be read'):
+        train_offline.main(['configs/debug.yaml', f'pretrain.run_dir={tmp_path}', '--resume'])
+    (run_dir / 'checkpoints' / 'last.pth').write_bytes(debug_model.read_bytes())  # a train_offline.py file
+    with pytest.raises(CheckpointError, match=r'last\.pth: not a checkpoint of the expected kind \(missing method'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run_dir}', '--resume'])
+    assert sorted(p.name for p in run_dir.iterdir()) == ['checkpoints']  # no config.yaml, no log.txt
+
+
+def test_config_errors_come_before_the_run_folder(tmp_path):
+    import run_ocl
+    from utils.config import ConfigError
+    with pytest.raises(ConfigError, match='unknown method'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', 'method.name=nope'])
+    with pytest.raises(ConfigError, match="'memory.size' must be >= 2 and even"):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', 'memory.size=5'])
+    assert not (tmp_path / 'run').exists()
+
+
+def test_failures_and_ctrl_c_are_one_line(capsys):
+    from utils.runtime import script_main
+
+    def disk_full():
+        raise OSError(28, 'No space left on device', 'runs/x/results.json')
+
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    with pytest.raises(SystemExit) as e:
+        script_main(disk_full)
+    assert e.value.code == "error: [Errno 28] No space left on device: 'runs/x/results.json'"
+    with pytest.raises(SystemExit) as e:
+        script_main(ctrl_c)
+    assert e.value.code == 130 and capsys.readouterr().err == 'interrupted (Ctrl-C)\n'
+
+
+def test_ctrl_c_of_a_script_exits_130_without_traceback(cache, tmp_path):
+    cmd = [sys.executable, 'train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}',
+           f'pretrain.run_dir={tmp_path}', 'pretrain.epochs=50']
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while 'epoch' not in ((tmp_path / 'log.txt').read_text() if (tmp_path / 'log.txt').is_file() else ''):
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(60) == 130 and proc.stderr.read() == 'interrupted (Ctrl-C)\n'
+
+
+def holder(folder: Path) -> subprocess.Popen:
+    """A process that holds the folder's lock until it is killed."""
+    proc = subprocess.Popen([sys.executable, '-c', 'import sys; from utils.locks import hold_folder; '
+                             'hold_folder(sys.argv[1], "holder.py"); print("held", flush=True); sys.stdin.read()',
+                             str(folder)], cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline() == 'held\n'
+    return proc
+
+
+def test_a_busy_run_folder_stops_a_second_run(tmp_path):
+    import run_ocl
+    from utils.locks import FolderBusy, hold_folder
+    proc = holder(tmp_path / 'run')
+    try:
+        with pytest.raises(FolderBusy, match=rf'run is in use by pid {proc.pid} \(holder.py\)'):
+            run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}'])
+        assert not (tmp_path / 'run' / 'config.yaml').exists() and not (tmp_path / 'run' / 'log.txt').exists()
+    finally:
+        proc.kill()
+        proc.wait()
+    hold_folder(tmp_path / 'run', 'test')  # free again once the holder is gone, however it ended
+
+
+def alive(pid: int) -> bool:
+    try:
+        return 'State:\tZ' not in Path(f'/proc/{pid}/status').read_text()  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+def test_sigkill_of_run_ocl_ends_its_pre_training_child(cache, tmp_path):
+    cmd = [sys.executable, 'run_ocl.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={tmp_path}',
+           'seed=11', 'pretrain.epochs=100']  # a pre-training of its own, long enough to be killed in
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = next(line for line in proc.stdout if 'running train_offline.py into' in line)
+    lock = Path(line.rsplit(' into ', 1)[1].strip()) / '.lock'
+    deadline = time.time() + 120
+    while not (lock.is_file() and lock.read_text().startswith('pid')):
+        assert time.time() < deadline
+        time.sleep(0.05)
+    child = int(lock.read_text().split()[1])
+    proc.kill()
+    proc.wait()
+    deadline = time.time() + 30
+    while alive(child):
+        assert time.time() < deadline, 'train_offline.py outlived its killed parent'
+        time.sleep(0.05)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import subprocess
 import tempfile
 from pathlib import Path
@@ -14,11 +15,18 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _umask() -> int:
+    mask = os.umask(0)  # reading the umask means setting it
+    os.umask(mask)
+    return mask
+
+
 def _atomic(path: Path, write) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; results are readable like any file the user writes
         with os.fdopen(fd, 'wb') as f:
             write(f)
             f.flush()
@@ -28,6 +36,15 @@ def _atomic(path: Path, write) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def remove_stale_temps(folder: Path) -> list[Path]:
+    """Delete the temporary files that a killed writer left in folder (a checkpoint's can be hundreds of MB).
+    Only for the folder's lock holder: anyone else's temporary file may still be in use."""
+    stale = sorted(Path(folder).glob('.*.tmp'))
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -53,8 +70,28 @@ def atomic_torch_save(path: Path, obj: Any) -> None:
     _atomic(path, lambda f: torch.save(_to_torch(obj), f))
 
 
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, unreadable or not what the caller needs; the message names the file."""
+
+
 def torch_load(path: Path) -> Any:
-    return torch.load(path, map_location='cpu', weights_only=True)
+    """torch.load on the CPU with weights_only; a missing, truncated or foreign file is a CheckpointError."""
+    try:
+        return torch.load(path, map_location='cpu', weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f'{path}: checkpoint not found') from None
+    except (OSError, pickle.UnpicklingError, RuntimeError, EOFError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f'{path}: cannot be read with torch.load(weights_only=True): {first}') from None
+
+
+def load_checkpoint(path: Path, keys: tuple[str, ...]) -> dict:
+    """torch_load of one of this repository's checkpoints: a dict holding at least `keys`."""
+    ckpt = torch_load(path)
+    missing = [k for k in keys if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise CheckpointError(f'{path}: not a checkpoint of the expected kind (missing {", ".join(missing)})')
+    return ckpt
 
 
 def git_revision() -> str:

@@ -1,10 +1,11 @@
-"""What the three entry scripts share: run folder + log, thread limits, device."""
+"""What the three entry scripts share: run folder + log, thread limits, device, one-line failures."""
 from __future__ import annotations
 
 import platform
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS now, so that set_threads caps it as well)
@@ -12,7 +13,8 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from utils.config import save_config
-from utils.io import git_revision
+from utils.io import git_revision, remove_stale_temps
+from utils.locks import hold_folder
 
 
 class Tee:
@@ -59,15 +61,18 @@ def stream_blas_limits() -> threadpool_limits:
 
 
 def start_run(cfg: dict, script: str, run_dir: str | Path | None = None) -> Path:
-    """Create the run folder (default cfg['run_dir']), tee the log, save the resolved config and print what
-    runs where."""
+    """Create and lock the run folder (default cfg['run_dir']; FolderBusy when another process holds it), remove
+    what a killed run left half-written, tee the log, save the resolved config and print what runs where."""
     run_dir = Path(run_dir or cfg['run_dir'])
-    run_dir.mkdir(parents=True, exist_ok=True)
+    hold_folder(run_dir, script)
+    stale = remove_stale_temps(run_dir) + remove_stale_temps(run_dir / 'checkpoints')
     sys.stdout = Tee(run_dir / 'log.txt', sys.stdout)
     save_config(cfg, run_dir / 'config.yaml')
     set_threads(cfg['num_threads'])
     print(f'[{time.strftime("%Y-%m-%d %H:%M:%S")}] {script} git={git_revision()} python={platform.python_version()}'
           f' torch={torch.__version__} numpy={np.__version__} threads={torch.get_num_threads()} run_dir={run_dir}')
+    if stale:
+        print(f'removed {len(stale)} temporary file(s) of a killed run: {", ".join(p.name for p in stale)}')
     return run_dir
 
 
@@ -76,3 +81,17 @@ def resolve_device(cfg: dict) -> torch.device:
         raise SystemExit('error: device=cuda but CUDA is not available (use device=auto or device=cpu)')
     return torch.device('cuda' if cfg['device'] != 'cpu' and torch.cuda.is_available() else 'cpu')
 
+
+
+def script_main(main: Callable[[], None]) -> None:
+    """Run a script's main. A known error (a bad config, data set or checkpoint: ValueError) and a failed
+    write (OSError, e.g. a full disk) end with one line `error: ...` and exit code 1, Ctrl-C with one line
+    and 130 (128 + SIGINT, as a shell reports it). Files are written atomically, so nothing half-written
+    stays; --resume continues from the last checkpoint."""
+    try:
+        main()
+    except KeyboardInterrupt:
+        print('interrupted (Ctrl-C)', file=sys.stderr)
+        sys.exit(130)
+    except (ValueError, OSError) as e:
+        sys.exit(f'error: {e}')
