@@ -18,10 +18,20 @@ class RecordError(ValueError):
     """The runs cannot make a table: a malformed results.json (the message names it), or no run at all."""
 
 
+# Keys a committed record keeps of results.json: what tables and figures read (the per-sequence
+# 'evaluations' are left out: they are most of the bytes).
+RECORD_KEYS = ('method', 'seed', 'protocol', 'memory_size', 'envs', 'f1', 'recall_at_1', 'mf1', 'forgetting',
+               'git', 'time_s', 'mechanisms', 'config')
+
+
 def load_records(roots: list[Path]) -> list[dict]:
-    """Every finished run's results.json below `roots` (sorted by path), with its folder under '_dir'."""
+    """Every finished run below `roots` (folders: each results.json with a `done` beside it, sorted by path;
+    or record files written by collect.py), with its folder under '_dir'."""
     records = []
-    for path in sorted(p for root in roots for p in Path(root).rglob('results.json')):
+    for root in (Path(r) for r in roots):
+        if root.is_file():
+            records += load_record_file(root)
+    for path in sorted(p for root in roots if not Path(root).is_file() for p in Path(root).rglob('results.json')):
         if not (path.parent / 'done').is_file():
             continue  # unfinished (or crashed) run: never reported
         try:
@@ -51,3 +61,21 @@ def one_per_seed(records: list[dict]) -> list[dict]:
                   'keeping the first', file=sys.stderr)
         kept.setdefault(rec['seed'], rec)
     return list(kept.values())
+
+
+def load_record_file(path: Path) -> list[dict]:
+    """The records of a sweep saved by collect.py: {'sweep', 'records': [...]}; '_dir' is their run folder."""
+    try:
+        data = json.loads(Path(path).read_text())
+        records = data['records']
+        missing = sorted({k for rec in records for k in ('method', 'seed', 'mf1', 'f1') if k not in rec})
+    except (OSError, json.JSONDecodeError, TypeError, KeyError) as e:
+        raise RecordError(f'{path}: not a record file of collect.py ({e})') from None
+    if missing:
+        raise RecordError(f'{path}: records miss keys {missing}')
+    return [{**rec, '_dir': f'{path}:{rec["run"]}'} for rec in records]
+
+
+def slim(rec: dict, root: Path) -> dict:
+    """The part of a loaded record that collect.py commits, with its run folder relative to the sweep."""
+    return {'run': str(Path(rec['_dir']).relative_to(root)), **{k: rec[k] for k in RECORD_KEYS if k in rec}}

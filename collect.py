@@ -1,0 +1,41 @@
+"""Save a sweep's finished runs as one small record file, to commit beside the code that made them.
+
+Tables and figures in README.md and REPRODUCE.md are generated from such files (`tables.py FILE`,
+`plots.py ... FILE`), so a number in the docs always has a committed record and a commit behind it.
+
+    python collect.py runs/quick_m500 --out results/quick_m500.json
+    python tables.py results/quick_m500.json --table 3 --paper
+
+A record keeps what tables and figures read of each results.json (utils.records.RECORD_KEYS: the F1 matrix,
+mF1, F, the mechanism counters, the resolved config and the git revision); the sweep's own commit is the
+commit the record file is committed with.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from utils.io import atomic_write_json
+from utils.records import RecordError, load_records, slim
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('sweep', type=Path, help='folder of finished runs (runs/<sweep>)')
+    p.add_argument('--out', type=Path, required=True, help='record file to write (atomically), e.g. results/x.json')
+    args = p.parse_args(argv)
+    records = load_records([args.sweep])
+    if not records:
+        raise RecordError(f'{args.sweep}: no finished run (a run is finished when its folder has `done`)')
+    revisions = sorted({r.get('git', '?') for r in records})
+    atomic_write_json(args.out, {'sweep': args.sweep.name, 'git': revisions,
+                                 'records': [slim(r, args.sweep) for r in records]})
+    print(f'{len(records)} runs of {args.sweep} (git {", ".join(revisions)}) -> {args.out}')
+
+
+if __name__ == '__main__':
+    try:
+        main()
+    except (RecordError, OSError) as e:
+        sys.exit(f'error: {e}')

@@ -1,0 +1,37 @@
+"""collect.py: a sweep's finished runs as one committed record file that tables.py reads like the runs."""
+import json
+from pathlib import Path
+
+import pytest
+
+import collect
+import tables
+from utils.records import RecordError, load_records
+
+RUNS = Path(__file__).parent / 'fixtures' / 'runs'
+
+
+def test_record_file_gives_the_same_tables_as_the_runs(tmp_path, capsys):
+    out = tmp_path / 'results' / 'table2.json'
+    collect.main([str(RUNS / 'table2'), '--out', str(out)])
+    data = json.loads(out.read_text())
+    assert data['sweep'] == 'table2' and len(data['records']) == len(load_records([RUNS / 'table2'])) == 14
+    assert all('evaluations' not in r for r in data['records'])
+    assert {r['run'] for r in data['records']} >= {'er_m100/s0', 'er_m100/s1'}
+    capsys.readouterr()
+    assert tables.main([str(RUNS / 'table2'), '--table', '2']) == 0
+    from_runs = capsys.readouterr().out
+    assert tables.main([str(out), '--table', '2']) == 0
+    assert capsys.readouterr().out == from_runs
+
+
+def test_bad_record_files_and_empty_sweeps_are_one_line_errors(tmp_path):
+    bad = tmp_path / 'bad.json'
+    bad.write_text('{"records": [{"method": "er"}]}')
+    with pytest.raises(RecordError, match='bad.json: records miss keys'):
+        load_records([bad])
+    bad.write_text('[1, 2]')
+    with pytest.raises(RecordError, match='not a record file'):
+        load_records([bad])
+    with pytest.raises(RecordError, match='no finished run'):
+        collect.main([str(tmp_path), '--out', str(tmp_path / 'x.json')])
