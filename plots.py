@@ -32,6 +32,14 @@ class PlotError(ValueError):
     """The runs or arguments cannot make the requested figure; the message says which."""
 
 
+def existing(roots: list[Path]) -> list[Path]:
+    """The run folders given on the command line; a missing one is an error, not an empty set of runs."""
+    missing = [str(r) for r in roots if not Path(r).is_dir()]
+    if missing:
+        raise PlotError(f'run folder not found: {", ".join(missing)}')
+    return roots
+
+
 def save(fig: Figure, out: Path, stem: str) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / f'{stem}.{ext}' for ext in ('png', 'pdf')]
@@ -200,7 +208,9 @@ def main(argv: list[str] | None = None) -> int:
         indices = [int(i) for i in indices]
         written += save(fig2(*bev_pairs(seq, indices, bev), indices, seq.name), args.out, f'fig2_{cfg["protocol"]}')
     else:
-        records = load_records(args.roots)
+        records = load_records(existing(args.roots))
+        if not records:
+            raise PlotError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
         protocols = sorted({r['protocol'] for r in records})
         protocol = args.protocol or (protocols[0] if len(protocols) == 1 else None)
         if protocol is None:

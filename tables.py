@@ -207,6 +207,9 @@ def get_args_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
+    missing = [str(r) for r in args.roots if not r.is_dir()]
+    if missing:
+        raise RecordError(f'run folder not found: {", ".join(missing)}')
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')

@@ -21,6 +21,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from datasets.base import DatasetError
+from datasets.poses import not_a_file
 
 POINT_DTYPE = np.dtype('<f4')  # 4 per point: x, y, z, reflectance
 POINT_BYTES = 4 * POINT_DTYPE.itemsize
@@ -127,6 +128,9 @@ class KittiSequence:
 
     def _list_scans(self) -> list[Path]:
         paths = sorted(self._velodyne.glob('*.bin'))
+        not_file = next((p for p in paths if not p.is_file()), None)
+        if not_file is not None:
+            raise DatasetError(f'{not_file}: {not_a_file(not_file)}')
         for k, p in enumerate(paths):
             if p.name != f'{k:06d}.bin':
                 raise DatasetError(f'{self._velodyne / f"{k:06d}.bin"}: file missing '

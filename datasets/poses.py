@@ -4,6 +4,7 @@ The OCLPlace protocol (paper §IV-A, Table I) labels revisits from ground-truth 
 its native pose file into `(N, 4, 4)` float64 world <- sensor matrices and matches them to scan stamps:
 
     stamped_files       scan files named by an integer stamp (NCLT µs, HeLiPR ns); sizes checked, empties counted
+    not_a_file          why a listed scan path cannot be read (folder, dangling link)
     read_records        one fixed-record binary scan file, size checked
     read_table          a numeric text table; a malformed row raises DatasetError naming file and line
     clean_rows          rows to keep: non-finite ones dropped; strictly increasing times, non-zero quaternions
@@ -39,6 +40,9 @@ def stamped_files(folder: Path, record_bytes: int, unit: str) -> tuple[np.ndarra
     paths = sorted(folder.glob('*.bin'))
     if not paths:
         raise DatasetError(f"{folder}: no .bin scans")
+    not_file = next((p for p in paths if not p.is_file()), None)
+    if not_file is not None:
+        raise DatasetError(f"{not_file}: {not_a_file(not_file)}")
     bad = [p for p in paths if not p.stem.isdigit()]
     if bad:
         raise DatasetError(f"{bad[0]}: scan file name is not a {unit} stamp")
@@ -55,6 +59,15 @@ def stamped_files(folder: Path, record_bytes: int, unit: str) -> tuple[np.ndarra
         raise DatasetError(f"{paths[k]}: {sizes[k]} bytes is not a multiple of the {record_bytes}-byte record")
     nonempty = sizes > 0
     return stamps[nonempty], [p for p, n in zip(paths, nonempty) if n], int((~nonempty).sum())
+
+
+def not_a_file(path: Path) -> str:
+    """Why `path`, listed as a scan, is not a readable file: a folder, a dangling link, or something else."""
+    if path.is_dir():
+        return "a folder, not a scan file"
+    if path.is_symlink():
+        return f"symbolic link to {path.readlink()}, which does not exist"
+    return "not a regular file"
 
 
 def read_records(path: Path, dtype: np.dtype) -> np.ndarray:

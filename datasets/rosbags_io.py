@@ -54,6 +54,8 @@ _PRIMITIVES = {'bool': '?', 'byte': 'u1', 'char': 'u1', 'int8': 'i1', 'uint8': '
 _POINTFIELD_TYPES = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4', 7: 'f4', 8: 'f8'}
 # rosbags typesys node kinds (rosbags.interfaces.Nodetype): BASE, NAME, ARRAY (fixed length), SEQUENCE.
 _BASE, _NAME, _ARRAY, _SEQUENCE = 1, 2, 3, 4
+# What rosbags raises, besides AnyReaderError, on files that are not bags or are cut short.
+_READ_ERRORS = (OSError, UnicodeDecodeError, ValueError, struct.error, KeyError, IndexError, EOFError)
 
 
 def _rosbags() -> Any:
@@ -240,7 +242,9 @@ class BagTopic:
             try:
                 reader = highlevel.AnyReader(self.bags)
                 reader.open()
-            except highlevel.AnyReaderError as err:
+            except (highlevel.AnyReaderError, *_READ_ERRORS) as err:
+                # Not a bag at all (random bytes, a text file) fails inside rosbags before its own checks,
+                # e.g. with UnicodeDecodeError; every such failure names the bag here.
                 raise DatasetError(f"{self.where}: cannot read bag: {err}") from None
             self._reader, self._pid, self._stream = reader, os.getpid(), None
             self.connections = [c for c in reader.connections if c.topic == self.topic]
@@ -261,7 +265,9 @@ class BagTopic:
         try:
             for _, bag_ns, raw in self._open().messages(self.connections, start=start):
                 yield bag_ns, raw
-        except (highlevel.AnyReaderError, OSError, struct.error, KeyError, IndexError, EOFError) as err:
+        except DatasetError:  # a ValueError, but already names the bag
+            raise
+        except (highlevel.AnyReaderError, *_READ_ERRORS) as err:
             raise DatasetError(f"{self.where}: corrupt bag: {err!r}") from None
 
     def _index(self, size_fields: tuple[str, ...]) -> None:

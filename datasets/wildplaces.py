@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from datasets.base import DatasetError
-from datasets.poses import clean_rows, quaternion_poses, read_records, read_table, shift_origin
+from datasets.poses import clean_rows, not_a_file, quaternion_poses, read_records, read_table, shift_origin
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +115,9 @@ def _cloud_files(folder: Path) -> list[Path]:
     clouds = sorted(folder.glob('*.bin')) or sorted(folder.glob('*.pcd'))
     if not clouds:
         raise DatasetError(f"{folder}: no .bin or .pcd clouds")
+    not_file = next((p for p in clouds if not p.is_file()), None)
+    if not_file is not None:
+        raise DatasetError(f"{not_file}: {not_a_file(not_file)}")
     if clouds[0].suffix == '.pcd':
         _pypcd4()
     return clouds

@@ -118,6 +118,8 @@ def test_empty_duplicate_unsorted_and_nonfinite(tmp_path):
     ('no_gt', 'no file matching 1008_03_gt_output'),
     ('short_data', 'PointCloud2 data has 87 bytes'),
     ('not_a_bag', r'1008_03.bag \[/velodyne_points\]: cannot read bag'),
+    ('random_bytes', r'1008_03.bag \[/velodyne_points\]: cannot read bag'),  # rosbags: UnicodeDecodeError
+    ('cut_short', r'1008_03.bag \[/velodyne_points\]: (cannot read|corrupt) bag'),
 ])
 def test_bad_input_names_the_file(tmp_path, case, message):
     pytest.importorskip('rosbags')
@@ -138,6 +140,11 @@ def test_bad_input_names_the_file(tmp_path, case, message):
         write_bag(bag, '/velodyne_points', PC2, [(T0_NS, msg)])
     elif case == 'not_a_bag':
         bag.write_bytes(b'#ROSBAG V2.0\n' + bytes(64))
+    elif case == 'random_bytes':
+        bag.write_bytes(np.random.default_rng(0).integers(0, 256, 3000, dtype=np.uint8).tobytes())
+    elif case == 'cut_short':
+        data = bag.read_bytes()
+        bag.write_bytes(data[:len(data) // 2])
     with pytest.raises(DatasetError, match=message) as err:
         BotanicSequence(tmp_path, SEQ).points(0)
     assert '\n' not in str(err.value)

@@ -112,6 +112,8 @@ def test_empty_scan_is_skipped(tmp_path):
     ('short_row', 'line 3: expected 7 values, got 6'),
     ('unsorted', 'line 5: time'),
     ('no_overlap', 'no scan lies within the ground-truth span'),
+    ('dangling_link', f'{BASE_US + 150_000}.bin: symbolic link to .*gone.bin, which does not exist'),
+    ('folder', f'{BASE_US + 150_000}.bin: a folder, not a scan file'),
 ])
 def test_bad_input_names_the_file(tmp_path, case, message):
     make_nclt(tmp_path)
@@ -125,6 +127,10 @@ def test_bad_input_names_the_file(tmp_path, case, message):
         gt.unlink()
     elif case == 'truncated':
         (scans / f'{BASE_US + 150_000}.bin').write_bytes(bytes(9))
+    elif case == 'dangling_link':
+        (scans / f'{BASE_US + 150_000}.bin').symlink_to(tmp_path / 'gone.bin')
+    elif case == 'folder':
+        (scans / f'{BASE_US + 150_000}.bin').mkdir()
     elif case == 'bad_name':
         (scans / 'scan.bin').write_bytes(bytes(8))
     elif case == 'same_stamp':

@@ -86,6 +86,7 @@ def test_empty_cloud_is_skipped(tmp_path):
     ('duplicate_time', 'submap_poses.csv: line 3: time'),
     ('truncated', '1000.25.bin: 17 bytes is not a multiple of the 16-byte record'),
     ('no_match', 'no cloud matches a time in'),
+    ('dangling_link', '1000.25.bin: symbolic link to .*gone.bin, which does not exist'),
 ])
 def test_bad_input_names_the_file(tmp_path, case, message):
     make_v3(tmp_path)
@@ -106,6 +107,10 @@ def test_bad_input_names_the_file(tmp_path, case, message):
         lines[2] = lines[1]
     elif case == 'truncated':
         (folder / 'Clouds_downsampled' / '1000.25.bin').write_bytes(bytes(17))
+    elif case == 'dangling_link':
+        cloud = folder / 'Clouds_downsampled' / '1000.25.bin'
+        cloud.unlink()
+        cloud.symlink_to(tmp_path / 'gone.bin')
     elif case == 'no_match':
         lines[1:] = [line.replace('.', '0.', 1) for line in lines[1:]]  # '999.5' -> '9990.5'
     if csv.exists():

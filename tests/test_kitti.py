@@ -96,6 +96,20 @@ def test_missing_folder_or_file_is_named(tmp_path, victim):
         KittiSequence(tmp_path, '00')
 
 
+@pytest.mark.parametrize('kind, message', [('dangling_link', 'symbolic link to .*gone.bin, which does not exist'),
+                                           ('folder', 'a folder, not a scan file')])
+def test_scan_that_is_not_a_file_is_named(tmp_path, kind, message):
+    _write(tmp_path, '00')
+    scan = tmp_path / 'sequences' / '00' / 'velodyne' / '000001.bin'
+    scan.unlink()
+    if kind == 'dangling_link':
+        scan.symlink_to(tmp_path / 'gone.bin')
+    else:
+        scan.mkdir()
+    with pytest.raises(DatasetError, match=f'000001.bin: {message}'):
+        KittiSequence(tmp_path, '00')
+
+
 def test_gap_in_scan_numbers_is_named(tmp_path):
     _write(tmp_path, '00')
     (tmp_path / 'sequences/00/velodyne/000001.bin').unlink()

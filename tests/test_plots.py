@@ -96,3 +96,11 @@ def test_fig2_on_the_synthetic_world(tmp_path):
             'progress=false']
     assert plots.main(['fig2', *args, '--frames', '2', '--out', str(tmp_path)]) == 0
     assert (tmp_path / 'fig2_synthetic.png').is_file() and (tmp_path / 'fig2_synthetic.pdf').is_file()
+
+
+@pytest.mark.parametrize('figure', ['fig3', 'heatmaps'])
+def test_missing_or_empty_run_folder_is_named(tmp_path, figure):
+    with pytest.raises(plots.PlotError, match=f'run folder not found: {tmp_path / "nope"}'):
+        plots.main([figure, str(tmp_path / 'nope'), '--out', str(tmp_path)])
+    with pytest.raises(plots.PlotError, match=f'no finished runs .* under {tmp_path}'):
+        plots.main([figure, str(tmp_path), '--out', str(tmp_path / 'figures')])

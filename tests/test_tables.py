@@ -87,6 +87,12 @@ def test_out_writes_the_printed_tables_and_a_failed_run_keeps_the_old_file(tmp_p
     out = tmp_path / 'tables.tex'
     assert tables.main([str(RUNS / 'table2'), '--table', '2', '--latex', '--out', str(out)]) == 0
     assert out.read_text() == capsys.readouterr().out and '\\toprule' in out.read_text()
+    (tmp_path / 'empty').mkdir()
     with pytest.raises(tables.RecordError, match='no finished runs'):
         tables.main([str(tmp_path / 'empty'), '--latex', '--out', str(out)])
     assert out.read_text().startswith('% Table II')  # untouched by the failed run
+
+
+def test_missing_run_folder_is_named(tmp_path):
+    with pytest.raises(tables.RecordError, match=f'run folder not found: {tmp_path / "nope"}'):
+        tables.main([str(tmp_path / 'nope')])
