@@ -9,6 +9,9 @@ written in KITTI format) exposes a `LidarSequence`:
     seq.points(i)     (M, C>=3) float32 points of scan i in the sensor frame (x, y, z[, intensity, ...])
     seq.name          short human-readable id used in logs and cache keys
 
+Loaders that drop scans count them per reason in `seq.skipped` (a Counter), and the non-finite points dropped
+from scan i at its last read in `seq.dropped_nonfinite[i]`; the BEV cache writes both into its meta.json.
+
 Bad input raises `DatasetError` with a one-line message that names the file (and line where it applies).
 """
 from __future__ import annotations
@@ -16,6 +19,10 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+
+
+# Skip reasons in a loader's `.skipped` counter that count ground-truth rows, not scans (datasets/cache.py).
+ROW_REASONS = ('nonfinite_gt_rows', 'pose_without_cloud')
 
 
 class DatasetError(ValueError):

@@ -19,12 +19,12 @@ Stamps: `times[i]` is the message's header.stamp, which BotanicGarden sets to th
 stamp; against a mid-sweep stamp this shifts positions by at most ~0.1 m (10 Hz, <= 1 m/s), negligible for the
 5-10 m mining radii. Bag receive time is not used.
 
-Skip policy (counts in `.skipped`, logged at INFO):
+Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     'empty'              messages with no points;
     'duplicate_stamp'    messages repeating an earlier header stamp (the first is kept);
     'nonfinite_gt_rows'  ground-truth rows with a NaN/inf value;
     'outside_gt'         scans outside the ground-truth span, or inside a gap longer than max_gap_s;
-    points with a NaN/inf coordinate or intensity are dropped when read (running total `.nonfinite_points`).
+    points with a NaN/inf coordinate or intensity are dropped when read (per scan in `.dropped_nonfinite`).
 Errors (DatasetError naming the file): missing bag or GT file, a bag without /velodyne_points or with another
 message type, PointCloud2 data shorter than height x row_step, fields without x/y/z, malformed GT lines.
 """
@@ -57,7 +57,7 @@ class BotanicSequence:
                  origin_m: np.ndarray | None = None):
         root = Path(root)
         self.name = f"botanic/{sequence}"
-        self.nonfinite_points = 0
+        self.dropped_nonfinite: dict[int, int] = {}  # scan index -> non-finite points dropped at last read
         folders = [root, root / sequence]
         bags = _find(folders, re.compile(rf'{re.escape(sequence)}(_\d+)?\.bag', re.IGNORECASE), many=True)
         gt_path = _find(folders, re.compile(rf'{re.escape(sequence)}_gt_output\.txt', re.IGNORECASE))[0]
@@ -72,6 +72,11 @@ class BotanicSequence:
     def __len__(self) -> int:
         return len(self._messages)
 
+    @property
+    def nonfinite_points(self) -> int:
+        """Non-finite points dropped from the scans read so far (each scan once)."""
+        return sum(self.dropped_nonfinite.values())
+
     def points(self, i: int) -> np.ndarray:
         """(M, 3 or 4) float32 x, y, z (m, VLP16 frame: x forward, y left, z up)[, intensity]; non-finite dropped."""
         k = int(self._messages[i])
@@ -83,7 +88,7 @@ class BotanicSequence:
         columns = [name for name in ('x', 'y', 'z', 'intensity') if name in cloud.dtype.names]
         pts = np.column_stack([cloud[name] for name in columns]).astype(np.float32)
         finite = np.isfinite(pts).all(axis=1)
-        self.nonfinite_points += int((~finite).sum())
+        self.dropped_nonfinite[i] = int((~finite).sum())
         return pts[finite]
 
     def close(self) -> None:

@@ -8,7 +8,14 @@ never exists because the folder is written under a temporary name and renamed, a
 entry once (`utils.locks.build_once`).
 
 Frame policy: frames are kept causally when the platform moved >= subsample_m since the last kept frame
-(0 keeps all). Scans that are empty after cropping are skipped and counted in meta.json (`skipped_empty`).
+(0 keeps all). Scans that are empty after cropping are skipped ('empty_bev').
+
+Skips: meta.json counts every skip per reason: `skipped` holds the scans the loader dropped (its `.skipped`
+counter: 'empty', 'outside_gt', 'duplicate_stamp', 'no_pose', ...) plus 'empty_bev', over `source_scans`
+scans in all; `skipped_rows` the ground-truth rows it dropped (`datasets.base.ROW_REASONS`); and
+`nonfinite_points` of `points_read` the points with a NaN/inf coordinate dropped from the scans read. Every
+use of an entry prints this on one line. A sequence that loses more than `max_skip_share` of its scans, or of the points
+read, is an error (a ground truth covering half the recording is a broken download, not a smaller dataset).
 """
 from __future__ import annotations
 
@@ -21,12 +28,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from datasets.base import LidarSequence, aggregate
+from datasets.base import ROW_REASONS, DatasetError, LidarSequence, aggregate
 from models.bev import bev_image
 from utils.config import config_hash
 from utils.locks import build_once
 
 CACHE_VERSION = 1  # bump when the BEV code changes its output
+MAX_SKIP_SHARE = 0.2  # largest share of a sequence's scans (or of its points read) that may be skipped
 
 
 @dataclass
@@ -52,30 +60,94 @@ def subsample_by_distance(positions: np.ndarray, min_dist_m: float) -> np.ndarra
     return np.asarray(keep)
 
 
+class _CountingReads:
+    """`seq` seen through `aggregate`: remembers how many points each scan returned."""
+
+    def __init__(self, seq: LidarSequence):
+        self.seq, self.poses, self.returned = seq, seq.poses, {}
+
+    def points(self, i: int) -> np.ndarray:
+        pts = self.seq.points(i)
+        self.returned[i] = len(pts)
+        return pts
+
+
+def skip_summary(seq: LidarSequence, empty_bev: int = 0, points: dict | None = None) -> dict:
+    """Every skip of `seq` per reason (the meta.json fields of the module docstring).
+
+    empty_bev: frames whose BEV image was empty; points: scan index -> points returned by seq.points.
+    """
+    counts = {k: int(v) for k, v in getattr(seq, 'skipped', {}).items()}
+    scans = {k: v for k, v in counts.items() if k not in ROW_REASONS and v}
+    if empty_bev:
+        scans['empty_bev'] = empty_bev
+    dropped = getattr(seq, 'dropped_nonfinite', {})  # scan index -> non-finite points dropped at its last read
+    points = points or {}
+    nonfinite = sum(dropped.get(i, 0) for i in points)
+    return {'source_scans': len(seq) + sum(v for k, v in scans.items() if k != 'empty_bev'),
+            'skipped': scans, 'skipped_rows': {k: v for k, v in counts.items() if k in ROW_REASONS and v},
+            'nonfinite_points': int(nonfinite), 'points_read': int(sum(points.values()) + nonfinite)}
+
+
+def _reasons(counts: dict) -> str:
+    return ', '.join(f'{k} {v}' for k, v in counts.items())
+
+
+def describe(name: str, frames: int, summary: dict) -> str:
+    """One line, e.g. 'BEV nclt/x: 3 frames of 6 scans; skipped 3 scans (outside_gt 3), nonfinite_gt_rows 1 rows'."""
+    skipped = sum(summary['skipped'].values())
+    text = f'BEV {name}: {frames} frames of {summary["source_scans"]} scans; skipped {skipped} scans'
+    text += f' ({_reasons(summary["skipped"])})' if skipped else ''
+    if summary['skipped_rows']:
+        text += f', ground-truth rows {_reasons(summary["skipped_rows"])}'
+    if summary['nonfinite_points']:
+        text += f', {summary["nonfinite_points"]} of {summary["points_read"]} points non-finite'
+    return text
+
+
+def check_skips(name: str, summary: dict, max_share: float) -> None:
+    """DatasetError when more than `max_share` of the scans, or of the points read, were skipped."""
+    skipped, total = sum(summary['skipped'].values()), summary['source_scans']
+    if total and skipped / total > max_share:
+        raise DatasetError(f'{name}: skipped {skipped} of {total} scans ({_reasons(summary["skipped"])}), '
+                           f'{100 * skipped / total:.0f} % > the {100 * max_share:.0f} % allowed (max_skip_share); '
+                           f'check the data and its ground truth')
+    bad, read = summary['nonfinite_points'], summary['points_read']
+    if read and bad / read > max_share:
+        raise DatasetError(f'{name}: {bad} of {read} points read are non-finite, {100 * bad / read:.0f} % > the '
+                           f'{100 * max_share:.0f} % allowed (max_skip_share)')
+
+
 def load_or_build(seq: LidarSequence, source: dict, bev: dict, cache_dir: Path,
-                  progress: bool = True) -> BevSequence:
+                  progress: bool = True, max_skip_share: float = MAX_SKIP_SHARE) -> BevSequence:
     """BEV images of `seq`, from the cache when it holds an entry for exactly these settings.
 
     source: identity of the raw data (loader, path, sequence), used in the key only.
     bev: kind ('density'|'height'), range_m, z_range_m, voxel_m, pixel_m, density_cap, height_clip_m,
          aggregate (latest n scans merged into each frame), subsample_m.
+    max_skip_share: the largest share of skipped scans or non-finite points a build accepts (module docstring).
     """
     settings = {'source': source, 'bev': bev, 'version': CACHE_VERSION}
     safe = ''.join(c if c.isalnum() or c in '-_' else '_' for c in seq.name)[-60:]
     entry = Path(cache_dir) / 'bev' / f'{safe}-{config_hash(settings, 12)}'
     build_once(Path(cache_dir) / 'locks' / f'bev-{entry.name}.lock',  # bev/ holds entries only
-               lambda: (entry / 'meta.json').is_file(), lambda: _build(seq, settings, bev, entry, progress))
+               lambda: (entry / 'meta.json').is_file(), lambda: _build(seq, settings, bev, entry, progress, max_skip_share))
+    meta = json.loads((entry / 'meta.json').read_text())
+    if 'skipped' in meta:  # entries built before skips were counted lack it
+        print(describe(seq.name, meta['frames'], meta), flush=True)  # on every use, built now or before
     return BevSequence(name=seq.name, images=np.load(entry / 'images.npy', mmap_mode='r'),
                        positions=np.load(entry / 'positions.npy'), times=np.load(entry / 'times.npy'))
 
 
-def _build(seq: LidarSequence, settings: dict, bev: dict, entry: Path, progress: bool) -> None:
+def _build(seq: LidarSequence, settings: dict, bev: dict, entry: Path, progress: bool, max_skip_share: float) -> None:
+    check_skips(seq.name, skip_summary(seq), max_skip_share)  # the loader's skips fail before any image is made
     geometry = {k: bev[k] for k in ('range_m', 'z_range_m', 'voxel_m', 'pixel_m')}
     extra = {'cap': bev['density_cap']} if bev['kind'] == 'density' else {'height_clip_m': bev['height_clip_m']}
     keep = subsample_by_distance(seq.poses[:, :3, 3], bev['subsample_m'])
+    reads = _CountingReads(seq)
     images, kept, empty = [], [], 0
     for i in tqdm(keep, desc=f'BEV {seq.name}', unit='scan', disable=not progress, leave=False):
-        pts = aggregate(seq, int(i), bev['aggregate']) if bev['aggregate'] > 1 else seq.points(int(i))[:, :3]
+        pts = aggregate(reads, int(i), bev['aggregate']) if bev['aggregate'] > 1 else reads.points(int(i))[:, :3]
         img = bev_image(pts, kind=bev['kind'], **geometry, **extra)
         if not img.any():
             empty += 1
@@ -83,6 +155,8 @@ def _build(seq: LidarSequence, settings: dict, bev: dict, entry: Path, progress:
         images.append(img)
         kept.append(i)
     kept = np.asarray(kept, dtype=np.int64)
+    summary = skip_summary(seq, empty, reads.returned)
+    check_skips(seq.name, summary, max_skip_share)
     entry.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix='.tmp-'))
     try:
@@ -91,7 +165,7 @@ def _build(seq: LidarSequence, settings: dict, bev: dict, entry: Path, progress:
         np.save(tmp / 'times.npy', np.asarray(seq.times, dtype=np.float64)[kept])
         np.save(tmp / 'source_index.npy', kept)
         meta = {'name': seq.name, 'settings': settings, 'frames': int(len(kept)),
-                'scans': int(len(seq)), 'skipped_empty': empty}
+                'scans': int(len(seq)), 'skipped_empty': empty, **summary}
         (tmp / 'meta.json').write_text(json.dumps(meta, indent=2, default=str))
         if entry.exists():
             shutil.rmtree(entry)

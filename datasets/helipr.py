@@ -20,11 +20,11 @@ KAIST06 with gt='global' to keep the shared frame.
 Matching: a scan whose stem equals a ground-truth stamp takes that row (the usual case); otherwise the nearest row
 within max_dt_s inside the ground-truth span.
 
-Skip policy (counts in `.skipped`, logged at INFO):
+Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     'nonfinite_gt_rows'  ground-truth rows with a NaN/inf value are dropped;
     'empty'              zero-byte scan files are skipped;
     'outside_gt'         scans outside the ground-truth span or farther than max_dt_s from every row are dropped;
-    points with a NaN/inf value are dropped when read (running total in `.nonfinite_points`).
+    points with a NaN/inf value are dropped when read (per scan in `.dropped_nonfinite`).
 Errors (DatasetError naming the file): missing folders/files, a size that is not a multiple of 22 bytes,
 non-numeric scan names, malformed (line named) or non-increasing ground-truth rows, zero quaternions.
 """
@@ -61,7 +61,7 @@ class HeliprSequence:
         folder = Path(root) / sequence
         self.name = f"helipr/{sequence}"
         self.skipped: Counter = Counter()
-        self.nonfinite_points = 0
+        self.dropped_nonfinite: dict[int, int] = {}  # scan index -> non-finite points dropped at last read
         scan_dir, gt_path = folder / 'LiDAR' / 'Velodyne', folder / 'LiDAR_GT' / GT_FILES[gt]
         stamps_ns, self._paths, self.skipped['empty'] = stamped_files(scan_dir, RECORD.itemsize, 'nanosecond')
 
@@ -84,11 +84,16 @@ class HeliprSequence:
     def __len__(self) -> int:
         return len(self._paths)
 
+    @property
+    def nonfinite_points(self) -> int:
+        """Non-finite points dropped from the scans read so far (each scan once)."""
+        return sum(self.dropped_nonfinite.values())
+
     def points(self, i: int) -> np.ndarray:
         """(M, 4) float32 x, y, z (m, Velodyne frame: x forward, y left, z up) and intensity; non-finite dropped."""
         rec = read_records(self._paths[i], RECORD)
         pts = np.column_stack([rec['x'], rec['y'], rec['z'], rec['intensity']])
         finite = np.isfinite(pts).all(axis=1)
-        self.nonfinite_points += int((~finite).sum())
+        self.dropped_nonfinite[i] = int((~finite).sum())
         return pts[finite]
 

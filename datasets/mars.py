@@ -20,12 +20,12 @@ the boresight, y left, z up); no tag/line filtering is applied.
 Stamps: `times[i]` is header.stamp (the Livox driver sets it to `timebase`, the first point's time); the pose is
 interpolated there (linear position, Slerp rotation). Bag receive time is not used.
 
-Skip policy (counts in `.skipped`, logged at INFO):
+Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     'empty'              messages with no points;
     'duplicate_stamp'    messages repeating an earlier header stamp (the first is kept);
     'nonfinite_gt_rows'  ground-truth rows with a NaN/inf value;
     'outside_gt'         frames outside the ground-truth span, or inside a gap longer than max_gap_s;
-    points with a NaN/inf coordinate are dropped when read (running total `.nonfinite_points`).
+    points with a NaN/inf coordinate are dropped when read (per scan in `.dropped_nonfinite`).
 The stationary start-hover frames (~75 s on AMtown01, ~50 s on AMtown02) are kept: dropping or subsampling them
 by travelled distance is the stream's choice, not the loader's.
 Errors (DatasetError naming the file): missing bag or GT file, several GT candidates, a bag without /livox/lidar
@@ -59,7 +59,7 @@ class MarsSequence:
                  origin_m: np.ndarray | None = None):
         root = Path(root)
         self.name = f"mars/{sequence}"
-        self.nonfinite_points = 0
+        self.dropped_nonfinite: dict[int, int] = {}  # scan index -> non-finite points dropped at last read
         bag = root / f'{sequence}.bag'
         if not bag.is_file():
             raise DatasetError(f"{bag}: bag not found")
@@ -75,6 +75,11 @@ class MarsSequence:
     def __len__(self) -> int:
         return len(self._messages)
 
+    @property
+    def nonfinite_points(self) -> int:
+        """Non-finite points dropped from the scans read so far (each scan once)."""
+        return sum(self.dropped_nonfinite.values())
+
     def points(self, i: int) -> np.ndarray:
         """(M, 4) float32 x, y, z (m, Avia frame) and reflectivity (0-255) of frame i; non-finite points dropped."""
         k = int(self._messages[i])
@@ -85,7 +90,7 @@ class MarsSequence:
                                f"(fields: {', '.join(recs.dtype.names)})")
         pts = np.column_stack([recs['x'], recs['y'], recs['z'], recs['reflectivity']]).astype(np.float32)
         finite = np.isfinite(pts).all(axis=1)
-        self.nonfinite_points += int((~finite).sum())
+        self.dropped_nonfinite[i] = int((~finite).sum())
         return pts[finite]
 
     def close(self) -> None:

@@ -18,7 +18,7 @@ Frames: velodyne_sync points are in the robot body frame (x forward, y right, z 
 tracks. Both are flipped to z up with F = diag(1, -1, -1): points become (x, -y, -z) and poses F T F, so
 `poses[i]` maps the flipped body frame (x forward, y left, z up) into a north-west-up world.
 
-Skip policy (counts in `.skipped`, logged at INFO):
+Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     'nonfinite_gt_rows'  ground-truth rows with a NaN/inf value (the first row often is) are dropped;
     'empty'              zero-byte scan files are skipped;
     'outside_gt'         scans outside the ground-truth span, or farther than max_dt_s from the nearest row,

@@ -19,12 +19,12 @@ Its points are returned as stored and taken to be in the submap's local frame (w
 Wild-Places' README and scripts do not state this, so check once on real data that a submap's centroid lies near
 the origin rather than near its CSV position.
 
-Skip policy (counts in `.skipped`, logged at INFO):
+Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     'nonfinite_gt_rows'   CSV rows with a NaN/inf value are dropped;
     'no_pose'             clouds whose stem has no CSV row are dropped;
     'pose_without_cloud'  CSV rows without a cloud (counted only);
     'empty'               zero-byte .bin clouds are skipped;
-    points with a NaN/inf value are dropped when read (running total `.nonfinite_points`).
+    points with a NaN/inf value are dropped when read (per scan in `.dropped_nonfinite`).
 Errors (DatasetError naming the file): missing folders or CSV, a CSV without a time column or pose column, a
 malformed or non-increasing CSV line (e.g. a repeated time), a .bin size that is not a multiple of 16 bytes,
 no cloud matching any CSV time, .pcd clouds without pypcd4 installed.
@@ -64,7 +64,7 @@ class WildPlacesSequence:
         root = Path(root)
         self.name = f"wildplaces/{sequence}"
         self.skipped: Counter = Counter()
-        self.nonfinite_points = 0
+        self.dropped_nonfinite: dict[int, int] = {}  # scan index -> non-finite points dropped at last read
         candidates = [root / sequence] + ([root / FORESTS[sequence[0]] / sequence] if sequence[:1] in FORESTS else [])
         folder = next((c for c in candidates if c.is_dir()), None)
         if folder is None:
@@ -95,6 +95,11 @@ class WildPlacesSequence:
     def __len__(self) -> int:
         return len(self._paths)
 
+    @property
+    def nonfinite_points(self) -> int:
+        """Non-finite points dropped from the scans read so far (each scan once)."""
+        return sum(self.dropped_nonfinite.values())
+
     def points(self, i: int) -> np.ndarray:
         """(M, 3 or 4) float32 x, y, z (m, submap frame)[, intensity]; non-finite points dropped."""
         path = self._paths[i]
@@ -104,7 +109,7 @@ class WildPlacesSequence:
         else:
             pts = _read_pcd(path)
         finite = np.isfinite(pts).all(axis=1)
-        self.nonfinite_points += int((~finite).sum())
+        self.dropped_nonfinite[i] = int((~finite).sum())
         return pts[finite]
 
 

@@ -4,7 +4,9 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+import pytest
 
+from datasets.base import DatasetError
 from datasets.cache import load_or_build, subsample_by_distance
 from models.bev import density_image
 
@@ -42,7 +44,7 @@ def test_build_then_reuse(tmp_path):
     assert seq.reads == reads  # second call read no scan
     assert len(a) == 5  # the empty scan is skipped ...
     meta = json.loads(next(tmp_path.glob('bev/*/meta.json')).read_text())
-    assert meta['skipped_empty'] == 1  # ... and counted
+    assert meta['skipped_empty'] == 1 and meta['skipped'] == {'empty_bev': 1}  # ... and counted
     assert np.array_equal(a.images, b.images) and np.array_equal(a.positions[:, 0], [0, 1, 3, 4, 5])
     assert np.array_equal(a.images[0], density_image(seq.scans[0][:, :3], range_m=40.0, voxel_m=0.4,
                                                      pixel_m=1.25, cap=10, z_range_m=40.0))
@@ -78,3 +80,46 @@ def test_concurrent_runs_build_an_entry_once(tmp_path, monkeypatch):
         a, b = pool.map(lambda _: load_or_build(ToySequence(), {'loader': 'toy'}, BEV, tmp_path, progress=False),
                         range(2))
     assert len(builds) == 1 and np.array_equal(a.images, b.images) and len(a) == 5
+
+
+def test_every_skip_is_counted_in_meta_and_printed(tmp_path, capsys):
+    from datasets.nclt import NcltSequence
+    from tests.test_datasets_nclt import DATE, make_nclt
+    make_nclt(tmp_path / 'nclt')  # 6 scans, 3 outside the ground-truth span; a NaN ground-truth row
+    seq = NcltSequence(tmp_path / 'nclt', DATE)
+    load_or_build(seq, {'loader': 'nclt'}, BEV, tmp_path / 'cache', progress=False, max_skip_share=0.5)
+    meta = json.loads(next((tmp_path / 'cache').glob('bev/*/meta.json')).read_text())
+    assert (meta['frames'], meta['source_scans']) == (3, 6)
+    assert meta['skipped'] == {'outside_gt': 3} and meta['skipped_rows'] == {'nonfinite_gt_rows': 1}
+    assert capsys.readouterr().out == (f'BEV nclt/{DATE}: 3 frames of 6 scans; skipped 3 scans (outside_gt 3), '
+                                       'ground-truth rows nonfinite_gt_rows 1\n')
+
+
+def test_ground_truth_covering_half_the_scans_is_an_error(tmp_path):
+    from datasets.nclt import NcltSequence
+    from tests.test_datasets_nclt import DATE, make_nclt
+    make_nclt(tmp_path / 'nclt')
+    seq = NcltSequence(tmp_path / 'nclt', DATE)
+    with pytest.raises(DatasetError, match=rf'nclt/{DATE}: skipped 3 of 6 scans \(outside_gt 3\), 50 % > the 20 %'):
+        load_or_build(seq, {'loader': 'nclt'}, BEV, tmp_path / 'cache', progress=False)
+    assert not list((tmp_path / 'cache').glob('bev/*/meta.json'))  # nothing cached
+
+
+def test_nonfinite_points_are_counted_once_per_scan_and_limited(tmp_path):
+    seq = ToySequence()
+    seq.dropped_nonfinite = {}
+    points = seq.points
+
+    def points_dropping_one(i):  # like the loaders: scan i had one NaN point, dropped when read
+        seq.dropped_nonfinite[i] = 1
+        return points(i)
+
+    seq.points = points_dropping_one
+    load_or_build(seq, {'loader': 'toy'}, {**BEV, 'aggregate': 3}, tmp_path, progress=False)
+    meta = json.loads(next(tmp_path.glob('bev/*/meta.json')).read_text())
+    assert (meta['nonfinite_points'], meta['points_read']) == (6, 5 * 500 + 6)  # scans read 3 times count once
+    assert meta['skipped'] == {}  # aggregation fills the empty scan 2
+    seq.dropped_nonfinite = {i: 1000 for i in range(6)}
+    seq.points = points
+    with pytest.raises(DatasetError, match='toy/00: 6000 of 8500 points read are non-finite'):
+        load_or_build(seq, {'loader': 'toy2'}, BEV, tmp_path, progress=False)
