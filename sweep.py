@@ -7,6 +7,7 @@ incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI)
 
     python sweep.py configs/table2/*.yaml --workers 2 --preset configs/cpu.yaml
     python sweep.py configs/table3/*.yaml --slurm --slurm-partition gpu
+    python sweep.py configs/debug.yaml --seeds 2 --slurm --slurm-cluster local --slurm-gpus 0   # try it here
     python sweep.py --quick              # Table II at M = 200 + source-only, 2 seeds, configs/quick.yaml
 """
 from __future__ import annotations
@@ -133,15 +134,21 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
     return failed
 
 
-def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> None:
-    """Submit each wave as a SLURM job array (through submitit, an optional dependency imported only here),
-    each array starting after the previous one has ended."""
+def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> list[Job]:
+    """Submit each wave as a SLURM job array through submitit (an optional dependency imported only here).
+
+    Without waiting, each array starts after the previous one has ended (afterany) and nothing is reported:
+    rerun the sweep later, it skips the finished runs. With args.slurm_wait (always for --slurm-cluster local
+    or debug, submitit's executors that run the array on this machine), each wave is waited for before the next
+    is submitted, and the failed runs are returned after their logs are named.
+    """
     try:
         import submitit
     except ImportError:
         raise SweepError('--slurm needs submitit: pip install submitit (see requirements-extra.txt)') from None
-    executor = submitit.AutoExecutor(folder=folder)
-    previous = ''
+    executor = submitit.AutoExecutor(folder=folder, cluster=args.slurm_cluster)
+    wait = args.slurm_wait or args.slurm_cluster != 'slurm'
+    previous, failed = '', []
     for wave in waves(jobs):
         executor.update_parameters(
             timeout_min=args.slurm_time_min, cpus_per_task=args.slurm_cpus, gpus_per_node=args.slurm_gpus,
@@ -151,7 +158,27 @@ def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> None:
         with executor.batch():
             submitted = [executor.submit(launch, job, args.slurm_cpus) for job in wave]
         previous = submitted[0].job_id.split('_')[0]
-        print(f'submitted {len(wave)} runs as SLURM job array {previous}; logs in {folder}')
+        print(f'submitted {len(wave)} runs as {args.slurm_cluster} job array {previous}; logs in {folder}', flush=True)
+        if wait:
+            failed += report(wave, submitted)
+            previous = ''  # the wave has ended: no dependency needed
+    return failed
+
+
+def report(wave: list[Job], submitted: list) -> list[Job]:
+    """Wait for the submitit jobs of one wave; print each run's status, and for a failure its logs."""
+    failed = []
+    for job, sjob in zip(wave, submitted):
+        try:
+            code = sjob.result()  # launch's exit code; raises when the SLURM job itself failed (time limit, node)
+            status = 'ok' if code == 0 else f'FAILED (exit {code})'
+        except Exception as err:  # submitit's FailedJobError and the like: the message is in the job's log
+            status = f'FAILED ({type(err).__name__})'
+        print(f'{status:>16}  {job.run_dir}', flush=True)
+        if status != 'ok':
+            failed.append(job)
+            print(f'{"":>16}  logs: {sjob.paths.stderr}, {job.run_dir / "stderr.txt"}', flush=True)
+    return failed
 
 
 def get_args_parser() -> argparse.ArgumentParser:
@@ -180,6 +207,12 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--slurm-cpus', type=int, default=8, help='CPUs per run, also its torch threads (default: 8)')
     p.add_argument('--slurm-gpus', type=int, default=1, help='GPUs per run (default: 1; 0 for CPU nodes)')
     p.add_argument('--slurm-parallel', type=int, default=64, help='most runs at once in the array (default: 64)')
+    p.add_argument('--slurm-wait', action='store_true',
+                   help='wait for the job arrays and report the failed runs with their logs (default: submit and '
+                        'return; a later relaunch skips the finished runs)')
+    p.add_argument('--slurm-cluster', choices=('slurm', 'local', 'debug'), default='slurm',
+                   help="submitit executor: slurm, or local / debug to try the SLURM path on this machine "
+                        "(subprocesses / this process; implies --slurm-wait)")
     return p
 
 
@@ -227,10 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             threads = max(1, (os.cpu_count() or 1) // min(workers, len(wave)))
             print(f'wave {k}:\n' + '\n'.join('  ' + ' '.join(job.command(threads)[1:]) for job in wave))
         return 0
-    if args.slurm:
-        run_slurm(todo, root / '_slurm', args)
-        return 0
-    failed = run_local(todo, workers)
+    failed = run_slurm(todo, root / '_slurm', args) if args.slurm else run_local(todo, workers)
     if failed:
         print(f'{len(failed)} runs failed; see stderr.txt and log.txt in their folders', file=sys.stderr)
     return 1 if failed else 0

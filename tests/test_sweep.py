@@ -129,3 +129,25 @@ def test_quick_mode_is_table2_at_m200_with_source_only_2_seeds_quick_preset(tmp_
     assert cells == {f'{m}_m200.yaml' for m in ('finetune', 'lwf', 'ewcpp', 'agem', 'er', 'incloud', 'oclplace')} | {
         'source_only.yaml'}
     assert all(line.split()[2].endswith('configs/quick.yaml') for line in out.splitlines() if 'run_ocl.py' in line)
+
+
+def test_slurm_path_through_submitits_local_executor(tmp_path, capsys):
+    """--slurm for real: submitit's local executor runs the job arrays of the debug protocol as subprocesses."""
+    pytest.importorskip('submitit')
+    bad = tmp_path / 'bad.yaml'  # passes the config check, fails when run_ocl.py loads its checkpoint
+    bad.write_text(f'_base_: {REPO / "configs" / "debug.yaml"}\npretrain: {{checkpoint: {tmp_path / "none.pth"}}}\n')
+    args = ['configs/debug.yaml', str(bad), '--seeds', '1', '--root', str(tmp_path / 'runs'), '--name', 'sl',
+            '--slurm', '--slurm-cluster', 'local', '--slurm-gpus', '0', '--slurm-cpus', '1',
+            '--set', f'cache_dir={tmp_path / "cache"}']
+    sweep_dir = tmp_path / 'runs' / 'sl'
+    assert sweep.main(args) == 1
+    out = capsys.readouterr().out
+    assert (sweep_dir / 'debug' / 's0' / 'done').is_file() and not (sweep_dir / 'bad' / 's0' / 'done').exists()
+    assert f'ok  {sweep_dir / "debug" / "s0"}' in out and f'FAILED (exit 1)  {sweep_dir / "bad" / "s0"}' in out
+    logs = out.split('logs: ')[1].split()[0].rstrip(',')
+    assert Path(logs).parent == sweep_dir / '_slurm' and Path(logs).is_file()  # submitit's log of the job
+    assert 'none.pth' in (sweep_dir / 'bad' / 's0' / 'stderr.txt').read_text()
+    assert sweep.main(args) == 1  # resubmission: the finished run is skipped, the failed one runs again
+    out = capsys.readouterr().out
+    assert '2 runs, 1 finished (skipped), 1 to run' in out and out.count('submitted 1 runs') == 1
+    assert 'debug/s0' not in out.split('to run')[1]
