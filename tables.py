@@ -3,14 +3,16 @@
 Reads every results.json below the given folders whose run has a `done` file (DomainBed's reporting.load_records
 + collect_results) and reports mF1 (Eq. 21) and forgetting F (Eq. 22) in percent as mean ± std over seeds (std:
 sample standard deviation, ddof = 1; the paper does not say which). The best value of each column is bold
-(highest mF1, lowest F). Rows follow the paper; one table per protocol (synthetic, real) found in the runs.
+(highest mF1, lowest F) when the column has two or more rows to compare. Rows follow the paper; one table per
+protocol (synthetic, real) found in the runs. A cell of one seed shows its value alone (no ± 0.00).
 
     python tables.py runs/table2 runs/table3           # Markdown
     python tables.py runs/table2 --table 2 --latex     # booktabs LaTeX
     python tables.py runs/quick --paper                # the paper's numbers beside ours
 
-Table II takes every Table II method at every M, OCLPlace only with its three components on; Table III takes
-the OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one run per seed.
+Table II takes every Table II method at every M, OCLPlace only with its three components on, and source-only
+(the offline model, no memory) as a reference row repeated under every M and never bold; Table III takes the
+OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one run per seed.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ import numpy as np
 from utils.io import atomic_write_text
 from utils.records import TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
 
-TABLE2_METHODS = {'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
+TABLE2_METHODS = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
                   'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
 
 # The paper's numbers, typed in from its Table II and Table III: (mF1 mean, std), (F mean, std), in %.
@@ -69,6 +71,7 @@ class Table:
     label_headers: list[str]                      # headers of the leading text columns
     columns: list[Column]                         # the value columns
     rows: list[tuple[list, list[Stat | None]]]    # (label cells: str or bool mark, value cells; None = no runs)
+    references: int = 0                           # leading rows shown for reference, never bold (source-only)
 
 
 def stats(records: list[dict]) -> tuple[Stat, Stat] | None:
@@ -91,7 +94,9 @@ def paper(pair: tuple | None) -> tuple[Stat | None, Stat | None]:
 def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None:
     full = [r for r in records if r['method'] in TABLE2_METHODS and
             (r['method'] != 'oclplace' or all(switches(r)))]
-    sizes = sorted({r['memory_size'] for r in full})
+    # Source-only stores nothing, so its runs stand under every M of the other methods.
+    sizes = sorted({r['memory_size'] for r in full if r['method'] != 'source_only'}) or \
+        sorted({r['memory_size'] for r in full})
     methods = [m for m in TABLE2_METHODS if any(r['method'] == m for r in full)]
     if not methods:
         return None
@@ -103,11 +108,13 @@ def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None
     for method in methods:
         cells: list[Stat | None] = []
         for m_size in sizes:
-            ours = stats([r for r in full if r['method'] == method and r['memory_size'] == m_size]) or (None, None)
-            theirs = paper(PAPER_TABLE2[method].get(m_size))
+            ours = stats([r for r in full if r['method'] == method and
+                          (method == 'source_only' or r['memory_size'] == m_size)]) or (None, None)
+            theirs = paper(PAPER_TABLE2.get(method, {}).get(m_size))  # the paper has no source-only row
             cells += [ours[0], theirs[0], ours[1], theirs[1]] if with_paper else list(ours)
         rows.append(([TABLE2_METHODS[method]], cells))
-    return Table(f'Table II: quantitative results under the OCL protocol ({protocol})', ['Method'], columns, rows)
+    return Table(f'Table II: quantitative results under the OCL protocol ({protocol})', ['Method'], columns, rows,
+                 references=int(methods[0] == 'source_only'))
 
 
 def table3(records: list[dict], protocol: str, with_paper: bool, memory_size: int) -> Table | None:
@@ -130,17 +137,26 @@ def table3(records: list[dict], protocol: str, with_paper: bool, memory_size: in
 # ==== rendering ====
 
 def best(table: Table) -> list[float | None]:
-    """Per value column, the best mean as displayed (2 decimals), so that ties are all bold."""
+    """Per value column, the best mean as displayed (2 decimals), so that ties are all bold; None where fewer
+    than two ranked rows (not the reference rows) have a value, since a lone value is not best of anything."""
     out = []
     for k, col in enumerate(table.columns):
-        values = [round(cells[k].mean, 2) for _, cells in table.rows if cells[k] is not None]
-        out.append((max if col.better == 'max' else min)(values) if values else None)
+        values = [round(cells[k].mean, 2) for _, cells in table.rows[table.references:] if cells[k] is not None]
+        out.append((max if col.better == 'max' else min)(values) if len(values) > 1 else None)
     return out
 
 
 def seeds_note(table: Table) -> str:
+    """E.g. 'mean ± std over 5 seeds per cell; best per column in bold' or 'one seed per cell'."""
     ns = sorted({c.n for _, cells in table.rows for c in cells if c is not None and c.n})
-    return f'mean ± std over {ns[0]}{f"-{ns[-1]}" if len(ns) > 1 else ""} seeds per cell; best per column in bold'
+    if ns == [1]:
+        note = 'one seed per cell, so no std'
+    else:
+        note = f'mean ± std over {ns[0]}{f"-{ns[-1]}" if len(ns) > 1 else ""} seeds per cell'
+        note += ' (one-seed cells: value only)' if ns[0] == 1 else ''
+    if any(top is not None for top in best(table)):
+        note += '; best per column in bold'
+    return note
 
 
 def markdown(table: Table) -> str:

@@ -27,9 +27,9 @@ def test_table2_cell_is_mean_and_sample_std_over_seeds():
     # ER, M = 100: last rows [.80 .70 .90] and [.84 .72 .90] -> mF1 80 and 82 %; forgetting
     # (max(.85, .82) - .80 + .75 - .70) / 2 = 5 % and (.86 - .84 + .78 - .72) / 2 = 4 %.
     table = tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=False)
-    assert [labels[0] for labels, _ in table.rows] == ['Fine-tuning', 'ER', 'OCLPlace']  # paper order
+    assert [labels[0] for labels, _ in table.rows] == ['Source-only', 'Fine-tuning', 'ER', 'OCLPlace']  # paper order
     assert [(c.group, c.label) for c in table.columns][:2] == [('M = 100', 'mF1 (%) ↑'), ('M = 100', 'F (%) ↓')]
-    mf1, forget = table.rows[1][1][:2]
+    mf1, forget = table.rows[2][1][:2]
     assert (mf1.mean, mf1.std, mf1.n) == pytest.approx((81.0, 2 ** 0.5, 2))
     assert (forget.mean, forget.std) == pytest.approx((4.5, 0.5 ** 0.5))
 
@@ -45,7 +45,7 @@ def test_best_is_max_mf1_and_min_forgetting_with_ties():
 def test_paper_numbers_sit_beside_ours():
     table = tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=True)
     assert [c.label for c in table.columns[:4]] == ['mF1 (%) ↑', 'paper', 'F (%) ↓', 'paper']
-    er = table.rows[1][1]
+    er = table.rows[2][1]
     assert (er[1].mean, er[1].std, er[3].mean, er[3].std) == (74.91, 4.39, 5.64, 1.99)  # paper, ER, M = 100
     assert (er[5].mean, er[7].mean) == (79.38, 2.62)  # paper, ER, M = 200
 
@@ -96,3 +96,28 @@ def test_out_writes_the_printed_tables_and_a_failed_run_keeps_the_old_file(tmp_p
 def test_missing_run_folder_is_named(tmp_path):
     with pytest.raises(tables.RecordError, match=f'run folder not found: {tmp_path / "nope"}'):
         tables.main([str(tmp_path / 'nope')])
+
+
+DEMO = FIXTURES / 'demo_runs'  # what `make demo` leaves: source_only, finetune, er, oclplace; seed 0; M = 500
+
+
+def test_demo_runs_give_readme_demo_table():
+    md = tables.markdown(tables.table2(tables.load_records([DEMO]), 'synthetic', with_paper=False))
+    assert '(one seed per cell, so no std; best per column in bold)' in md and 'seeds' not in md
+    assert md.splitlines()[4:] == ['| Source-only | 30.00 | 0.00 |', '| Fine-tuning | 42.50 | 15.00 |',
+                                   '| ER | 58.33 | 6.00 |', '| OCLPlace | **59.17** | **3.00** |']
+
+
+def test_source_only_is_a_reference_row_under_every_m_and_never_bold():
+    table = tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=True)
+    source = table.rows[0][1]
+    assert table.references == 1 and [c.mean if c else None for c in source[1::2]] == [None] * 4  # no paper row
+    assert source[0].mean == source[4].mean == pytest.approx(44.33, abs=0.01)  # M = 100 and M = 200
+    assert '**0.00' not in tables.markdown(table)  # F = 0 of a model that never learns is not "best"
+
+
+def test_one_row_table_has_nothing_bold():
+    table = tables.table3(tables.load_records([DEMO]), 'synthetic', with_paper=False, memory_size=500)
+    assert len(table.rows) == 1 and tables.best(table) == [None, None]
+    assert '**' not in tables.markdown(table).split('\n', 1)[1] and 'bold' not in tables.markdown(table)
+    assert '\\mathbf' not in tables.latex(table)
