@@ -5,9 +5,12 @@
     python plots.py fig2 configs/cpu.yaml --out figures                # Fig. 2 on the synthetic aerial env
 
 fig3 and heatmaps read only results.json files of runs with `done` (the F1 matrix F1[i][j]: after step i, on
-environment j; row 0 = the offline model) and show mean ± std over seeds, in %. fig2 takes run_ocl.py's
-config arguments and draws, for a few scans of the aerial environment (the one with height BEV images), the
-density image (Eq. 3) above the height image (Eq. 4-6) of the same aggregated scans. Figures are drawn on
+environment j; row 0 = the offline model) and show mean ± std over seeds, in %; with one seed there is no
+std, so no band, error bar or '±', and every title says how many seeds. Methods carry their paper names
+(e.g. 'OCLPlace [a], M = 500'). fig2 takes run_ocl.py's config arguments and draws, for a few scans of the
+aerial environment (the one with height BEV images), the density image (Eq. 3) above the height image
+(Eq. 4-6) of the same aggregated scans, in metres around the sensor, with colour bars and the share of
+occupied pixels at the density image's maximum (density saturates with aggregation and coarse pixels). Figures are drawn on
 matplotlib's Agg canvas (matplotlib.figure.Figure, no pyplot state), so no display is needed.
 """
 from __future__ import annotations
@@ -25,7 +28,9 @@ from models.bev import density_image, height_image
 from utils.records import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
 from utils.config import ConfigError, load_config, split_args
 
-FIG3_METHODS = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'oclplace': 'OCLPlace'}
+# Display names in the paper's row order (as tables.py's; entry scripts do not import each other).
+METHOD_NAMES = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++',
+                'agem': 'A-GEM', 'er': 'ER', 'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
 
 
 class PlotError(ValueError):
@@ -70,6 +75,27 @@ def variant(rec: dict) -> str:
     return f'{name}_{tag or "-".join(f"no_{s}" for s, on in zip(SWITCHES, flags) if not on)}'
 
 
+def display_name(rec: dict) -> str:
+    """A run's method as a paper figure names it: 'Source-only', 'ER, M = 200', 'OCLPlace [a], M = 500'."""
+    name = METHOD_NAMES.get(rec['method'], rec['method'])
+    if rec['method'] == 'source_only':
+        return name
+    flags = switches(rec)
+    if rec['method'] == 'oclplace' and not all(flags):
+        tag = next((t for t, f in TABLE3_ROWS.items() if f == flags), None)
+        name += f' {tag} (Table III)' if tag else ' (' + ', '.join(f'no {s.replace("_", " ")}' for s, on in
+                                                      zip(SWITCHES, flags) if not on) + ')'
+    return f'{name}, M = {rec["memory_size"]}'
+
+
+def seeds_text(counts: list[int]) -> str:
+    """'1 seed', 'mean ± std over 3 seeds' or 'mean ± std over 1-5 seeds' for runs per curve/cell."""
+    lo, hi = min(counts), max(counts)
+    if hi == 1:
+        return '1 seed'
+    return f'mean ± std over {lo}{f"-{hi}" if hi > lo else ""} seeds'
+
+
 def mean_std(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean and sample std (ddof = 1, as tables.py; 0 for one run) over axis 0 (the seeds)."""
     std = values.std(0, ddof=1) if len(values) > 1 else np.zeros(values.shape[1:])
@@ -81,14 +107,15 @@ def mean_std(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     """Top: F1 on environment `env` after each step; bottom: final F1 on each environment (grouped bars).
 
-    Source-only, fine-tuning and OCLPlace (all components on) at memory size `memory_size` (source-only
-    stores nothing, so any of its runs counts).
+    Every method found at memory size `memory_size` (OCLPlace with all components on), in the paper's order;
+    source-only stores nothing, so any of its runs counts. The paper's Fig. 3 shows source-only, fine-tuning
+    and OCLPlace; the demo's ER is drawn too.
     """
     groups = {m: one_per_seed([r for r in records if r['method'] == m and (m == 'source_only' or (
-        r['memory_size'] == memory_size and all(switches(r))))]) for m in FIG3_METHODS}
+        r['memory_size'] == memory_size and all(switches(r))))]) for m in METHOD_NAMES}
     groups = {m: rs for m, rs in groups.items() if rs}
     if not groups:
-        raise PlotError(f'no finished {", ".join(FIG3_METHODS)} runs at M = {memory_size}')
+        raise PlotError(f'no finished {", ".join(METHOD_NAMES)} runs at M = {memory_size}')
     mats, envs = matrices([r for rs in groups.values() for r in rs])
     if not 0 <= env < len(envs):
         raise PlotError(f'--env {env} is not in [0, {len(envs) - 1}] ({", ".join(envs)})')
@@ -100,19 +127,22 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     for k, (method, runs) in enumerate(groups.items()):
         m = mats[start:start + len(runs)]  # (n_seeds, T, T)
         start += len(runs)
+        several = len(runs) > 1  # one seed has no std: no band, no error bar
         mean, std = mean_std(m[:, :, env])
-        top.plot(steps, mean, marker='o', label=FIG3_METHODS[method])
-        top.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        top.plot(steps, mean, marker='o', label=METHOD_NAMES[method])
+        if several:
+            top.fill_between(steps, mean - std, mean + std, alpha=0.2)
         mean, std = mean_std(m[:, -1])
-        bottom.bar(steps + (k - (len(groups) - 1) / 2) * width, mean, width, yerr=std, capsize=2,
-                   label=FIG3_METHODS[method])
+        bottom.bar(steps + (k - (len(groups) - 1) / 2) * width, mean, width, yerr=std if several else None,
+                   capsize=2, label=METHOD_NAMES[method])
+    seeds = seeds_text([len(rs) for rs in groups.values()])
     top.set(xticks=steps, xticklabels=envs, xlabel='after training on', ylabel=f'max F1 on {envs[env]} (%)',
-            title=f'F1 on {envs[env]} after each training step (M = {memory_size})')
+            title=f'F1 on {envs[env]} after each training step (M = {memory_size}; {seeds})')
     bottom.set(xticks=steps, xticklabels=envs, xlabel='evaluated on', ylabel='max F1 (%)',
-               title='F1 on each environment after the final step')
+               title=f'F1 on each environment after the final step ({seeds})')
     bottom.set_ylim(0, 118)  # headroom for the legend above the bars
     top.legend()
-    bottom.legend(ncols=len(groups), loc='upper center')
+    bottom.legend(ncols=min(len(groups), 4), loc='upper center')
     for ax in (top, bottom):
         ax.grid(alpha=0.3)
     return fig
@@ -128,11 +158,12 @@ def heatmap(records: list[dict], title: str) -> Figure:
     ax = fig.subplots()
     image = ax.imshow(mean, cmap='viridis', vmin=0.0, vmax=100.0)
     for i, j in np.ndindex(mean.shape):
-        ax.text(j, i, f'{mean[i, j]:.1f}\n±{std[i, j]:.1f}', ha='center', va='center', fontsize=7,
-                color='white' if mean[i, j] < 60 else 'black')
+        text = f'{mean[i, j]:.1f}\n±{std[i, j]:.1f}' if len(records) > 1 else f'{mean[i, j]:.1f}'
+        ax.text(j, i, text, ha='center', va='center', fontsize=7, color='white' if mean[i, j] < 60 else 'black')
     ax.set(xticks=range(len(envs)), xticklabels=envs, yticks=range(len(envs)), yticklabels=envs,
-           xlabel='evaluated on', ylabel='after training on', title=f'{title}: max F1 (%), {len(records)} seeds')
-    fig.colorbar(image, ax=ax, shrink=0.8)
+           xlabel='evaluated on', ylabel='after training on',
+           title=f'{title}: max F1 (%), {seeds_text([len(records)])}')
+    fig.colorbar(image, ax=ax, shrink=0.8, label='max F1 (%)')
     return fig
 
 
@@ -161,16 +192,39 @@ def bev_pairs(seq, indices: list[int], bev: dict) -> tuple[np.ndarray, np.ndarra
     return np.stack(density), np.stack(height)
 
 
-def fig2(density: np.ndarray, height: np.ndarray, indices: list[int], name: str) -> Figure:
-    """Top row: density BEV images; bottom row: height BEV images of the same scans (paper Fig. 2)."""
-    fig = Figure(figsize=(2.2 * len(indices), 4.6), layout='constrained')
+def fig2(density: np.ndarray, height: np.ndarray, indices: list[int], name: str, bev: dict) -> Figure:
+    """Top row: density BEV images; bottom row: height BEV images of the same scans (paper Fig. 2).
+
+    Images are drawn in metres around the sensor (up = x forward, left = y left, as models.bev lays them out),
+    in their 0-1 image scale (uint8 / 255): density = capped point count / the image's largest, height = mean
+    height above the lowest centroid / min(tallest, height_clip_m) (Eq. 6). Each density panel says how many
+    occupied pixels sit at that largest count.
+    """
+    r = bev['range_m']
+    extent = (r, -r, -r, r)  # (left, right, bottom, top) in m: column = -y, row = -x
+    fig = Figure(figsize=(2.4 * len(indices) + 1.2, 5.2), layout='constrained')
     axes = fig.subplots(2, len(indices), squeeze=False)
-    for k, i in enumerate(indices):
-        for row, (images, kind) in enumerate(((density, 'density'), (height, 'height'))):
+    rows = ((density, 'density', 'magma', f'point count / image max\n(count capped at {bev["density_cap"]})'),
+            (height, 'height', 'viridis', f'height / h_max\n(h_max <= {bev["height_clip_m"]:g} m)'))
+    for row, (images, kind, cmap, scale) in enumerate(rows):
+        for k, i in enumerate(indices):
             ax = axes[row, k]
-            ax.imshow(images[k], cmap='gray', vmin=0, vmax=255)
-            ax.set(xticks=[], yticks=[], title=f'{kind}, scan {i}')
-    fig.suptitle(f'Density-based (top) vs height-based (bottom) BEV images, {name}')
+            image = ax.imshow(images[k] / 255.0, cmap=cmap, vmin=0.0, vmax=1.0, extent=extent)
+            title = f'{kind}, scan {i}'
+            if kind == 'density':
+                occupied = images[k] > 0
+                full = np.count_nonzero(images[k] == 255) / max(1, np.count_nonzero(occupied))
+                title += f'\n{100 * full:.0f} % of occupied pixels at max'
+            ax.set_title(title, fontsize=9)
+            ax.tick_params(labelsize=7)
+            if k == 0:
+                ax.set_ylabel('x, forward (m)', fontsize=8)
+            if row == 1:
+                ax.set_xlabel('y, left (m)', fontsize=8)
+        bar = fig.colorbar(image, ax=axes[row, :].tolist(), shrink=0.9)
+        bar.set_label(scale, fontsize=8)
+    fig.suptitle(f'Density-based (top, Eq. 3) vs height-based (bottom, Eq. 4-6) BEV images of {name}, '
+                 f'{bev["aggregate"]} scans aggregated, {bev["pixel_m"]:g} m pixels')
     return fig
 
 
@@ -206,7 +260,8 @@ def main(argv: list[str] | None = None) -> int:
         # Evenly spaced scans, starting where a full aggregation window exists.
         indices = np.linspace(min(bev['aggregate'] - 1, len(seq) - 1), len(seq) - 1, args.frames).round()
         indices = [int(i) for i in indices]
-        written += save(fig2(*bev_pairs(seq, indices, bev), indices, seq.name), args.out, f'fig2_{cfg["protocol"]}')
+        written += save(fig2(*bev_pairs(seq, indices, bev), indices, seq.name, bev), args.out,
+                        f'fig2_{cfg["protocol"]}')
     else:
         records = load_records(existing(args.roots))
         if not records:
@@ -224,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             for key in sorted({variant(r) for r in records}):
                 runs = one_per_seed([r for r in records if variant(r) == key])
-                written += save(heatmap(runs, key), args.out, f'heatmap_{protocol}_{key}')
+                written += save(heatmap(runs, display_name(runs[0])), args.out, f'heatmap_{protocol}_{key}')
     print('\n'.join(map(str, written)))
     return 0
 

@@ -13,15 +13,16 @@ RUNS = Path(__file__).parent / 'fixtures' / 'runs'
 def test_fig3_has_one_line_band_and_bar_group_per_method():
     fig = plots.fig3(load_records([RUNS]), memory_size=100)
     top, bottom = fig.axes
-    assert [line.get_label() for line in top.get_lines()] == ['Source-only', 'Fine-tuning', 'OCLPlace']
-    assert [t.get_text() for t in top.get_legend().get_texts()] == ['Source-only', 'Fine-tuning', 'OCLPlace']
+    methods = ['Source-only', 'Fine-tuning', 'ER', 'OCLPlace']  # every method found, in the paper's order
+    assert [line.get_label() for line in top.get_lines()] == methods
+    assert [t.get_text() for t in top.get_legend().get_texts()] == methods
     # Fine-tuning on env 0: seeds [.80 .60 .50] and [.82 .66 .56] -> mean per step, in %.
     np.testing.assert_allclose(top.get_lines()[1].get_ydata(), [81.0, 63.0, 53.0])
-    assert len(top.collections) == 3  # the mean ± std bands
+    assert len(top.collections) == 4  # the mean ± std bands
     bars = [p.get_height() for p in bottom.patches]
-    assert len(bars) == 9  # 3 methods x 3 environments
+    assert len(bars) == 12  # 4 methods x 3 environments
     # OCLPlace final rows [.79 .79 .88] and [.80 .80 .90].
-    np.testing.assert_allclose(bars[6:], [79.5, 79.5, 89.0])
+    np.testing.assert_allclose(bars[9:], [79.5, 79.5, 89.0])
     assert [t.get_text() for t in bottom.get_xticklabels()] == ['roads', 'campus', 'city']
 
 
@@ -32,7 +33,7 @@ def test_fig3_without_runs_at_that_memory_size_keeps_source_only():
 
 def test_heatmap_shows_the_mean_matrix():
     runs = [r for r in load_records([RUNS]) if plots.variant(r) == 'er_m100']
-    image = plots.heatmap(runs, 'er_m100').axes[0].get_images()[0]
+    image = plots.heatmap(runs, 'ER, M = 100').axes[0].get_images()[0]
     np.testing.assert_allclose(image.get_array()[0], [85.5, 41.0, 30.5])  # first rows .85 .40 .30 / .86 .42 .31
 
 
@@ -81,10 +82,17 @@ def test_fig2_images_density_over_height_of_the_same_scans():
     assert height[0, 20, 20] == 255 and height[0, 20, 35] == 0
     # Density cannot tell the block from the ground: both are one flat layer of points.
     assert density[0, 20, 20] == density[0, 20, 35] > 0
-    fig = plots.fig2(density, height, [1, 2], 'tiny')
-    titles = [ax.get_title() for ax in fig.axes]
-    assert titles == ['density, scan 1', 'density, scan 2', 'height, scan 1', 'height, scan 2']
-    np.testing.assert_array_equal(fig.axes[3].get_images()[0].get_array(), height[1])
+    fig = plots.fig2(density, height, [1, 2], 'tiny', bev)
+    panels, bars = fig.axes[:4], fig.axes[4:]
+    assert [ax.get_title().split('\n')[0] for ax in panels] == ['density, scan 1', 'density, scan 2',
+                                                                 'height, scan 1', 'height, scan 2']
+    np.testing.assert_array_equal(panels[3].get_images()[0].get_array(), height[1] / 255.0)
+    # A paper figure's labels: metres around the sensor, a labelled colour bar per row, the saturation said.
+    assert panels[0].get_images()[0].get_extent() == [20.0, -20.0, -20.0, 20.0]
+    assert panels[2].get_ylabel() == 'x, forward (m)' and panels[3].get_xlabel() == 'y, left (m)'
+    assert [b.get_ylabel() for b in bars] == ['point count / image max\n(count capped at 10)',
+                                              'height / h_max\n(h_max <= 20 m)']
+    assert panels[0].get_title().endswith('% of occupied pixels at max')
 
 
 def test_fig2_on_the_synthetic_world(tmp_path):
@@ -104,3 +112,31 @@ def test_missing_or_empty_run_folder_is_named(tmp_path, figure):
         plots.main([figure, str(tmp_path / 'nope'), '--out', str(tmp_path)])
     with pytest.raises(plots.PlotError, match=f'no finished runs .* under {tmp_path}'):
         plots.main([figure, str(tmp_path), '--out', str(tmp_path / 'figures')])
+
+
+DEMO = Path(__file__).parent / 'fixtures' / 'demo_runs'  # make demo: 4 methods, seed 0, M = 500
+
+
+def test_fig3_of_the_demo_draws_all_four_methods_without_zero_width_errors():
+    top, bottom = plots.fig3(load_records([DEMO]), memory_size=500).axes
+    assert [line.get_label() for line in top.get_lines()] == ['Source-only', 'Fine-tuning', 'ER', 'OCLPlace']
+    assert len(top.collections) == 0  # no std band from one seed
+    assert all(c.errorbar is None for c in bottom.containers) and len(bottom.patches) == 4 * 6
+    assert top.get_title().endswith('(M = 500; 1 seed)') and bottom.get_title().endswith('(1 seed)')
+
+
+def test_heatmap_names_method_and_seeds_and_labels_its_colour_bar():
+    runs = load_records([DEMO / 'oclplace'])
+    fig = plots.heatmap(runs, plots.display_name(runs[0]))
+    ax, bar = fig.axes
+    assert ax.get_title() == 'OCLPlace, M = 500: max F1 (%), 1 seed' and bar.get_ylabel() == 'max F1 (%)'
+    assert not any('±' in t.get_text() for t in ax.texts)
+    two = [r for r in load_records([RUNS]) if plots.variant(r) == 'er_m100']
+    assert plots.heatmap(two, 'x').axes[0].get_title() == 'x: max F1 (%), mean ± std over 2 seeds'
+
+
+def test_display_names_are_the_papers():
+    names = sorted({plots.display_name(r) for r in load_records([RUNS])})
+    assert names == ['ER, M = 100', 'ER, M = 200', 'Fine-tuning, M = 100', 'Fine-tuning, M = 200',
+                     'OCLPlace [a] (Table III), M = 500',
+                     'OCLPlace, M = 100', 'OCLPlace, M = 200', 'OCLPlace, M = 500', 'Source-only']
