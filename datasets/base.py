@@ -22,7 +22,7 @@ import numpy as np
 
 
 # Skip reasons in a loader's `.skipped` counter that count ground-truth rows, not scans (datasets/cache.py).
-ROW_REASONS = ('nonfinite_gt_rows', 'pose_without_cloud')
+ROW_REASONS = ('nonfinite_gt_rows', 'pose_without_cloud', 'rtk_no_fix')
 
 
 class DatasetError(ValueError):

@@ -7,9 +7,25 @@ i, 10)`, which moves frames i-9..i into frame i with these poses. Format facts a
 
 Layout, as distributed::
 
-    <root>/<sequence>.bag                   ROS1 bag with /livox/lidar (livox_ros_driver/CustomMsg, 10 Hz)
-    <root>/ground_truth/gt/<sequence>*.txt  TUM ground truth `t x y z qx qy qz qw`, '#' comments allowed;
-                                            the stem may carry a suffix (e.g. 'gt'), matched case-insensitively
+    <root>/<sequence>.bag                   ROS1 bag with /livox/lidar (livox_ros_driver/CustomMsg, 10 Hz),
+                                            /dji_osdk_ros/rtk_position (sensor_msgs/NavSatFix, 5 Hz) and
+                                            /dji_osdk_ros/attitude (geometry_msgs/QuaternionStamped, 100 Hz)
+    <root>/ground_truth/gt/<sequence>*.txt  optional: a TUM trajectory `t x y z qx qy qz qw` made by hand,
+                                            '#' comments allowed; the stem may carry a suffix (e.g. 'gt'),
+                                            matched case-insensitively
+
+Ground truth (`ground_truth=`): the dataset's maintainers give the RTK position topic as its ground truth,
+translation only (hku-mars/FAST-LIVO2 issue #179), with a time offset to the LiDAR clock that users compensate
+by hand. 'rtk' reads it natively: each fix (latitude, longitude, altitude; fixes with status NO_FIX or a
+NaN dropped as ground-truth rows 'rtk_no_fix') becomes east-north-up metres in the tangent plane at the first
+kept fix (`datasets.poses.geodetic_to_enu`, exact WGS-84), interpolated linearly at each LiDAR stamp +
+`time_offset_s` (s, so that RTK clock = LiDAR header stamp + time_offset_s; 0 when the clocks agree). The
+aggregation over 10 frames also needs orientation, which the RTK fix lacks; it comes from the flight
+controller's attitude topic (body FLU -> ground ENU, the DJI Onboard SDK convention), Slerp-interpolated at the
+same shifted stamps, times `lidar_in_body` (4, 4), the Avia's mounting in the body frame (default identity;
+the dataset publishes no LiDAR-to-body extrinsic, so set it when known). The position is the RTK antenna's;
+its lever arm to the LiDAR (well under a metre) is ignored, far below the 10 m revisit radius. 'tum' reads the
+TUM file above (its poses taken as the LiDAR's); 'auto' (default) takes the TUM file when one exists, else RTK.
 
 Points: CustomMsg points are 19-byte packed CustomPoint records (uint32 offset_time, float32 x y z, uint8
 reflectivity, tag, line). Their layout, and the offset of the points array behind the variable-length header, are
@@ -23,13 +39,17 @@ interpolated there (linear position, Slerp rotation). Bag receive time is not us
 Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     'empty'              messages with no points;
     'duplicate_stamp'    messages repeating an earlier header stamp (the first is kept);
-    'nonfinite_gt_rows'  ground-truth rows with a NaN/inf value;
-    'outside_gt'         frames outside the ground-truth span, or inside a gap longer than max_gap_s;
+    'nonfinite_gt_rows'  ground-truth rows with a NaN/inf value (TUM);
+    'rtk_no_fix'         RTK fixes with NO_FIX status or a NaN coordinate, attitude messages with a NaN or zero
+                         quaternion (RTK);
+    'outside_gt'         frames outside the ground-truth span (RTK: of both topics, after the time offset),
+                         or inside a gap longer than max_gap_s;
     points with a NaN/inf coordinate are dropped when read (per scan in `.dropped_nonfinite`).
 The stationary start-hover frames (~75 s on AMtown01, ~50 s on AMtown02) are kept: dropping or subsampling them
 by travelled distance is the stream's choice, not the loader's.
-Errors (DatasetError naming the file): missing bag or GT file, several GT candidates, a bag without /livox/lidar
-or with another message type, a points array longer than the message, malformed GT lines.
+Errors (DatasetError naming the file): missing bag, no TUM file and no RTK topic, several GT candidates, a bag
+without /livox/lidar (or the RTK / attitude topic) or with another message type, a points array longer than
+the message, malformed GT lines.
 """
 from __future__ import annotations
 
@@ -39,36 +59,58 @@ from pathlib import Path
 
 import numpy as np
 
+from scipy.spatial.transform import Rotation
+
 from datasets.base import DatasetError
+from datasets.poses import geodetic_to_enu, interpolate_poses, shift_origin
 from datasets.rosbags_io import BagTopic, match_tum_ground_truth
 
 log = logging.getLogger(__name__)
 
 CUSTOM_MSG = 'livox_ros_driver/msg/CustomMsg'
+NAV_SAT_FIX = 'sensor_msgs/msg/NavSatFix'
+QUATERNION_STAMPED = 'geometry_msgs/msg/QuaternionStamped'
+RTK_TOPIC = '/dji_osdk_ros/rtk_position'
+ATTITUDE_TOPIC = '/dji_osdk_ros/attitude'
 
 
 class MarsSequence:
     """One MARS-LVIG sequence: /livox/lidar frames with ground-truth poses interpolated at header stamps.
 
     root: dataset folder (layout in the module docstring); sequence: e.g. 'AMtown02'; topic: the Avia topic;
-    max_gap_s: largest ground-truth gap to interpolate across; origin_m: optional (3,) world origin in metres
-    subtracted from every position.
+    ground_truth: 'auto', 'rtk' or 'tum' (module docstring); time_offset_s: RTK/attitude clock minus LiDAR
+    clock, s (RTK only); lidar_in_body: (4, 4) LiDAR -> body FLU (RTK only, default identity); rtk_topic,
+    attitude_topic: their topics; max_gap_s: largest ground-truth gap to interpolate across; origin_m: optional
+    (3,) world origin in metres subtracted from every position.
     """
 
-    def __init__(self, root: str | Path, sequence: str, *, topic: str = '/livox/lidar', max_gap_s: float = 0.5,
-                 origin_m: np.ndarray | None = None):
+    def __init__(self, root: str | Path, sequence: str, *, topic: str = '/livox/lidar', ground_truth: str = 'auto',
+                 time_offset_s: float = 0.0, lidar_in_body: np.ndarray | None = None, rtk_topic: str = RTK_TOPIC,
+                 attitude_topic: str = ATTITUDE_TOPIC, max_gap_s: float = 0.5, origin_m: np.ndarray | None = None):
+        if ground_truth not in ('auto', 'rtk', 'tum'):
+            raise DatasetError(f"ground_truth={ground_truth!r}: expected 'auto', 'rtk' or 'tum'")
         root = Path(root)
         self.name = f"mars/{sequence}"
         self.dropped_nonfinite: dict[int, int] = {}  # scan index -> non-finite points dropped at last read
         bag = root / f'{sequence}.bag'
         if not bag.is_file():
             raise DatasetError(f"{bag}: bag not found")
-        gt_path = _ground_truth(root / 'ground_truth' / 'gt', sequence)
+        gt_folder = root / 'ground_truth' / 'gt'
+        if ground_truth == 'auto':
+            ground_truth = 'tum' if _ground_truth_files(gt_folder, sequence) else 'rtk'
+        gt_path = _ground_truth(gt_folder, sequence) if ground_truth == 'tum' else None
+        self.ground_truth = ground_truth
         self._topic = BagTopic([bag], topic, CUSTOM_MSG, size_fields=('points',))
         self.skipped: Counter = Counter(self._topic.skipped)
 
-        self._messages, self.times, self.poses, skipped = match_tum_ground_truth(
-            self._topic, gt_path, max_gap_s, origin_m, 'frame')  # _messages: index into the topic's messages
+        if gt_path is not None:
+            self._messages, self.times, self.poses, skipped = match_tum_ground_truth(
+                self._topic, gt_path, max_gap_s, origin_m, 'frame')  # _messages: index into the topic's messages
+        else:
+            self._messages, self.times, self.poses, skipped = _match_rtk(
+                self._topic, bag, rtk_topic, attitude_topic, time_offset_s,
+                np.eye(4) if lidar_in_body is None else np.asarray(lidar_in_body, np.float64), max_gap_s, origin_m,
+                f"{gt_folder}/{sequence}*.txt")
         self.skipped.update(skipped)
         log.info("%s: %d frames, skipped %s", self.name, len(self), dict(self.skipped))
 
@@ -98,12 +140,61 @@ class MarsSequence:
         self._topic.close()
 
 
+def _ground_truth_files(folder: Path, sequence: str) -> list[Path]:
+    """The .txt files in `folder` whose name starts with `sequence` (case-insensitive); [] without the folder."""
+    return sorted(p for p in folder.glob('*.txt') if p.name.lower().startswith(sequence.lower()))
+
+
 def _ground_truth(folder: Path, sequence: str) -> Path:
     """The one TUM file in `folder` whose name starts with `sequence` (case-insensitive) and ends in .txt."""
     if not folder.is_dir():
         raise DatasetError(f"{folder}: ground-truth folder not found")
-    found = sorted(p for p in folder.glob('*.txt') if p.name.lower().startswith(sequence.lower()))
+    found = _ground_truth_files(folder, sequence)
     if len(found) != 1:
         what = 'no file' if not found else f"several files ({', '.join(p.name for p in found)})"
         raise DatasetError(f"{folder}: {what} matching {sequence}*.txt")
     return found[0]
+
+
+def _read_topic(bag: Path, topic: str, msgtype: str, missing: str) -> tuple[np.ndarray, list]:
+    """Header stamps (K,) int64 ns and decoded messages of a small topic; `missing` is added when it is absent."""
+    try:
+        reader = BagTopic([bag], topic, msgtype, size_fields=())
+    except DatasetError as err:
+        raise DatasetError(f"{err}{missing if 'topic not in bag' in str(err) else ''}") from None
+    try:
+        return reader.stamps_ns, [reader.deserialize(reader.raw(k)) for k in range(len(reader))]
+    finally:
+        reader.close()
+
+
+def _match_rtk(lidar: BagTopic, bag: Path, rtk_topic: str, attitude_topic: str, time_offset_s: float,
+               lidar_in_body: np.ndarray, max_gap_s: float, origin_m, tum_pattern: str):
+    """LiDAR header stamps matched to the bag's RTK fixes and attitude (module docstring), like
+    match_tum_ground_truth: (kept message indices, times (N,) s on the LiDAR clock, poses (N, 4, 4), skips)."""
+    hint = f" (and no TUM ground truth {tum_pattern})"
+    rtk_ns, fixes = _read_topic(bag, rtk_topic, NAV_SAT_FIX, hint)
+    geo = np.array([[f.latitude, f.longitude, f.altitude] for f in fixes], dtype=np.float64).reshape(-1, 3)
+    fixed = np.array([f.status.status >= 0 for f in fixes], dtype=bool) & np.isfinite(geo).all(axis=1)
+    att_ns, attitudes = _read_topic(bag, attitude_topic, QUATERNION_STAMPED, '')
+    quat = np.array([[a.quaternion.x, a.quaternion.y, a.quaternion.z, a.quaternion.w] for a in attitudes],
+                    dtype=np.float64).reshape(-1, 4)
+    valid = np.isfinite(quat).all(axis=1) & (np.linalg.norm(quat, axis=1) > 1e-9)
+    if fixed.sum() < 2 or valid.sum() < 2:
+        topic = rtk_topic if fixed.sum() < 2 else attitude_topic
+        raise DatasetError(f"{bag} [{topic}]: fewer than 2 usable messages (RTK fix / non-zero quaternion)")
+    rtk_s, geo = rtk_ns[fixed] * 1e-9, geo[fixed]
+    enu = geodetic_to_enu(geo[:, 0], geo[:, 1], geo[:, 2], tuple(geo[0]))  # metres from the first fix
+    att_s, body = att_ns[valid] * 1e-9, Rotation.from_quat(quat[valid])
+    stamps_s = lidar.stamps_ns * 1e-9
+    query = stamps_s + time_offset_s  # on the RTK / attitude clock
+    keep, position_poses = interpolate_poses(query, rtk_s, enu, Rotation.identity(len(rtk_s)), max_gap_s)
+    keep_att, attitude_poses = interpolate_poses(query, att_s, np.zeros((len(att_s), 3)), body, max_gap_s)
+    both = keep & keep_att
+    if not both.any():
+        raise DatasetError(f"{lidar.where}: no frame lies within the RTK and attitude spans of {bag} "
+                           f"(time_offset_s = {time_offset_s} s: RTK clock - LiDAR clock)")
+    poses = attitude_poses[both[keep_att]] @ lidar_in_body  # world ENU <- body <- LiDAR
+    poses[:, :3, 3] = position_poses[both[keep], :3, 3]
+    skipped = {'rtk_no_fix': int((~fixed).sum() + (~valid).sum()), 'outside_gt': int((~both).sum())}
+    return np.flatnonzero(both), stamps_s[both], shift_origin(poses, origin_m), skipped

@@ -14,6 +14,7 @@ its native pose file into `(N, 4, 4)` float64 world <- sensor matrices and match
     match_nearest       nearest ground-truth row per scan, inside the span and within max_dt
     interpolate_poses   linear position + Slerp rotation at each scan stamp, inside the span, across gaps <= max_gap_s
     shift_origin        subtract a world origin in float64 (UTM-sized coordinates, ~1e5-1e6 m)
+    geodetic_to_enu     WGS-84 latitude/longitude/altitude -> local east-north-up metres (MARS-LVIG RTK)
 
 Everything stays float64: a float32 cast of a UTM easting (~4e5 m) would quantise it to ~3 cm, so callers that
 need float32 positions must shift the origin first (and use the same origin for every sequence of a dataset).
@@ -227,3 +228,28 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray, Rotation, int]:
     rows = clean_rows(path, table[:, 0], table[:, 1:], quat_cols=slice(3, 7))
     kept = table[rows]
     return kept[:, 0], kept[:, 1:4], Rotation.from_quat(kept[:, 4:8]), len(table) - len(rows)
+
+
+WGS84_A_M = 6378137.0                  # semi-major axis
+WGS84_E2 = 6.69437999014e-3            # first eccentricity squared
+
+
+def _ecef(lat_deg: np.ndarray, lon_deg: np.ndarray, alt_m: np.ndarray) -> np.ndarray:
+    """(N, 3) Earth-centred Earth-fixed metres of WGS-84 geodetic coordinates."""
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+    n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)  # prime vertical radius of curvature
+    return np.column_stack([(n + alt_m) * np.cos(lat) * np.cos(lon), (n + alt_m) * np.cos(lat) * np.sin(lon),
+                            (n * (1.0 - WGS84_E2) + alt_m) * np.sin(lat)])
+
+
+def geodetic_to_enu(lat_deg: np.ndarray, lon_deg: np.ndarray, alt_m: np.ndarray,
+                    origin: tuple[float, float, float]) -> np.ndarray:
+    """(N, 3) float64 east, north, up metres of WGS-84 fixes in the tangent plane at origin (lat deg, lon deg,
+    alt m); exact (through ECEF), so it stays metric over a whole flight, unlike a flat lat/lon scaling."""
+    lat0, lon0 = np.radians(origin[0]), np.radians(origin[1])
+    d = _ecef(np.asarray(lat_deg), np.asarray(lon_deg), np.asarray(alt_m)) - _ecef(
+        np.array([origin[0]]), np.array([origin[1]]), np.array([origin[2]]))
+    east = np.array([-np.sin(lon0), np.cos(lon0), 0.0])
+    north = np.array([-np.sin(lat0) * np.cos(lon0), -np.sin(lat0) * np.sin(lon0), np.cos(lat0)])
+    up = np.array([np.cos(lat0) * np.cos(lon0), np.cos(lat0) * np.sin(lon0), np.sin(lat0)])
+    return d @ np.stack([east, north, up]).T

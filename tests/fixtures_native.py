@@ -159,3 +159,38 @@ def write_bag(path: Path, topic: str, msgtype: str, messages: list[tuple[int, An
             raw = msg if isinstance(msg, bytes) else typestore.serialize_ros1(msg, msgtype)
             writer.write(conn, bag_ns, raw)
     return path
+
+
+def navsatfix(typestore: Any, stamp_ns: int, lat_deg: float, lon_deg: float, alt_m: float, status: int = 0) -> Any:
+    """A sensor_msgs/NavSatFix as DJI's /dji_osdk_ros/rtk_position publishes it (status -1 = NO_FIX)."""
+    types = typestore.types
+    return types['sensor_msgs/msg/NavSatFix'](
+        header=_header(typestore, stamp_ns, 'gps'),
+        status=types['sensor_msgs/msg/NavSatStatus'](status=status, service=1),
+        latitude=lat_deg, longitude=lon_deg, altitude=alt_m, position_covariance=np.zeros(9),
+        position_covariance_type=0)
+
+
+def quaternion_stamped(typestore: Any, stamp_ns: int, quat_xyzw) -> Any:
+    """A geometry_msgs/QuaternionStamped as DJI's /dji_osdk_ros/attitude publishes it (body FLU -> ENU)."""
+    types = typestore.types
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    return types['geometry_msgs/msg/QuaternionStamped'](
+        header=_header(typestore, stamp_ns, 'body_FLU'),
+        quaternion=types['geometry_msgs/msg/Quaternion'](x=x, y=y, z=z, w=w))
+
+
+def write_bag_topics(path: Path, topics: dict[str, tuple[str, list[tuple[int, Any]]]], livox: bool = False) -> Path:
+    """A ROS1 bag with several topics: {topic: (msgtype, [(bag time ns, message object)])}, written in time order."""
+    from rosbags.rosbag1 import Writer
+
+    typestore = noetic_typestore(livox)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with Writer(path) as writer:
+        conns = {topic: writer.add_connection(topic, msgtype, typestore=typestore)
+                 for topic, (msgtype, _) in topics.items()}
+        rows = sorted(((ns, topic, k) for topic, (_, msgs) in topics.items() for k, (ns, _) in enumerate(msgs)))
+        for ns, topic, k in rows:
+            msgtype, msgs = topics[topic]
+            writer.write(conns[topic], ns, typestore.serialize_ros1(msgs[k][1], msgtype))
+    return path

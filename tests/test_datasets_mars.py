@@ -7,7 +7,8 @@ import pytest
 
 from datasets.base import DatasetError, aggregate
 from datasets.mars import MarsSequence
-from tests.fixtures_native import LIVOX_POINT, custom_msg, noetic_typestore, pointcloud2, records, write_bag, write_tum
+from tests.fixtures_native import (LIVOX_POINT, custom_msg, navsatfix, noetic_typestore, pointcloud2, quaternion_stamped,
+                                   records, write_bag, write_bag_topics, write_tum)
 
 SEQ = 'AMtown02'
 T0_NS = 1_690_000_000_000_000_000
@@ -102,7 +103,8 @@ def test_empty_frame_and_nonfinite_points(tmp_path):
 
 @pytest.mark.parametrize('case, message', [
     ('no_bag', 'AMtown02.bag: bag not found'),
-    ('no_gt_dir', 'ground_truth/gt: ground-truth folder not found'),
+    ('no_gt_dir', r'rtk_position\]: topic not in bag \(topics: /livox/imu, /livox/lidar\) \(and no TUM ground '
+                  r'truth .*ground_truth/gt/AMtown02\*.txt\)'),
     ('two_gt', r'several files \(AMtown02_old.txt, AMtown02gt.txt\)'),
     ('no_topic', r'\[/livox/lidar\]: topic not in bag \(topics: /livox/imu, /livox/points\)'),
     ('wrong_type', 'message type sensor_msgs/msg/PointCloud2, expected livox_ros_driver/msg/CustomMsg'),
@@ -140,3 +142,90 @@ def test_bad_input_names_the_file(tmp_path, case, message):
     with pytest.raises(DatasetError, match=message) as err:
         MarsSequence(tmp_path, SEQ).points(0)
     assert '\n' not in str(err.value)
+
+
+# ==== ground truth from the bag's RTK fixes and attitude (no TUM file) ====
+
+RTK_OFFSET_S = 18.0  # RTK clock - LiDAR clock, s (e.g. a GPS-UTC leap-second offset)
+LAT0, LON0, ALT0 = 22.5, 113.9, 100.0
+WGS84_A, WGS84_E2 = 6378137.0, 6.69437999014e-3
+
+
+def north_to_lat(north_m):
+    """Latitude (deg) `north_m` metres north of LAT0 along the meridian (meridian radius of curvature; < 1 mm
+    off over these few metres)."""
+    s2 = np.sin(np.radians(LAT0)) ** 2
+    meridian = WGS84_A * (1 - WGS84_E2) / (1 - WGS84_E2 * s2) ** 1.5
+    return LAT0 + np.degrees(np.asarray(north_m) / meridian)
+
+
+def make_rtk_bag(root: Path, rtk=True, attitude=True):
+    """LiDAR frames k = 0..3 at T0 + 100 ms k (LiDAR clock); 5 Hz RTK fixes on a clock RTK_OFFSET_S ahead, flying
+    north at 10 m/s from LAT0/LON0 (frame k is then k m north), with one NO_FIX fix at a wrong place; 50 Hz
+    attitude with yaw +90 deg (body x = north)."""
+    ts = noetic_typestore(livox=True)
+    lidar = [(T0_NS + 100_000_000 * k + BAG_DELAY_NS, custom_msg(ts, T0_NS + 100_000_000 * k, frame_records(k)))
+             for k in range(4)]
+    topics = {'/livox/lidar': (CUSTOM_MSG, lidar)}
+    start = T0_NS + int(RTK_OFFSET_S * 1e9)
+    if rtk:
+        fixes = []
+        for j, dt in enumerate(np.arange(-0.2, 0.61, 0.2)):
+            stamp = start + int(round(dt * 1e9))
+            fix = navsatfix(ts, stamp, north_to_lat(10 * dt), LON0, ALT0) if j != 2 else \
+                navsatfix(ts, stamp, LAT0 + 1.0, LON0, ALT0, status=-1)  # NO_FIX: must be dropped
+            fixes.append((stamp, fix))
+        topics['/dji_osdk_ros/rtk_position'] = ('sensor_msgs/msg/NavSatFix', fixes)
+    if attitude:
+        stamps = [start + int(round(dt * 1e9)) for dt in np.arange(-0.2, 0.61, 0.02)]
+        topics['/dji_osdk_ros/attitude'] = ('geometry_msgs/msg/QuaternionStamped',
+                                            [(t, quaternion_stamped(ts, t, YAW90)) for t in stamps])
+    write_bag_topics(root / f'{SEQ}.bag', topics, livox=True)
+    return root
+
+
+def test_rtk_ground_truth_in_local_metres_with_time_offset_and_attitude(tmp_path):
+    pytest.importorskip('rosbags')
+    make_rtk_bag(tmp_path)
+    tilt = np.eye(4)
+    tilt[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # LiDAR x (boresight) along body -z: looking down
+    seq = MarsSequence(tmp_path, SEQ, time_offset_s=RTK_OFFSET_S, lidar_in_body=tilt)
+    assert seq.ground_truth == 'rtk' and len(seq) == 4
+    np.testing.assert_allclose(seq.times, T0_NS * 1e-9 + 0.1 * np.arange(4), atol=1e-6)  # the LiDAR clock
+    # East-north-up metres from the first kept fix (2 m south of frame 0): frame k is k m north of frame 0.
+    np.testing.assert_allclose(seq.poses[:, :3, 3] - seq.poses[0, :3, 3], [[0, k, 0] for k in range(4)], atol=2e-3)
+    np.testing.assert_allclose(seq.poses[0, :3, 3], [0, 2, 0], atol=2e-3)
+    yaw90 = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    np.testing.assert_allclose(seq.poses[:, :3, :3], np.tile(yaw90 @ tilt[:3, :3], (4, 1, 1)), atol=1e-9)
+    assert seq.skipped['rtk_no_fix'] == 1 and seq.skipped['outside_gt'] == 0
+    # 10-frame aggregation moves earlier frames into the latest with these poses: point 0 of frame 2,
+    # (3, 0.5, 1) m in the LiDAR frame, seen from frame 3 (1 m further north; LiDAR looking down).
+    merged = aggregate(seq, 3, 2)
+    rel = np.linalg.inv(seq.poses[3]) @ seq.poses[2]
+    np.testing.assert_allclose(merged[0], rel[:3, :3] @ [3.0, 0.5, 1.0] + rel[:3, 3], atol=1e-4)
+
+
+def test_rtk_time_offset_is_explicit(tmp_path):
+    pytest.importorskip('rosbags')
+    make_rtk_bag(tmp_path)
+    with pytest.raises(DatasetError, match=r'no frame lies within the RTK and attitude spans .*time_offset_s = 0.0'):
+        MarsSequence(tmp_path, SEQ)  # the LiDAR stamps are 18 s before every fix
+
+
+def test_rtk_needs_the_attitude_topic_and_tum_stays_accepted(tmp_path):
+    pytest.importorskip('rosbags')
+    make_rtk_bag(tmp_path, attitude=False)
+    with pytest.raises(DatasetError, match=r'AMtown02.bag \[/dji_osdk_ros/attitude\]: topic not in bag'):
+        MarsSequence(tmp_path, SEQ, time_offset_s=RTK_OFFSET_S)
+    write_gt(tmp_path)  # a TUM file beside the bag: 'auto' takes it, 'rtk' still insists on the bag
+    assert MarsSequence(tmp_path, SEQ).ground_truth == 'tum'
+    with pytest.raises(DatasetError, match='attitude'):
+        MarsSequence(tmp_path, SEQ, ground_truth='rtk', time_offset_s=RTK_OFFSET_S)
+
+
+def test_geodetic_to_enu_is_metric():
+    from datasets.poses import geodetic_to_enu
+    enu = geodetic_to_enu(np.array([0.001, 0.0, 0.0]), np.array([0.0, 0.001, 0.0]), np.array([0.0, 0.0, 100.0]),
+                          (0.0, 0.0, 0.0))
+    # 1 mdeg at the equator: 110.574 m north (meridian arc), 111.319 m east (equator arc); straight up 100 m.
+    np.testing.assert_allclose(enu, [[0, 110.574, 0], [111.319, 0, 0], [0, 0, 100]], atol=2e-3)
