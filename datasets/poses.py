@@ -4,6 +4,7 @@ The OCLPlace protocol (paper §IV-A, Table I) labels revisits from ground-truth 
 its native pose file into `(N, 4, 4)` float64 world <- sensor matrices and matches them to scan stamps:
 
     stamped_files       scan files named by an integer stamp (NCLT µs, HeLiPR ns); sizes checked, empties counted
+    not_a_file          why a listed scan path cannot be read (folder, dangling link)
     read_records        one fixed-record binary scan file, size checked
     read_table          a numeric text table; a malformed row raises DatasetError naming file and line
     clean_rows          rows to keep: non-finite ones dropped; strictly increasing times, non-zero quaternions
@@ -13,6 +14,7 @@ its native pose file into `(N, 4, 4)` float64 world <- sensor matrices and match
     match_nearest       nearest ground-truth row per scan, inside the span and within max_dt
     interpolate_poses   linear position + Slerp rotation at each scan stamp, inside the span, across gaps <= max_gap_s
     shift_origin        subtract a world origin in float64 (UTM-sized coordinates, ~1e5-1e6 m)
+    geodetic_to_enu     WGS-84 latitude/longitude/altitude -> local east-north-up metres (MARS-LVIG RTK)
 
 Everything stays float64: a float32 cast of a UTM easting (~4e5 m) would quantise it to ~3 cm, so callers that
 need float32 positions must shift the origin first (and use the same origin for every sequence of a dataset).
@@ -39,6 +41,9 @@ def stamped_files(folder: Path, record_bytes: int, unit: str) -> tuple[np.ndarra
     paths = sorted(folder.glob('*.bin'))
     if not paths:
         raise DatasetError(f"{folder}: no .bin scans")
+    not_file = next((p for p in paths if not p.is_file()), None)
+    if not_file is not None:
+        raise DatasetError(f"{not_file}: {not_a_file(not_file)}")
     bad = [p for p in paths if not p.stem.isdigit()]
     if bad:
         raise DatasetError(f"{bad[0]}: scan file name is not a {unit} stamp")
@@ -55,6 +60,15 @@ def stamped_files(folder: Path, record_bytes: int, unit: str) -> tuple[np.ndarra
         raise DatasetError(f"{paths[k]}: {sizes[k]} bytes is not a multiple of the {record_bytes}-byte record")
     nonempty = sizes > 0
     return stamps[nonempty], [p for p, n in zip(paths, nonempty) if n], int((~nonempty).sum())
+
+
+def not_a_file(path: Path) -> str:
+    """Why `path`, listed as a scan, is not a readable file: a folder, a dangling link, or something else."""
+    if path.is_dir():
+        return "a folder, not a scan file"
+    if path.is_symlink():
+        return f"symbolic link to {path.readlink()}, which does not exist"
+    return "not a regular file"
 
 
 def read_records(path: Path, dtype: np.dtype) -> np.ndarray:
@@ -214,3 +228,28 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray, Rotation, int]:
     rows = clean_rows(path, table[:, 0], table[:, 1:], quat_cols=slice(3, 7))
     kept = table[rows]
     return kept[:, 0], kept[:, 1:4], Rotation.from_quat(kept[:, 4:8]), len(table) - len(rows)
+
+
+WGS84_A_M = 6378137.0                  # semi-major axis
+WGS84_E2 = 6.69437999014e-3            # first eccentricity squared
+
+
+def _ecef(lat_deg: np.ndarray, lon_deg: np.ndarray, alt_m: np.ndarray) -> np.ndarray:
+    """(N, 3) Earth-centred Earth-fixed metres of WGS-84 geodetic coordinates."""
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+    n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)  # prime vertical radius of curvature
+    return np.column_stack([(n + alt_m) * np.cos(lat) * np.cos(lon), (n + alt_m) * np.cos(lat) * np.sin(lon),
+                            (n * (1.0 - WGS84_E2) + alt_m) * np.sin(lat)])
+
+
+def geodetic_to_enu(lat_deg: np.ndarray, lon_deg: np.ndarray, alt_m: np.ndarray,
+                    origin: tuple[float, float, float]) -> np.ndarray:
+    """(N, 3) float64 east, north, up metres of WGS-84 fixes in the tangent plane at origin (lat deg, lon deg,
+    alt m); exact (through ECEF), so it stays metric over a whole flight, unlike a flat lat/lon scaling."""
+    lat0, lon0 = np.radians(origin[0]), np.radians(origin[1])
+    d = _ecef(np.asarray(lat_deg), np.asarray(lon_deg), np.asarray(alt_m)) - _ecef(
+        np.array([origin[0]]), np.array([origin[1]]), np.array([origin[2]]))
+    east = np.array([-np.sin(lon0), np.cos(lon0), 0.0])
+    north = np.array([-np.sin(lat0) * np.cos(lon0), -np.sin(lat0) * np.sin(lon0), np.cos(lat0)])
+    up = np.array([np.cos(lat0) * np.cos(lon0), np.cos(lat0) * np.sin(lon0), np.sin(lat0)])
+    return d @ np.stack([east, north, up]).T
