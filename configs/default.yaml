@@ -118,6 +118,7 @@ synthetic:                   # the embedded LiDAR world (datasets/synthetic); pr
 # subsampled every 1 m of travel (the paper gives no rate; FreSCo/HeLiPR use 2-5 m keyframes).
 real:                        # the paper's datasets in their native layouts (README "Real datasets")
   data_root: ''              # str; folder holding kitti/, nclt/, helipr/, botanic/, wildplaces/, mars/
+  max_skip_share: 0.2        # float in [0, 1]; a sequence losing more of its scans (or points) is an error
   order: [kitti, nclt, helipr, botanic, wildplaces, mars]  # non-empty, each environment once
   environments:              # loader: kitti | nclt | helipr | botanic | wildplaces | mars; path below data_root;
                              # subsample_m >= 0 and the rest as under synthetic.environments
@@ -126,4 +127,5 @@ real:                        # the paper's datasets in their native layouts (REA
     helipr:     {loader: helipr,     path: helipr,     train: KAIST04,      test: [KAIST06],                    bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
     botanic:    {loader: botanic,    path: botanic,    train: '1005_00',    test: ['1006_01', '1008_03'],       bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
     wildplaces: {loader: wildplaces, path: wildplaces, train: V-01,         test: [V-04, K-04],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 300.0}}
-    mars:       {loader: mars,       path: mars,       train: AMtown02,     test: [AMtown01],                   bev: height,  z_range_m: 200.0, aggregate: 10, subsample_m: 1.0, eval: {revisit_radius_m: 10.0, fp_radius_m: 20.0, exclusion_s: 90.0}}
+    mars:       {loader: mars,       path: mars,       train: AMtown02,     test: [AMtown01],                   bev: height,  z_range_m: 200.0, aggregate: 10, subsample_m: 1.0, eval: {revisit_radius_m: 10.0, fp_radius_m: 20.0, exclusion_s: 90.0},
+                 ground_truth: auto, time_offset_s: 0.0}  # MARS-LVIG only: auto | rtk | tum; RTK clock - LiDAR clock, s

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from datasets.base import DatasetError, LidarSequence
-from datasets.cache import BevSequence, load_or_build
+from datasets.cache import MAX_SKIP_SHARE, BevSequence, load_or_build
 from utils.config import config_hash
 
 
@@ -22,7 +22,7 @@ class Environment:
     eval: dict  # revisit_radius_m, fp_radius_m (None = revisit radius), exclusion_s
 
 
-def _open_real(loader: str, root: Path, seq: str) -> LidarSequence:
+def _open_real(loader: str, root: Path, seq: str, env_cfg: dict) -> LidarSequence:
     # Imported lazily: the bag loaders need optional packages only when used.
     if loader == 'kitti':
         from datasets.kitti import KittiSequence
@@ -41,7 +41,7 @@ def _open_real(loader: str, root: Path, seq: str) -> LidarSequence:
         return WildPlacesSequence(root, seq)
     if loader == 'mars':
         from datasets.mars import MarsSequence
-        return MarsSequence(root, seq)
+        return MarsSequence(root, seq, ground_truth=env_cfg['ground_truth'], time_offset_s=env_cfg['time_offset_s'])
     raise DatasetError(f'unknown loader {loader!r}')
 
 
@@ -84,9 +84,10 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
         root = Path(block['data_root']) / e['path']
         if not root.is_dir():
             raise DatasetError(f'{root}: dataset folder not found (real.data_root / real.environments.{n}.path)')
-        out[n] = (_open_real(e['loader'], root, e['train']),
-                  [_open_real(e['loader'], root, s) for s in e['test']] if tests else [],
-                  {'loader': e['loader'], 'root': str(root.resolve())})
+        options = {k: e[k] for k in ('ground_truth', 'time_offset_s') if k in e}  # loader options (MARS-LVIG)
+        out[n] = (_open_real(e['loader'], root, e['train'], e),
+                  [_open_real(e['loader'], root, s, e) for s in e['test']] if tests else [],
+                  {'loader': e['loader'], 'root': str(root.resolve()), **options})
     return out
 
 
@@ -99,7 +100,8 @@ def load_environments(cfg: dict, names: list[str] | None = None, tests: bool = T
     for n, (train_seq, test_seqs, source) in open_sequences(cfg, names, tests).items():
         e = block['environments'][n]
         bev = bev_settings(cfg, e)
-        build = lambda s: load_or_build(s, {**source, 'seq': s.name}, bev, cache, progress)  # noqa: E731
+        build = lambda s: load_or_build(s, {**source, 'seq': s.name}, bev, cache, progress,  # noqa: E731
+                                        block.get('max_skip_share', MAX_SKIP_SHARE))
         envs.append(Environment(name=n, train=build(train_seq), tests=[build(s) for s in test_seqs],
                                 eval=dict(e['eval'])))
     return envs

@@ -229,3 +229,17 @@ def test_geodetic_to_enu_is_metric():
                           (0.0, 0.0, 0.0))
     # 1 mdeg at the equator: 110.574 m north (meridian arc), 111.319 m east (equator arc); straight up 100 m.
     np.testing.assert_allclose(enu, [[0, 110.574, 0], [111.319, 0, 0], [0, 0, 100]], atol=2e-3)
+
+
+def test_protocol_passes_the_configured_time_offset_to_the_loader(tmp_path):
+    # real.environments.mars.time_offset_s reaches MarsSequence, and the cache key names it.
+    pytest.importorskip('rosbags')
+    from datasets.protocol import open_sequences
+    from utils.config import load_config
+    make_rtk_bag(tmp_path / 'mars')
+    cfg = load_config(None, ['protocol=real', f'real.data_root={tmp_path}', 'real.order=[mars]',
+                             f'real.environments.mars.train={SEQ}', 'real.environments.mars.test=[]',
+                             f'real.environments.mars.time_offset_s={RTK_OFFSET_S}'])
+    train, tests, source = open_sequences(cfg, ['mars'])['mars']
+    assert train.ground_truth == 'rtk' and len(train) == 4 and tests == []
+    assert source['time_offset_s'] == RTK_OFFSET_S and source['ground_truth'] == 'auto'

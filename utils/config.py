@@ -125,6 +125,7 @@ CHOICES = {
     'synthetic.environments.*.bev': ('density', 'height'),
     'real.environments.*.bev': ('density', 'height'),
     'real.environments.*.loader': ('kitti', 'nclt', 'helipr', 'botanic', 'wildplaces', 'mars'),
+    'real.environments.*.ground_truth': ('auto', 'rtk', 'tum'),
 }
 
 # Allowed ranges of numeric keys ('*' as in CHOICES; null values, where allowed, are not checked). A rule is
@@ -151,7 +152,7 @@ RANGES = {
     'synthetic.world.azimuth_scale': 'in (0, 1]', 'synthetic.world.noise_scale': '>= 0',
     'synthetic.world.dropout_prob': 'in [0, 1)', 'synthetic.world.workers': '>= 1',
     '*.environments.*.z_range_m': '> 0', '*.environments.*.aggregate': '>= 1',
-    'real.environments.*.subsample_m': '>= 0',
+    'real.environments.*.subsample_m': '>= 0', 'real.max_skip_share': 'in [0, 1]',
     '*.environments.*.eval.revisit_radius_m': '>= 0', '*.environments.*.eval.fp_radius_m': '>= 0',
     '*.environments.*.eval.exclusion_s': '>= 0',
 }
