@@ -77,11 +77,13 @@ def test_same_seed_same_bytes_with_any_worker_count_and_other_seed_differs(tiny,
         assert a[name] != b[name]
 
 
-def test_second_call_regenerates_nothing(tiny):
+def test_second_call_regenerates_nothing_and_draws_no_progress_bar(tiny, capsys):
     out, layout = tiny
     before = _mtimes(out)
-    assert generate_world(out, TINY, progress=False) == layout
+    capsys.readouterr()
+    assert generate_world(out, TINY, progress=True) == layout
     assert _mtimes(out) == before
+    assert 'synthetic world' not in capsys.readouterr().err  # no empty "0seq" bar once the world is cached
 
 
 def test_mismatching_or_partial_environment_is_regenerated(tmp_path):

@@ -221,6 +221,8 @@ def generate_world(out_dir: str | Path, settings: dict, envs: tuple[str, ...] = 
 def _generate(out_dir: Path, settings: dict, envs: tuple[str, ...], progress: bool, workers: int) -> None:
     digests = {env: settings_hash(settings, env) for env in envs}
     todo = [env for env in envs if not _is_complete(out_dir / env, ENV_SPECS[env], digests[env])]
+    if not todo:  # up to date: nothing to render, and no empty progress bar
+        return
     tmp = {}
     for env in todo:
         for stale in out_dir.glob(f'.{env}.*-*'):  # left by a crashed run (we hold the lock)
