@@ -38,8 +38,9 @@ class PlotError(ValueError):
 
 
 def existing(roots: list[Path]) -> list[Path]:
-    """The run folders given on the command line; a missing one is an error, not an empty set of runs."""
-    missing = [str(r) for r in roots if not Path(r).is_dir()]
+    """The run folders or record files (collect.py) given on the command line; a missing one is an error,
+    not an empty set of runs."""
+    missing = [str(r) for r in roots if not Path(r).exists()]
     if missing:
         raise PlotError(f'run folder not found: {", ".join(missing)}')
     return roots

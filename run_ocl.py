@@ -34,7 +34,7 @@ from datasets.stream import Stream
 from methods import get_method
 from models.bevplace import build_model, load_weights
 from utils.config import ConfigError, config_hash, load_config, split_args
-from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
+from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
 from utils.runtime import resolve_device, script_main, start_run, stream_blas_limits
 from utils.seed import rng_state, seed_everything, set_rng_state
@@ -85,6 +85,11 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     return out / 'model.pth'
 
 
+# Layout of the method state in checkpoints/*.pth. 2: memories as memory.items.Items with frame ids, and the
+# mechanism counters. A checkpoint of another format cannot resume (its memories would not load).
+CHECKPOINT_FORMAT = 2
+
+
 def check_before_work(cfg: dict, resume: bool) -> dict | None:
     """What the config and the files it names decide, checked before the run folder, the data and the offline
     pre-training (hours at paper scale) exist. Returns the checkpoint to resume from, if any."""
@@ -95,6 +100,9 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     if not (resume and last.is_file()):
         return None
     state = load_checkpoint(last, ('method', 'rng', 'progress', 'config'))
+    if state.get('format') != CHECKPOINT_FORMAT:
+        raise CheckpointError(f'{last}: written by an older run_ocl.py (checkpoint format {state.get("format", 1)}, '
+                              f'this one reads {CHECKPOINT_FORMAT}); rerun without --resume in a new run_dir')
     ignore = ('progress', 'num_threads', 'device')  # may differ between the killed and the resumed run
     stored = state['config'] if isinstance(state['config'], dict) else {}
     changed = sorted(k for k in cfg if k not in ignore and cfg[k] != stored.get(k))
@@ -144,7 +152,8 @@ def main(argv=None) -> None:
     def save(name: str) -> None:
         progress['elapsed_s'] = time.time() - t_start
         atomic_torch_save(ckpt_dir / name, {'method': method.state_dict(), 'rng': rng_state(rng),
-                                            'progress': progress, 'config': cfg, 'git': git_revision()})
+                                            'progress': progress, 'config': cfg, 'git': git_revision(),
+                                            'format': CHECKPOINT_FORMAT})
 
     def evaluate(step: int) -> None:
         # a method that never trains (source_only) keeps the offline model: its first row is every row

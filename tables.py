@@ -223,7 +223,7 @@ def get_args_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
-    missing = [str(r) for r in args.roots if not r.is_dir()]
+    missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
     records = load_records(args.roots)

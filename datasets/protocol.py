@@ -100,8 +100,10 @@ def load_environments(cfg: dict, names: list[str] | None = None, tests: bool = T
     for n, (train_seq, test_seqs, source) in open_sequences(cfg, names, tests).items():
         e = block['environments'][n]
         bev = bev_settings(cfg, e)
-        build = lambda s: load_or_build(s, {**source, 'seq': s.name}, bev, cache, progress,  # noqa: E731
-                                        block.get('max_skip_share', MAX_SKIP_SHARE))
+        # a loader that chooses its ground truth (MARS-LVIG 'auto') keys the cache by the choice it made
+        build = lambda s: load_or_build(s, {**source, 'seq': s.name,  # noqa: E731
+                                            **({'ground_truth': s.ground_truth} if hasattr(s, 'ground_truth') else {})},
+                                        bev, cache, progress, block.get('max_skip_share', MAX_SKIP_SHARE))
         envs.append(Environment(name=n, train=build(train_seq), tests=[build(s) for s in test_seqs],
                                 eval=dict(e['eval'])))
     return envs

@@ -69,7 +69,7 @@ class Items:
 
     def take(self, idx: np.ndarray) -> 'Items':
         """Copies of rows idx (k,), in that order. A partner that is among the taken rows points to its new
-        row (its last occurrence when idx repeats it); one that is not becomes -1."""
+        row (one of its new rows when idx repeats it); one that is not becomes -1."""
         idx = np.asarray(idx, dtype=np.int64)
         new_row = np.full(len(self), -1, dtype=np.int64)
         new_row[idx] = np.arange(len(idx))

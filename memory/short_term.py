@@ -105,7 +105,7 @@ class ShortTermMemory:
     def add_pair(self, pair: Items) -> int | None:
         """Offer one pair (2 rows: query, positive); returns the pair slot it was written to, or None when the
         reservoir dropped it. O(1): at most one integer is drawn from the memory's rng, two rows written."""
-        self._check_pair(pair)
+        check_items(pair, 2, self.image_shape, self.desc_dim, "ShortTermMemory.add_pair")
         self.n_offered += 1
         if self.n_pairs < self.capacity_pairs:
             slot = self.n_pairs  # free slot (stream start or after forgetting): no draw
@@ -121,7 +121,7 @@ class ShortTermMemory:
         """Overwrite stored pair `slot` in place, O(1) (other replacement policies, e.g. InCloud's balance)."""
         if not 0 <= slot < self.n_pairs:
             raise ValueError(f"ShortTermMemory.replace_pair: slot must lie in [0, {self.n_pairs}), got {slot}")
-        self._check_pair(pair)
+        check_items(pair, 2, self.image_shape, self.desc_dim, "ShortTermMemory.replace_pair")
         self._store.put(np.array([2 * slot, 2 * slot + 1]), pair)
 
     def remove_pairs(self, pair_indices: np.ndarray) -> None:
@@ -156,15 +156,13 @@ class ShortTermMemory:
                              f"!= {self.capacity_items}")
         items = Items.from_state(state["items"])
         n = len(items)
-        if n % 2:
-            raise ValueError(f"ShortTermMemory.load_state_dict: odd number of items {n}")
+        if n % 2 or n > self.capacity_items:
+            raise ValueError(f"ShortTermMemory.load_state_dict: {n} items, need an even number <= "
+                             f"{self.capacity_items}")
         check_items(items, n, self.image_shape, self.desc_dim, "ShortTermMemory.load_state_dict")
         self._store.put(np.arange(n), items)
         self._n_items = n
         self.n_offered = int(state["n_offered"])
-
-    def _check_pair(self, pair: Items) -> None:
-        check_items(pair, 2, self.image_shape, self.desc_dim, "ShortTermMemory.add_pair")
 
 
 class RecentPairs:

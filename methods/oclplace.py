@@ -8,7 +8,7 @@ methods.oclplace.forget_every frames one pass of Algorithm 1 runs: exact PCA (Eq
 line 12 reads: they cannot form a triplet) and triplets with h > tau_hard go to the LTM unit of their
 environment; then ocl.steps_per_batch optimiser steps on a batch of ocl.batch_size anchors, a share
 methods.oclplace.ltm_share of them from the LTM, positives and K negatives mined over STM and LTM together
-(Eq. 14-16), K distinct negative frames per anchor. After each environment the LTM is consolidated: every triplet is re-scored with the current
+(Eq. 14-16; over the STM alone while the batch has no LTM anchor), K distinct negative frames per anchor. After each environment the LTM is consolidated: every triplet is re-scored with the current
 network and the hardest are kept within the global budget (methods.oclplace.ltm_budget, 0 = memory.size),
 balanced across environments.
 
@@ -18,8 +18,9 @@ Ablation switches (Table III) and what each falls back to:
 - hardness_consolidation=false: the LTM receives as many triplets as the hardness rule would have chosen,
   but drawn uniformly among the STM items that have a valid negative; full units and the end-of-environment
   budget keep a uniformly random subset instead of the hardest (the LTM is still re-embedded then).
-A triplet (identified by the frame ids of its anchor, positive and negative) enters the LTM once: hard pairs
-stay hard across forgetting passes and would otherwise fill a unit with copies. Scores stored at insertion
+A triplet (identified by the frame ids of its anchor, positive and negative) that the LTM holds is not added
+again: hard pairs stay hard across forgetting passes and would otherwise fill a unit with copies (an evicted
+or budget-dropped triplet may come back later). Scores stored at insertion
 use the full cached descriptors, like the consolidation pass (one formula, memory.hardness.triplet_hardness). LTM descriptors used for mining are those computed at insertion or
 at the last consolidation. Memory budget: the STM holds M images and each LTM unit up to M triplets (the
 paper: "each long-term memory unit is assigned the same capacity as M^s"), cut to ltm_budget triplets in

@@ -67,6 +67,14 @@ def test_range_bounds_are_inclusive_or_exclusive_as_written():
     assert _in_range(4, '>= 2 and even') and not _in_range(5, '>= 2 and even') and not _in_range(0, '>= 2 and even')
 
 
+def test_numbers_of_keys_with_a_null_default_may_be_strings_as_yaml_reads_them():
+    # A null default admits numbers and strings; YAML 1.1 reads `1e3` (no dot) as a string.
+    assert load_config(None, ['real.environments.kitti.z_range_m=1e3'])['real']['environments']['kitti'][
+        'z_range_m'] == 1000.0
+    with pytest.raises(ConfigError, match=r"'real.environments.kitti.z_range_m' must be a number \(> 0\)"):
+        load_config(None, ['real.environments.kitti.z_range_m=far'])
+
+
 def test_bad_files_name_the_file_and_line(tmp_path):
     with pytest.raises(ConfigError, match='missing.yaml: config file not found'):
         load_config([tmp_path / 'missing.yaml'])

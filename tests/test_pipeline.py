@@ -218,6 +218,9 @@ def test_checkpoint_errors_name_the_file_and_leave_nothing_behind(debug_model, t
     (run_dir / 'checkpoints' / 'last.pth').write_bytes(debug_model.read_bytes())  # a train_offline.py file
     with pytest.raises(CheckpointError, match=r'last\.pth: not a checkpoint of the expected kind \(missing method'):
         run_ocl.main(['configs/debug.yaml', f'run_dir={run_dir}', '--resume'])
+    atomic_torch_save(run_dir / 'checkpoints' / 'last.pth', {'method': {}, 'rng': {}, 'progress': {}, 'config': {}})
+    with pytest.raises(CheckpointError, match=r'last\.pth: written by an older run_ocl\.py \(checkpoint format 1'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run_dir}', '--resume'])  # memories of another layout
     assert sorted(p.name for p in run_dir.iterdir()) == ['checkpoints']  # no config.yaml, no log.txt
 
 

@@ -194,7 +194,13 @@ def _check_values(cfg: dict) -> None:
                 raise ConfigError(f'key {key!r} must be one of {", ".join(allowed)}, got {node[leaf]!r}')
     for pattern, rule in RANGES.items():
         for key, node, leaf in _find(cfg, pattern):
-            if node[leaf] is not None and not _in_range(node[leaf], rule):
+            value = node[leaf]
+            if isinstance(value, str):  # a null default also admits strings; YAML 1.1 reads `1e3` as one
+                try:
+                    value = node[leaf] = float(value)
+                except ValueError:
+                    raise ConfigError(f'key {key!r} must be a number ({rule}), got {node[leaf]!r}') from None
+            if value is not None and not _in_range(value, rule):
                 raise ConfigError(f'key {key!r} must be {rule}, got {node[leaf]!r}')
     for pattern in FOLDERS:
         for key, node, leaf in _find(cfg, pattern):

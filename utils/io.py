@@ -40,8 +40,9 @@ def _atomic(path: Path, write) -> None:
 
 def remove_stale_temps(folder: Path) -> list[Path]:
     """Delete the temporary files that a killed writer left in folder (a checkpoint's can be hundreds of MB).
-    Only for the folder's lock holder: anyone else's temporary file may still be in use."""
-    stale = sorted(Path(folder).glob('.*.tmp'))
+    Only for the folder's lock holder: anyone else's temporary file may still be in use. eval.py writes its
+    JSON next to a run's checkpoints without taking the run's lock, so its temporary files are left alone."""
+    stale = sorted(p for p in Path(folder).glob('.*.tmp') if '_eval.json.' not in p.name)
     for path in stale:
         path.unlink(missing_ok=True)
     return stale

@@ -68,7 +68,7 @@ def load_record_file(path: Path) -> list[dict]:
     try:
         data = json.loads(Path(path).read_text())
         records = data['records']
-        missing = sorted({k for rec in records for k in ('method', 'seed', 'mf1', 'f1') if k not in rec})
+        missing = sorted({k for rec in records for k in ('run', 'method', 'seed', 'mf1', 'f1') if k not in rec})
     except (OSError, json.JSONDecodeError, TypeError, KeyError) as e:
         raise RecordError(f'{path}: not a record file of collect.py ({e})') from None
     if missing:
