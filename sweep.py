@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from utils.config import ConfigError, load_config
+from utils.locks import folder_holder
 
 REPO = Path(__file__).resolve().parent
 QUICK_CONFIGS = ['configs/table2/*_m200.yaml', 'configs/table2/source_only.yaml']
@@ -242,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.clean:
         incomplete = [j for j in jobs if j.run_dir.exists() and not j.done]
+        busy = {j.run_dir: h for j in incomplete if (h := folder_holder(j.run_dir))}
+        for run_dir, holder in busy.items():  # a running run's folder is not incomplete, it is in progress
+            print(f'kept       {run_dir} (in use by {holder})')
+        incomplete = [j for j in incomplete if j.run_dir not in busy]
         for job in incomplete:
             print(f'{"would remove" if args.dry_run else "removed"}  {job.run_dir}')
             if not args.dry_run:

@@ -284,6 +284,24 @@ def test_a_busy_run_folder_stops_a_second_run(tmp_path):
         proc.kill()
         proc.wait()
     hold_folder(tmp_path / 'run', 'test')  # free again once the holder is gone, however it ended
+    hold_folder(tmp_path / 'run', 'test')  # and re-entrant: a second start_run in this process is no rival
+
+
+def test_folder_holder_names_a_live_holder_and_sweep_clean_keeps_its_folder(tmp_path):
+    import sweep
+    from utils.locks import folder_holder
+    run_dir = tmp_path / 'runs' / 'clean' / 'debug' / 's0'
+    assert folder_holder(run_dir) is None  # no folder, no lock
+    proc = holder(run_dir)
+    try:
+        assert folder_holder(run_dir) == f'pid {proc.pid} (holder.py)'
+        assert sweep.main(['configs/debug.yaml', '--seeds', '1', '--name', 'clean', '--root', str(tmp_path / 'runs'),
+                           '--clean']) == 0
+        assert run_dir.is_dir()  # in progress, not incomplete: --clean leaves it
+    finally:
+        proc.kill()
+        proc.wait()
+    assert folder_holder(run_dir) is None
 
 
 def alive(pid: int) -> bool:

@@ -16,7 +16,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _umask() -> int:
-    mask = os.umask(0)  # reading the umask means setting it
+    """The process umask, read from /proc where it can be (setting it to read it would briefly give every file
+    another thread creates meanwhile mode 0666)."""
+    try:
+        for line in Path('/proc/self/status').read_text().splitlines():
+            if line.startswith('Umask:'):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0)  # elsewhere, reading the umask means setting it
     os.umask(mask)
     return mask
 

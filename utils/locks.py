@@ -36,7 +36,7 @@ class FolderBusy(ValueError):
     """Another process holds the run folder; the message names it."""
 
 
-_held = []  # the open lock files of this process's folders: a lock lasts as long as its file stays open
+_held: dict[Path, object] = {}  # folder -> its open lock file: a lock lasts as long as its file stays open
 
 
 def hold_folder(folder: Path, script: str) -> None:
@@ -46,6 +46,8 @@ def hold_folder(folder: Path, script: str) -> None:
     holder's pid and script, and the kernel releases the lock when the holder exits, however it exits.
     """
     folder = Path(folder)
+    if folder.resolve() in _held:  # this process holds it already (a second start_run in one interpreter)
+        return
     folder.mkdir(parents=True, exist_ok=True)
     f = open(folder / '.lock', 'a+')
     try:
@@ -58,4 +60,19 @@ def hold_folder(folder: Path, script: str) -> None:
     f.truncate(0)
     f.write(f'pid {os.getpid()} ({script})\n')
     f.flush()
-    _held.append(f)
+    _held[folder.resolve()] = f
+
+
+def folder_holder(folder: Path) -> str | None:
+    """Who holds <folder>/.lock ('pid N (script)'), or None when nobody does (the folder may be changed)."""
+    path = Path(folder) / '.lock'
+    if not path.is_file() or Path(folder).resolve() in _held:
+        return None
+    with open(path, 'a+') as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            return f.read().strip() or 'another process'
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return None
