@@ -207,6 +207,34 @@ def latex(table: Table) -> str:
     return '\n'.join(lines + ['\\bottomrule', '\\end{tabular}']) + '\n'
 
 
+# Mechanism counters (results.json 'mechanisms', summed over a run's online environments): column -> key.
+MECHANISM_COLUMNS = {'frames': 'frames', 'pairs': 'pairs_formed', 'STM replaced': 'stm_replaced',
+                     'STM dropped': 'stm_dropped', 'forget passes': 'forget_passes', 'pairs pruned': 'pairs_pruned',
+                     'LTM in': 'ltm_inserted', 'LTM evicted': 'ltm_evicted', 'LTM budget drop': 'ltm_budget_dropped',
+                     'steps': 'steps'}
+
+
+def mechanisms(records: list[dict]) -> str:
+    """Markdown: what each mechanism did in each run (sums over its online environments), with the share of
+    positives by rule of Eq. 16 and the distinct negatives per anchor. Runs without counters are left out."""
+    rows = []
+    for rec in sorted((r for r in records if r.get('mechanisms')), key=lambda r: r['_dir']):
+        total = {k: sum(env.get(k, 0) for env in rec['mechanisms']) for env in rec['mechanisms'] for k in env
+                 if k != 'env'}
+        anchors = max(total.get('anchors', 0), 1)
+        shares = [f'{100 * total.get(f"positives_{b}", 0) / anchors:.0f}' for b in ('loop', 'partner', 'nearest')]
+        rows.append([Path(rec['_dir']).as_posix().split('/')[-2], str(rec['seed']),
+                     *(str(total.get(k, 0)) for k in MECHANISM_COLUMNS.values()), *shares,
+                     f'{total.get("negatives", 0) / anchors:.2f}',
+                     f'{100 * total.get("anchors_with_k_negatives", 0) / anchors:.0f}'])
+    if not rows:
+        return ''
+    header = ['run', 'seed', *MECHANISM_COLUMNS, 'loop %', 'partner %', 'nearest %', 'negatives / anchor',
+              'anchors with K %']
+    return '\n'.join(['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)] +
+                      ['| ' + ' | '.join(r) + ' |' for r in rows]) + '\n'
+
+
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('roots', nargs='+', type=Path, help='folders searched recursively for finished runs, '
@@ -216,6 +244,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--paper', action='store_true', help="add the paper's numbers beside ours")
     p.add_argument('--ablation-memory', type=int, default=500,
                    help='memory size M of the Table III runs (default: 500, the paper setting)')
+    p.add_argument('--mechanisms', action='store_true',
+                   help='print what each mechanism did per run (results.json "mechanisms") instead of the tables')
     p.add_argument('--out', type=Path, help='also write the tables to this file (atomically: a failed run '
                                             'leaves an older file as it was)')
     return p
@@ -229,6 +259,14 @@ def main(argv: list[str] | None = None) -> int:
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
+    if args.mechanisms:
+        text = mechanisms(records)
+        if not text:
+            raise RecordError('none of the finished runs records its mechanisms (runs before the counters)')
+        if args.out:
+            atomic_write_text(args.out, text)
+        print(text, end='')
+        return 0
     tables = []
     for protocol in sorted({r['protocol'] for r in records}):
         recs = [r for r in records if r['protocol'] == protocol]

@@ -121,3 +121,22 @@ def test_one_row_table_has_nothing_bold():
     assert len(table.rows) == 1 and tables.best(table) == [None, None]
     assert '**' not in tables.markdown(table).split('\n', 1)[1] and 'bold' not in tables.markdown(table)
     assert '\\mathbf' not in tables.latex(table)
+
+
+def test_mechanisms_sum_each_runs_counters_over_its_environments(tmp_path, capsys):
+    run = tmp_path / 'oclplace_m500' / 's3'
+    shutil.copytree(RUNS / 'table2' / 'er_m100' / 's0', run)
+    rec = json.loads((run / 'results.json').read_text())
+    envs = [{'env': 'a', 'frames': 10, 'anchors': 8, 'positives_loop': 2, 'positives_partner': 6, 'negatives': 24,
+             'anchors_with_k_negatives': 8, 'pairs_pruned': 1},
+            {'env': 'b', 'frames': 5, 'anchors': 8, 'positives_loop': 6, 'positives_partner': 2, 'negatives': 20,
+             'anchors_with_k_negatives': 4, 'pairs_pruned': 0}]
+    (run / 'results.json').write_text(json.dumps({**rec, 'seed': 3, 'mechanisms': envs}))
+    assert tables.main([str(tmp_path), '--mechanisms']) == 0
+    header, _, row = capsys.readouterr().out.strip().splitlines()
+    cells = dict(zip(header.strip('| ').split(' | '), row.strip('| ').split(' | ')))
+    assert (cells['run'], cells['seed'], cells['frames'], cells['pairs pruned']) == ('oclplace_m500', '3', '15', '1')
+    assert (cells['loop %'], cells['partner %'], cells['negatives / anchor'], cells['anchors with K %']) == \
+        ('50', '50', '2.75', '75')
+    with pytest.raises(tables.RecordError, match='mechanisms'):
+        tables.main([str(RUNS / 'table2'), '--mechanisms'])  # runs made before the counters
