@@ -22,7 +22,7 @@ from pathlib import Path
 
 import metrics
 from datasets.protocol import load_environments
-from models.bevplace import build_model, load_weights
+from models.bevplace import build_model, load_weights, set_precision
 from utils.config import ConfigError, load_config, merge, split_args
 from utils.io import CheckpointError, atomic_write_json, git_revision, torch_load
 from utils.runtime import resolve_device, script_main
@@ -80,7 +80,9 @@ def main(argv=None) -> None:
     print(f'{ckpt}: {load_weights(model, ckpt)}')
 
     envs = load_environments(cfg)
-    rows = metrics.evaluate_environments(model, envs, device, cfg['ocl']['eval_batch'], cfg['progress'])
+    set_precision(cfg['precision'])
+    rows = metrics.evaluate_environments(model, envs, device, cfg['ocl']['eval_batch'], cfg['progress'],
+                                         precision=cfg['precision'], channels_last=cfg['channels_last'])
     print(format_table(rows))
     out = Path(args.out) if args.out else ckpt.with_name(ckpt.stem + '_eval.json')
     atomic_write_json(out, {'checkpoint': str(ckpt), 'protocol': cfg['protocol'], 'model': cfg['model'],

@@ -328,8 +328,10 @@ def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray
 
 
 
-def evaluate_environments(model, envs, device, batch: int, progress: bool = False) -> list[dict]:
-    """Loop-closure results per environment: mean max-F1 / R@1 over its test sequences, plus each one."""
+def evaluate_environments(model, envs, device, batch: int, progress: bool = False, precision: str = 'fp32',
+                          channels_last: bool = False) -> list[dict]:
+    """Loop-closure results per environment: mean max-F1 / R@1 over its test sequences, plus each one
+    (precision and channels_last: models.bevplace.embed_images)."""
     # Imported here, not at the top: the rest of this module is numpy-only, and the evaluation benchmark
     # measures the peak RSS of a process that imports it (torch alone adds about 250 MB).
     from models.bevplace import embed_images
@@ -337,7 +339,8 @@ def evaluate_environments(model, envs, device, batch: int, progress: bool = Fals
     for env in envs:
         per_seq = []
         for seq in env.tests:
-            desc = embed_images(model, seq.images, device, batch, progress, desc=f"eval {env.name}")
+            desc = embed_images(model, seq.images, device, batch, progress, desc=f"eval {env.name}",
+                                precision=precision, channels_last=channels_last)
             res = evaluate_sequence(desc, seq.positions, seq.times, **env.eval)
             per_seq.append({"sequence": seq.name, **res})
         rows.append({"env": env.name, "max_f1": float(np.mean([r["max_f1"] for r in per_seq])),

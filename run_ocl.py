@@ -26,13 +26,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 import metrics
 from datasets.protocol import environment_names, load_environments
 from datasets.stream import Stream
 from methods import get_method
-from models.bevplace import build_model, load_weights
+from models.bevplace import build_model, load_weights, set_precision
 from utils.config import ConfigError, config_hash, load_config, split_args
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
@@ -137,6 +138,9 @@ def main(argv=None) -> None:
     model = build_model(cfg['model']).to(device)
     ckpt = pretrained_checkpoint(cfg, files, overrides)
     print(f'offline model {ckpt}: {load_weights(model, ckpt)}')
+    set_precision(cfg['precision'])
+    if cfg['channels_last']:
+        model.to(memory_format=torch.channels_last)
     method = get_method(cfg['method']['name'])(model, cfg, envs[0].train.images.shape[1:], device, rng)
 
     # ==== resume ====
@@ -158,7 +162,8 @@ def main(argv=None) -> None:
     def evaluate(step: int) -> None:
         # a method that never trains (source_only) keeps the offline model: its first row is every row
         rows = progress['rows'][0] if progress['rows'] and not method.trains else \
-            metrics.evaluate_environments(method.model, envs, device, cfg['ocl']['eval_batch'])
+            metrics.evaluate_environments(method.model, envs, device, cfg['ocl']['eval_batch'],
+                                          precision=cfg['precision'], channels_last=cfg['channels_last'])
         progress['f1'].append([r['max_f1'] for r in rows])
         progress['r1'].append([r['recall_at_1'] for r in rows])
         progress['rows'].append(rows)

@@ -28,8 +28,7 @@ from memory.batches import TripletBatch, mine_triplets
 from memory.items import Items
 from memory.mining import BRANCH_NAMES
 from memory.short_term import PairFormer, RecentPairs, ShortTermMemory
-from models.bev import to_network_input
-from models.bevplace import embed_images
+from models.bevplace import autocast, embed_images, network_input
 from models.losses import lazy_triplet_loss
 
 # Per-environment mechanism counters (sums; results.json "mechanisms", one dict per online environment).
@@ -149,7 +148,10 @@ class Method:
         return self.stm.items if len(self.stm) >= 2 else None
 
     def forward(self, images: np.ndarray) -> torch.Tensor:
-        return self.model(to_network_input(images).to(self.device))
+        """(n, S, S) uint8 -> (n, D) float32 descriptors in the model's current mode (config `precision`:
+        bf16 autocast; `channels_last`: NHWC inputs). The losses are computed in float32."""
+        with autocast(self.device, self.cfg['precision']):
+            return self.model(network_input(images, self.device, self.cfg['channels_last'])).float()
 
     def train_step(self, batch: TripletBatch) -> dict:
         self.model.train()
@@ -175,7 +177,8 @@ class Method:
 
     def embed(self, images: np.ndarray) -> np.ndarray:
         """(n, S, S) uint8 -> (n, D) float32 descriptors in eval mode (BatchNorm running statistics)."""
-        return embed_images(self.model, images, self.device, self.ocl['eval_batch'])
+        return embed_images(self.model, images, self.device, self.ocl['eval_batch'],
+                            precision=self.cfg['precision'], channels_last=self.cfg['channels_last'])
 
     # ---- checkpointing ----
     def state_dict(self) -> dict:

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 from memory.batches import TripletBatch
 from methods.finetune import FineTune
-from models.bev import to_network_input
+from models.bevplace import autocast, network_input
 
 
 def frozen_copy(model: torch.nn.Module) -> torch.nn.Module:
@@ -79,7 +79,8 @@ class TeacherMixin:
         with torch.no_grad():
             self.teacher.train(self.model.training)
             try:
-                return self.teacher(to_network_input(images).to(self.device))
+                with autocast(self.device, self.cfg['precision']):
+                    return self.teacher(network_input(images, self.device, self.cfg['channels_last'])).float()
             finally:
                 self.teacher.eval()
 

@@ -25,6 +25,7 @@ PRESETS (keyword arguments of BEVPlace):
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -188,16 +189,38 @@ def build_model(model_cfg: dict) -> BEVPlace:
                     num_clusters=model_cfg['num_clusters'])
 
 
+def set_precision(precision: str) -> None:
+    """Config key `precision`: 'tf32' lets CUDA matrix products and cuDNN convolutions run in TF32 (global
+    flags; cuDNN's default is on, which would make 'fp32' not fp32); 'fp32' and 'bf16' turn both off."""
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = precision == 'tf32'
+
+
+def network_input(images: np.ndarray, device: torch.device, channels_last: bool = False) -> torch.Tensor:
+    """uint8 (n, S, S) -> the network's (n, 3, S, S) float input on `device` (NHWC when channels_last)."""
+    x = to_network_input(images).to(device, non_blocking=True)
+    return x.contiguous(memory_format=torch.channels_last) if channels_last else x
+
+
+def autocast(device: torch.device, precision: str):
+    """The forward's context: bf16 autocast when precision == 'bf16', else nothing (fp32 / TF32 flags)."""
+    if precision == 'bf16':
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
 @torch.no_grad()
 def embed_images(model: BEVPlace, images: np.ndarray, device: torch.device, batch: int = 32,
-                 progress: bool = False, desc: str = 'embed') -> np.ndarray:
-    """Global descriptors (N, D) float32 of uint8 BEV images (N, S, S), in eval mode, `batch` at a time."""
+                 progress: bool = False, desc: str = 'embed', precision: str = 'fp32',
+                 channels_last: bool = False) -> np.ndarray:
+    """Global descriptors (N, D) float32 of uint8 BEV images (N, S, S), in eval mode, `batch` at a time
+    (bf16 autocast when precision == 'bf16'; NHWC inputs when channels_last)."""
     was_training = model.training
     model.eval()
     out = []
     for s in tqdm(range(0, len(images), batch), desc=desc, disable=not progress, leave=False, unit='batch'):
-        x = to_network_input(np.asarray(images[s:s + batch])).to(device)
-        out.append(model(x).float().cpu().numpy())
+        x = network_input(np.asarray(images[s:s + batch]), device, channels_last)
+        with autocast(device, precision):
+            out.append(model(x).float().cpu().numpy())
     model.train(was_training)
     return np.concatenate(out) if out else np.zeros((0, model.descriptor_dim), np.float32)
 

@@ -413,3 +413,31 @@ def test_balanced_memory_gives_each_environment_an_equal_share():
     assert times.max() >= 200  # reservoir within an environment: late pairs get in, not only the first 64
     again, _ = fill_balanced(0)
     assert np.array_equal(mem.items.times, again.items.times) and np.array_equal(mem.items.env, again.items.env)
+
+
+@pytest.mark.parametrize('name', ['er', 'oclplace', 'lwf'])
+def test_bf16_and_channels_last_steps_run_and_stay_close_to_fp32(name):
+    # The GPU knobs (config `precision`, `channels_last`) on the CPU: bf16 autocast of every forward, NHWC
+    # inputs; descriptors within cosine 0.99 of fp32 (bf16 keeps 8 bits of mantissa), finite losses.
+    ref = make_method(name)
+    low = make_method(name, 'precision=bf16', 'channels_last=true')
+    low.model.to(memory_format=torch.channels_last)
+    images = np.stack([f.image for f in loop_frames(1, 6, seed=4)])
+    a, b = ref.embed(images), low.embed(images)
+    assert b.dtype == np.float32 and float((a * b).sum(1).min()) > 0.99
+    low.begin_env(1)
+    logs = [low.observe([f]) for f in loop_frames(1, 10, seed=0)]
+    assert any('triplet' in log for log in logs)
+    assert all(math.isfinite(v) for log in logs for v in log.values())
+
+
+def test_set_precision_sets_both_tf32_flags():
+    from models.bevplace import set_precision
+    old = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    try:
+        set_precision('tf32')
+        assert torch.backends.cuda.matmul.allow_tf32 and torch.backends.cudnn.allow_tf32
+        set_precision('fp32')  # cuDNN's own default is TF32 on: 'fp32' must turn it off
+        assert not torch.backends.cuda.matmul.allow_tf32 and not torch.backends.cudnn.allow_tf32
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old

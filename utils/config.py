@@ -121,6 +121,7 @@ def parse_override(item: str) -> tuple[list[str], Any]:
 # Keys whose value must be one of a few words; '*' matches any key at that level.
 CHOICES = {
     'device': ('auto', 'cpu', 'cuda'),
+    'precision': ('fp32', 'tf32', 'bf16'),
     'protocol': ('synthetic', 'real'),
     'synthetic.environments.*.bev': ('density', 'height'),
     'real.environments.*.bev': ('density', 'height'),
