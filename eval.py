@@ -38,10 +38,11 @@ def parse_args(argv=None):
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = ['| environment | max F1 | R@1 |', '|---|---|---|']
-    lines += [f'| {r["env"]} | {r["max_f1"]:.3f} | {r["recall_at_1"]:.3f} |' for r in rows]
+    lines = ['| environment | max F1 | bootstrap 95 % | R@1 |', '|---|---|---|---|']
+    lines += [f'| {r["env"]} | {r["max_f1"]:.3f} | {r["max_f1_ci95"][0]:.3f}-{r["max_f1_ci95"][1]:.3f} | '
+              f'{r["recall_at_1"]:.3f} |' for r in rows]
     mean = sum(r['max_f1'] for r in rows) / max(len(rows), 1)
-    lines.append(f'| **mean** | **{mean:.3f}** | |')
+    lines.append(f'| **mean** | **{mean:.3f}** | | |')
     return '\n'.join(lines)
 
 

@@ -298,23 +298,62 @@ def recall_at_1(outcomes: LoopClosureOutcomes) -> float:
     return int(np.count_nonzero(outcomes.correct)) / n_rev if n_rev else 0.0
 
 
+def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: int = 10,
+                     seed: int = 0) -> np.ndarray:
+    """max F1 of `draws` bootstrap resamples of the queries (draws,), float64.
+
+    Neighbouring frames see the same place, so queries are resampled in blocks of `block` consecutive
+    queries (a moving-block bootstrap; block = 1 resamples queries one by one). A resample is a vector of
+    multiplicities over the queries; its exact threshold sweep takes weighted cumulative sums in the
+    distance order of the whole sequence, so all draws cost two (draws, Q) cumulative sums. Seeded: the
+    same outcomes give the same draws.
+    """
+    o = outcomes
+    q = o.dist.size
+    if q == 0:
+        return np.zeros(draws)
+    if draws < 1 or block < 1:
+        raise ValueError(f"bootstrap_max_f1: need draws >= 1 and block >= 1, got {draws}, {block}")
+    rng = np.random.default_rng(seed)
+    block = min(block, q)
+    starts = rng.integers(0, q - block + 1, size=(draws, -(-q // block)))  # block starts of each draw
+    rows = (starts[:, :, None] + np.arange(block)).reshape(draws, -1)[:, :q]  # (draws, q) query indices
+    weight = np.zeros((draws, q))
+    np.add.at(weight, (np.arange(draws)[:, None], rows), 1.0)  # multiplicity of each query in each draw
+    order = np.argsort(o.dist, kind="stable")
+    d = o.dist[order]
+    ends = np.flatnonzero(np.r_[d[1:] != d[:-1], True])  # ties are accepted together, as in threshold_sweep
+    w = weight[:, order]
+    tp = np.cumsum(w * o.correct[order], axis=1)[:, ends]
+    fp = np.cumsum(w * o.wrong[order], axis=1)[:, ends]
+    revisit = w * o.revisit[order]
+    fn = revisit.sum(axis=1, keepdims=True) - np.cumsum(revisit, axis=1)[:, ends]
+    f1 = np.where(tp > 0, 2 * tp / np.maximum(2 * tp + fp + fn, 1e-12), 0.0)
+    return f1.max(axis=1)
+
+
 def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray, revisit_radius_m: float,
                       exclusion_s: float, fp_radius_m: float | None = None, planar: bool = False,
-                      chunk: int = DEFAULT_CHUNK) -> dict:
+                      chunk: int = DEFAULT_CHUNK, draws_out: list | None = None) -> dict:
     """Loop-closure scores of one sequence as a JSON-able dict (protocol in the module docstring).
 
     desc: (N, D) descriptors; positions: (N, 3) metres; times: (N,) seconds, sorted. Keys: max_f1,
     recall_at_1, threshold (None when no threshold gives a TP), precision, recall, tp, fp, fn, tn,
     ignored (at the F1max threshold), n_frames, n_queries (queries with a searchable frame),
-    n_skipped, n_revisits, and settings (the protocol parameters, echoed).
+    n_skipped, n_revisits, max_f1_ci95 (the 2.5 and 97.5 percentiles of `bootstrap_max_f1`), and settings
+    (the protocol parameters, echoed).
     """
     _check_positions(positions, np.shape(desc)[0], planar)  # fail before the expensive search
     idx, dist = top1_candidates(desc, times, exclusion_s, chunk)
     o = loop_closure_outcomes(idx, dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m, planar)
     best = max_f1(o)
     c = best.counts
+    draws = bootstrap_max_f1(o)
+    if draws_out is not None:  # the caller averages draws over an environment's sequences
+        draws_out.append(draws)
     return {
         "max_f1": best.f1, "recall_at_1": recall_at_1(o),
+        "max_f1_ci95": [float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))],
         "threshold": best.threshold if np.isfinite(best.threshold) else None,
         "precision": best.precision, "recall": best.recall,
         "tp": c.tp, "fp": c.fp, "fn": c.fn, "tn": c.tn, "ignored": c.ignored,
@@ -330,20 +369,23 @@ def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray
 
 def evaluate_environments(model, envs, device, batch: int, progress: bool = False, precision: str = 'fp32',
                           channels_last: bool = False) -> list[dict]:
-    """Loop-closure results per environment: mean max-F1 / R@1 over its test sequences, plus each one
-    (precision and channels_last: models.bevplace.embed_images)."""
+    """Loop-closure results per environment: mean max-F1 / R@1 over its test sequences, plus each one, and
+    the bootstrap 95 % interval of the mean max-F1 (block bootstrap per sequence, draws averaged over the
+    sequences; precision and channels_last: models.bevplace.embed_images)."""
     # Imported here, not at the top: the rest of this module is numpy-only, and the evaluation benchmark
     # measures the peak RSS of a process that imports it (torch alone adds about 250 MB).
     from models.bevplace import embed_images
     rows = []
     for env in envs:
-        per_seq = []
+        per_seq, draws = [], []
         for seq in env.tests:
             desc = embed_images(model, seq.images, device, batch, progress, desc=f"eval {env.name}",
                                 precision=precision, channels_last=channels_last)
-            res = evaluate_sequence(desc, seq.positions, seq.times, **env.eval)
+            res = evaluate_sequence(desc, seq.positions, seq.times, **env.eval, draws_out=draws)
             per_seq.append({"sequence": seq.name, **res})
+        mean_draws = np.mean(draws, axis=0)  # an environment's score is the mean over its sequences: so are draws
         rows.append({"env": env.name, "max_f1": float(np.mean([r["max_f1"] for r in per_seq])),
+                     "max_f1_ci95": [float(np.percentile(mean_draws, 2.5)), float(np.percentile(mean_draws, 97.5))],
                      "recall_at_1": float(np.mean([r["recall_at_1"] for r in per_seq])), "sequences": per_seq})
     return rows
 

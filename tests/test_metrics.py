@@ -279,3 +279,31 @@ def test_forgetting_needs_two_steps():
     assert metrics.mean_f1([[42.0]]) == 42.0
     with pytest.raises(ValueError, match="T >= 2"):
         metrics.forgetting([[42.0]])
+
+
+def test_bootstrap_draws_are_the_max_f1_of_the_resampled_queries():
+    # Each draw's weighted sweep must equal max_f1 of the queries it resampled, repeated as often as drawn.
+    rng = np.random.default_rng(5)
+    q = 120
+    rev = rng.random(q) < 0.6
+    cor = rev & (rng.random(q) < 0.6)
+    o = _outcomes(np.round(rng.random(q), 2), rev, cor, ~cor & (rng.random(q) < 0.7))
+    draws = metrics.bootstrap_max_f1(o, draws=20, block=7, seed=3)
+    # the same resamples, rebuilt from the generator the function uses
+    starts = np.random.default_rng(3).integers(0, q - 7 + 1, size=(20, -(-q // 7)))
+    for d, s in zip(draws, starts):
+        rows = (s[:, None] + np.arange(7)).ravel()[:q]
+        sub = _outcomes(o.dist[rows], o.revisit[rows], o.correct[rows], o.wrong[rows])
+        assert d == pytest.approx(metrics.max_f1(sub).f1)
+    assert np.array_equal(draws, metrics.bootstrap_max_f1(o, draws=20, block=7, seed=3))  # seeded
+    wide = metrics.bootstrap_max_f1(o, draws=400)
+    best = metrics.max_f1(o).f1
+    assert np.percentile(wide, 2.5) < best < np.percentile(wide, 97.5) and wide.std() > 0
+
+
+def test_evaluate_sequence_reports_a_bootstrap_interval_around_max_f1():
+    desc, pos, times, exclusion = _toy()
+    res = metrics.evaluate_sequence(desc, pos, times, revisit_radius_m=5.0, exclusion_s=exclusion)
+    lo, hi = res['max_f1_ci95']
+    assert 0.0 <= lo <= hi <= 1.0
+    json.dumps(res)  # still JSON-able

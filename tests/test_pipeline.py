@@ -54,6 +54,9 @@ def test_same_seed_same_results_and_clear_errors(cache, tmp_path):
     r1, r2 = (json.loads((tmp_path / r / 'results.json').read_text()) for r in ('r1', 'r2'))
     assert r1['f1'] == r2['f1'] and len(r1['f1']) == 3 and r1['envs'] == ['roads', 'city', 'aerial']
     assert any(v > 0 for row in r1['f1'] for v in row)  # the check compares real numbers, not zeros
+    for row in r1['evaluations'][-1]:  # a bootstrap 95 % interval per environment
+        lo, hi = row['max_f1_ci95']
+        assert 0.0 <= lo <= hi <= 1.0
     assert (tmp_path / 'r1' / 'done').is_file() and (tmp_path / 'r1' / 'config.yaml').is_file()
     bad = ocl(cache, tmp_path / 'r3', 'method.name=nope', check=False)
     assert bad.returncode != 0 and 'valid' in bad.stderr and 'oclplace' in bad.stderr
