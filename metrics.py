@@ -318,8 +318,8 @@ def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: in
     block = min(block, q)
     starts = rng.integers(0, q - block + 1, size=(draws, -(-q // block)))  # block starts of each draw
     rows = (starts[:, :, None] + np.arange(block)).reshape(draws, -1)[:, :q]  # (draws, q) query indices
-    weight = np.zeros((draws, q))
-    np.add.at(weight, (np.arange(draws)[:, None], rows), 1.0)  # multiplicity of each query in each draw
+    flat = (rows + q * np.arange(draws)[:, None]).ravel()
+    weight = np.bincount(flat, minlength=draws * q).reshape(draws, q).astype(np.float64)  # multiplicities
     order = np.argsort(o.dist, kind="stable")
     d = o.dist[order]
     ends = np.flatnonzero(np.r_[d[1:] != d[:-1], True])  # ties are accepted together, as in threshold_sweep
