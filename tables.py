@@ -223,7 +223,8 @@ def mechanisms(records: list[dict]) -> str:
                  if k != 'env'}
         anchors = max(total.get('anchors', 0), 1)
         shares = [f'{100 * total.get(f"positives_{b}", 0) / anchors:.0f}' for b in ('loop', 'partner', 'nearest')]
-        rows.append([Path(rec['_dir']).as_posix().split('/')[-2], str(rec['seed']),
+        run = Path(rec['run']) if 'run' in rec else Path(rec['_dir'])  # a record file's run, or a run folder
+        rows.append([run.parent.name, str(rec['seed']),
                      *(str(total.get(k, 0)) for k in MECHANISM_COLUMNS.values()), *shares,
                      f'{total.get("negatives", 0) / anchors:.2f}',
                      f'{100 * total.get("anchors_with_k_negatives", 0) / anchors:.0f}'])
