@@ -257,7 +257,10 @@ def test_failures_and_ctrl_c_are_one_line(capsys):
 def test_ctrl_c_of_a_script_exits_130_without_traceback(cache, tmp_path):
     cmd = [sys.executable, 'train_offline.py', 'configs/debug.yaml', f'cache_dir={cache}',
            f'pretrain.run_dir={tmp_path}', 'pretrain.epochs=50']
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # A shell's background job inherits SIGINT ignored, and Python then never raises KeyboardInterrupt:
+    # start the script with the default disposition, as a terminal would.
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while 'epoch' not in ((tmp_path / 'log.txt').read_text() if (tmp_path / 'log.txt').is_file() else ''):
         assert proc.poll() is None and time.time() < deadline
