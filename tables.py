@@ -146,6 +146,26 @@ def best(table: Table) -> list[float | None]:
     return out
 
 
+def within_noise(table: Table) -> list[list[bool]]:
+    """Per row and value column: True for a ranked cell that is not the best but whose mean lies within two
+    standard errors of the difference from the best cell's, |m - m_best| < 2 sqrt(s^2/n + s_best^2/n_best).
+    Both cells need >= 2 seeds (our cells; the paper's have n = 0); the best is the first cell with the top
+    mean. With 2 seeds the test is weak: it flags what the seeds cannot tell apart, it proves no gap."""
+    tops, ranked = best(table), table.rows[table.references:]
+    marks = [[False] * len(table.columns) for _ in table.rows]
+    for k, top in enumerate(tops):
+        winner = next((cells[k] for _, cells in ranked if cells[k] is not None and round(cells[k].mean, 2) == top),
+                      None)
+        if winner is None or winner.n < 2:
+            continue
+        for i, (_, cells) in enumerate(table.rows[table.references:], start=table.references):
+            c = cells[k]
+            if c is None or c.n < 2 or round(c.mean, 2) == top:
+                continue
+            marks[i][k] = abs(c.mean - winner.mean) < 2 * (c.std ** 2 / c.n + winner.std ** 2 / winner.n) ** 0.5
+    return marks
+
+
 def seeds_note(table: Table) -> str:
     """E.g. 'mean ± std over 5 seeds per cell; best per column in bold' or 'one seed per cell'."""
     ns = sorted({c.n for _, cells in table.rows for c in cells if c is not None and c.n})
@@ -156,35 +176,37 @@ def seeds_note(table: Table) -> str:
         note += ' (one-seed cells: value only)' if ns[0] == 1 else ''
     if any(top is not None for top in best(table)):
         note += '; best per column in bold'
+    if any(any(row) for row in within_noise(table)):
+        note += '; † within two standard errors of the best (the seeds cannot tell them apart)'
     return note
 
 
 def markdown(table: Table) -> str:
     tops = best(table)
 
-    def cell(s: Stat | None, top: float | None) -> str:
+    def cell(s: Stat | None, top: float | None, noise: bool) -> str:
         if s is None:
             return '–'
         text = f'{s.mean:.2f} ± {s.std:.2f}' if s.n != 1 else f'{s.mean:.2f}'
-        return f'**{text}**' if round(s.mean, 2) == top else text
+        return f'**{text}**' if round(s.mean, 2) == top else text + (' †' if noise else '')
 
     head = table.label_headers + [f'{c.group} {c.label}'.strip() for c in table.columns]
     lines = [f'**{table.title}** ({seeds_note(table)})', '', '| ' + ' | '.join(head) + ' |',
              '|' + '---|' * len(table.label_headers) + '---:|' * len(table.columns)]
-    for labels, cells in table.rows:
+    for (labels, cells), noise in zip(table.rows, within_noise(table)):
         marks = [('✓' if v else '✗') if isinstance(v, bool) else v for v in labels]
-        lines.append('| ' + ' | '.join(marks + [cell(s, t) for s, t in zip(cells, tops)]) + ' |')
+        lines.append('| ' + ' | '.join(marks + [cell(s, t, z) for s, t, z in zip(cells, tops, noise)]) + ' |')
     return '\n'.join(lines) + '\n'
 
 
 def latex(table: Table) -> str:
     tops = best(table)
 
-    def cell(s: Stat | None, top: float | None) -> str:
+    def cell(s: Stat | None, top: float | None, noise: bool = False) -> str:
         if s is None:
             return '--'
         text = f'{s.mean:.2f} \\pm {s.std:.2f}' if s.n != 1 else f'{s.mean:.2f}'
-        return f'$\\mathbf{{{text}}}$' if round(s.mean, 2) == top else f'${text}$'
+        return f'$\\mathbf{{{text}}}$' if round(s.mean, 2) == top else f'${text}' + ('^\\dagger' if noise else '') + '$'
 
     def tex(label: str) -> str:
         text = label.replace('%', '\\%').replace('↑', '$\\uparrow$').replace('↓', '$\\downarrow$')
@@ -201,9 +223,9 @@ def latex(table: Table) -> str:
         starts = np.cumsum([n_lab + 1] + spans[:-1])
         lines.append(' '.join(f'\\cmidrule(lr){{{s}-{s + n - 1}}}' for s, n in zip(starts, spans)))
     lines += [' & '.join(table.label_headers + [tex(c.label) for c in table.columns]) + ' \\\\', '\\midrule']
-    for labels, cells in table.rows:
+    for (labels, cells), noise in zip(table.rows, within_noise(table)):
         marks = [('\\checkmark' if v else '$\\times$') if isinstance(v, bool) else tex(v) for v in labels]
-        lines.append(' & '.join(marks + [cell(s, t) for s, t in zip(cells, tops)]) + ' \\\\')
+        lines.append(' & '.join(marks + [cell(s, t, z) for s, t, z in zip(cells, tops, noise)]) + ' \\\\')
     return '\n'.join(lines + ['\\bottomrule', '\\end{tabular}']) + '\n'
 
 

@@ -140,3 +140,14 @@ def test_mechanisms_sum_each_runs_counters_over_its_environments(tmp_path, capsy
         ('50', '50', '2.75', '75')
     with pytest.raises(tables.RecordError, match='mechanisms'):
         tables.main([str(RUNS / 'table2'), '--mechanisms'])  # runs made before the counters
+
+
+def test_cells_within_two_standard_errors_of_the_best_are_marked():
+    # M = 100 mF1: ER 81.00 ± 1.41 vs the best, OCLPlace 82.67 ± 0.94 (2 seeds each): 2 SE = 2 sqrt(1.41^2/2 +
+    # 0.94^2/2) = 2.40 > 1.67, so ER is marked. M = 100 F: ER 4.50 ± 0.71 vs 1.50 ± 0.71: 2 SE = 1.41 < 3.0.
+    table = tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=False)
+    marks = tables.within_noise(table)
+    er = [labels[0] for labels, _ in table.rows].index('ER')
+    assert marks[er][:2] == [True, False]
+    ocl = [labels[0] for labels, _ in table.rows].index('OCLPlace')
+    assert marks[ocl][:2] == [False, False]  # the best itself is never marked
