@@ -237,7 +237,7 @@ def test_config_errors_come_before_the_run_folder(tmp_path):
     assert not (tmp_path / 'run').exists()
 
 
-def test_failures_and_ctrl_c_are_one_line(capsys):
+def test_failures_and_ctrl_c_are_one_line(capsys, monkeypatch):
     from utils.runtime import script_main
 
     def disk_full():
@@ -252,6 +252,9 @@ def test_failures_and_ctrl_c_are_one_line(capsys):
     with pytest.raises(SystemExit) as e:
         script_main(ctrl_c)
     assert e.value.code == 130 and capsys.readouterr().err == 'interrupted (Ctrl-C)\n'
+    monkeypatch.setenv('OCLPLACE_DEBUG', '1')  # the full traceback, for a ValueError that is a bug
+    with pytest.raises(OSError, match='No space left'):
+        script_main(disk_full)
 
 
 def test_ctrl_c_of_a_script_exits_130_without_traceback(cache, tmp_path):

@@ -1,6 +1,7 @@
 """What the three entry scripts share: run folder + log, thread limits, device, one-line failures."""
 from __future__ import annotations
 
+import os
 import platform
 import sys
 import time
@@ -87,11 +88,14 @@ def script_main(main: Callable[[], None]) -> None:
     """Run a script's main. A known error (a bad config, data set or checkpoint: ValueError) and a failed
     write (OSError, e.g. a full disk) end with one line `error: ...` and exit code 1, Ctrl-C with one line
     and 130 (128 + SIGINT, as a shell reports it). Files are written atomically, so nothing half-written
-    stays; --resume continues from the last checkpoint."""
+    stays; --resume continues from the last checkpoint. OCLPLACE_DEBUG=1 in the environment shows the full
+    traceback instead (a ValueError can also be a bug, whose one line would hide where it came from)."""
     try:
         main()
     except KeyboardInterrupt:
         print('interrupted (Ctrl-C)', file=sys.stderr)
         sys.exit(130)
     except (ValueError, OSError) as e:
+        if os.environ.get('OCLPLACE_DEBUG'):
+            raise
         sys.exit(f'error: {e}')
