@@ -269,13 +269,21 @@ def threshold_sweep(outcomes: LoopClosureOutcomes) -> tuple[np.ndarray, np.ndarr
     of equal distances, so queries tied at one distance are accepted together. O(Q log Q); the
     rows are the points of the precision-recall curve.
     """
-    o = outcomes
+    thresholds, tp, fp, fn = _weighted_sweep(outcomes, np.ones((1, outcomes.dist.size), dtype=np.int64))
+    return thresholds, tp[0], fp[0], fn[0]
+
+
+def _weighted_sweep(o: LoopClosureOutcomes, weight: np.ndarray) -> tuple[np.ndarray, ...]:
+    """threshold_sweep with each query counted weight[b, q] times, for B weightings at once (B, Q):
+    thresholds (U,), tp, fp, fn (B, U)."""
     order = np.argsort(o.dist, kind="stable")
     d = o.dist[order]
     ends = np.flatnonzero(np.r_[d[1:] != d[:-1], True]) if d.size else np.zeros(0, dtype=np.int64)
-    tp = np.cumsum(o.correct[order])[ends]
-    fp = np.cumsum(o.wrong[order])[ends]
-    fn = np.count_nonzero(o.revisit) - np.cumsum(o.revisit[order])[ends]  # revisits still rejected
+    w = weight[:, order]
+    tp = np.cumsum(w * o.correct[order], axis=1)[:, ends]
+    fp = np.cumsum(w * o.wrong[order], axis=1)[:, ends]
+    revisit = w * o.revisit[order]
+    fn = revisit.sum(axis=1, keepdims=True) - np.cumsum(revisit, axis=1)[:, ends]  # revisits still rejected
     return d[ends], tp, fp, fn
 
 
@@ -304,8 +312,7 @@ def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: in
 
     Neighbouring frames see the same place, so queries are resampled in blocks of `block` consecutive
     queries (a moving-block bootstrap; block = 1 resamples queries one by one). A resample is a vector of
-    multiplicities over the queries; its exact threshold sweep takes weighted cumulative sums in the
-    distance order of the whole sequence, so all draws cost two (draws, Q) cumulative sums. Seeded: the
+    multiplicities over the queries, and all draws share one weighted exact sweep (`_weighted_sweep`). Seeded: the
     same outcomes give the same draws.
     """
     o = outcomes
@@ -320,14 +327,7 @@ def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: in
     rows = (starts[:, :, None] + np.arange(block)).reshape(draws, -1)[:, :q]  # (draws, q) query indices
     flat = (rows + q * np.arange(draws)[:, None]).ravel()
     weight = np.bincount(flat, minlength=draws * q).reshape(draws, q).astype(np.float64)  # multiplicities
-    order = np.argsort(o.dist, kind="stable")
-    d = o.dist[order]
-    ends = np.flatnonzero(np.r_[d[1:] != d[:-1], True])  # ties are accepted together, as in threshold_sweep
-    w = weight[:, order]
-    tp = np.cumsum(w * o.correct[order], axis=1)[:, ends]
-    fp = np.cumsum(w * o.wrong[order], axis=1)[:, ends]
-    revisit = w * o.revisit[order]
-    fn = revisit.sum(axis=1, keepdims=True) - np.cumsum(revisit, axis=1)[:, ends]
+    _, tp, fp, fn = _weighted_sweep(o, weight)
     f1 = np.where(tp > 0, 2 * tp / np.maximum(2 * tp + fp + fn, 1e-12), 0.0)
     return f1.max(axis=1)
 

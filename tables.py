@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -241,8 +242,9 @@ def mechanisms(records: list[dict]) -> str:
     positives by rule of Eq. 16 and the distinct negatives per anchor. Runs without counters are left out."""
     rows = []
     for rec in sorted((r for r in records if r.get('mechanisms')), key=lambda r: r['_dir']):
-        total = {k: sum(env.get(k, 0) for env in rec['mechanisms']) for env in rec['mechanisms'] for k in env
-                 if k != 'env'}
+        total = Counter()
+        for env in rec['mechanisms']:
+            total.update({k: v for k, v in env.items() if k != 'env'})
         anchors = max(total.get('anchors', 0), 1)
         shares = [f'{100 * total.get(f"positives_{b}", 0) / anchors:.0f}' for b in ('loop', 'partner', 'nearest')]
         run = Path(rec['run']) if 'run' in rec else Path(rec['_dir'])  # a record file's run, or a run folder
