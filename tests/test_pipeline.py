@@ -92,8 +92,12 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     assert bad.returncode != 0 and 'different config (changed: memory)' in bad.stderr
     stale = killed / 'checkpoints' / '.last.pth.x1y2z3.tmp'  # as a SIGKILL mid-write leaves it
     stale.write_bytes(b'partial')
+    live = killed / 'checkpoints' / f'.env2_eval.json.{os.getpid()}.a1b2.tmp'  # a writer that still runs
+    live.write_bytes(b'being written')
+    dead = killed / f'.results.json.{proc.pid}.c3d4.tmp'  # named by the killed run itself
+    dead.write_bytes(b'partial')
     ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', '--resume')
-    assert not stale.exists()
+    assert not stale.exists() and not dead.exists() and live.exists()
     a, b = (json.loads((d / 'results.json').read_text()) for d in (full, killed))
     assert a['f1'] == b['f1'] and a['recall_at_1'] == b['recall_at_1']
     assert a['mechanisms'] == b['mechanisms']  # counters are part of the checkpointed state

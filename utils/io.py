@@ -32,7 +32,8 @@ def _umask() -> int:
 def _atomic(path: Path, write) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.', suffix='.tmp')
+    # the writer's pid in the name tells remove_stale_temps whether the temporary file may still be in use
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.{os.getpid()}.', suffix='.tmp')
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; results are readable like any file the user writes
         with os.fdopen(fd, 'wb') as f:
@@ -48,12 +49,29 @@ def _atomic(path: Path, write) -> None:
 
 def remove_stale_temps(folder: Path) -> list[Path]:
     """Delete the temporary files that a killed writer left in folder (a checkpoint's can be hundreds of MB).
-    Only for the folder's lock holder: anyone else's temporary file may still be in use. eval.py writes its
-    JSON next to a run's checkpoints without taking the run's lock, so its temporary files are left alone."""
-    stale = sorted(p for p in Path(folder).glob('.*.tmp') if '_eval.json.' not in p.name)
+    A file whose writer (the pid in its name, `_atomic`) is still alive is kept: eval.py, for one, writes its
+    JSON next to a run's checkpoints without the run's lock. Names without a pid are from older writers."""
+    stale = sorted(p for p in Path(folder).glob('.*.tmp') if not _writer_alive(p))
     for path in stale:
         path.unlink(missing_ok=True)
     return stale
+
+
+def _writer_alive(tmp: Path) -> bool:
+    """Whether the process that named this temporary file (.<name>.<pid>.<random>.tmp) still runs."""
+    parts = tmp.name.rsplit('.', 3)  # [..name, pid, random, 'tmp']
+    if len(parts) < 4 or not parts[1].isdigit():
+        return False
+    pid = int(parts[1])
+    if pid == os.getpid():
+        return False  # this process is not writing it now: it asked to clean up
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        pass
+    return True
 
 
 def atomic_write_text(path: Path, text: str) -> None:
