@@ -24,12 +24,12 @@ bench: $(STAMP)
 	$(PY) bench.py --quick
 
 # The GPU check (issue: paper preset on CUDA): the CUDA tests, descriptor and online-step benchmarks on the
-# device (bench_gpu.json), then the paper-preset synthetic protocol at 0.3 of its length end to end
+# device (bench_gpu.json), then the paper-preset synthetic protocol at 0.07 of its length end to end
 # (runs/bench_gpu/results.json, time_s). Install a CUDA torch build into .venv first.
 bench-gpu: $(STAMP)
 	$(PY) -m pytest tests/test_cuda.py -m cuda
 	$(PY) bench.py --only descriptor,online --out bench_gpu.json
-	$(PY) run_ocl.py device=cuda synthetic.world.length_scale=0.3 run_dir=runs/bench_gpu progress=false
+	$(PY) run_ocl.py device=cuda synthetic.world.length_scale=0.07 run_dir=runs/bench_gpu progress=false
 
 # Quick mode (REPRODUCE.md): Table II at M = 200 x 2 seeds, Fig. 2, Fig. 3 and the heatmaps on the synthetic
 # world with configs/quick.yaml; under an hour on 2 cores. Rerunning skips finished runs.

@@ -4,19 +4,44 @@ runs never re-parse scans or bags. Optional: the scripts also build missing cach
     python prepare.py                                   # synthetic world, paper geometry
     python prepare.py configs/cpu.yaml                  # synthetic world, CPU preset
     python prepare.py protocol=real real.data_root=/data
+    python prepare.py --stats [CONFIG.yaml] [key=value]  # revisit structure and stream pairs only (no BEVs):
+                                                         # a Markdown table, and JSON with --out FILE
 """
 from __future__ import annotations
 
-import sys
+import argparse
 
-from datasets.base import DatasetError
-from datasets.protocol import load_environments
-from utils.config import ConfigError, load_config, split_args
+from datasets.protocol import environment_names, load_environments, open_sequences
+from datasets.revisits import environment_stats, format_stats
+from utils.config import load_config, split_args
+from utils.io import atomic_write_json
+from utils.runtime import script_main
+
+
+def protocol_stats(cfg: dict) -> dict[str, dict]:
+    """datasets.revisits.environment_stats of every environment of the configured protocol."""
+    block = cfg[cfg['protocol']]
+    out = {}
+    for name, (train, tests, _) in open_sequences(cfg, environment_names(cfg)).items():
+        out[name] = environment_stats((train.poses, train.times), [(s.poses, s.times) for s in tests],
+                                      block['environments'][name]['eval'], cfg['memory'])
+    return out
 
 
 def main(argv=None) -> None:
-    files, overrides = split_args(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value')
+    p.add_argument('--stats', action='store_true', help='print the revisit structure; build no BEV cache')
+    p.add_argument('--out', default=None, help='with --stats: also write the statistics as JSON here')
+    a = p.parse_intermixed_args(argv)
+    files, overrides = split_args(a.args)
     cfg = load_config(files, overrides)
+    if a.stats:
+        stats = protocol_stats(cfg)
+        print(format_stats(stats))
+        if a.out:
+            atomic_write_json(a.out, stats)
+        return
     for env in load_environments(cfg):
         seqs = [env.train, *env.tests]
         print(f'{env.name}: ' + ', '.join(f'{s.name} {len(s)} frames {s.images.shape[1]}x{s.images.shape[2]}'
@@ -24,7 +49,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == '__main__':
-    try:
-        main()
-    except (ConfigError, DatasetError, ValueError) as e:
-        sys.exit(f'error: {e}')
+    script_main(main)

@@ -11,8 +11,8 @@ the matrix, mF1 (Eq. 21) and forgetting F (Eq. 22), then a `done` marker.
     python run_ocl.py configs/cpu.yaml --resume              # continue a killed run where it stopped
     python run_ocl.py protocol=real real.data_root=/data     # the paper's six datasets
 
-The offline model is pretrain.checkpoint when set; otherwise train_offline.py runs once (same config and
-seed) into <cache_dir>/pretrained/<hash>/ and every method and run with those settings reuses it.
+The offline model is pretrain.checkpoint when set; otherwise train_offline.py runs once (same settings and
+pretrain.seed) into <cache_dir>/pretrained/<hash>/ and every method and run seed with those settings reuses it.
 """
 from __future__ import annotations
 
@@ -67,10 +67,12 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     if cfg['pretrain']['checkpoint']:
         return Path(cfg['pretrain']['checkpoint'])
     block = cfg[cfg['protocol']]
-    first = environment_names(cfg)[0]
-    key = config_hash({'protocol': cfg['protocol'], 'env': first, 'env_cfg': block['environments'][first],
-                       'data': block.get('world', block.get('data_root')), 'bev': cfg['bev'],
-                       'model': cfg['model'], 'seed': cfg['seed'],
+    names = environment_names(cfg)
+    trained = names if cfg['pretrain']['environments'] == 'all' else names[:1]
+    # the run seed is not part of the key: every seed of a setting starts from one offline model (pretrain.seed)
+    key = config_hash({'protocol': cfg['protocol'], 'envs': trained,
+                       'env_cfg': {n: block['environments'][n] for n in trained},
+                       'data': block.get('world', block.get('data_root')), 'bev': cfg['bev'], 'model': cfg['model'],
                        'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir')}})
     out = Path(cfg['cache_dir']) / 'pretrained' / key
 
@@ -94,7 +96,7 @@ CHECKPOINT_FORMAT = 2
 def check_before_work(cfg: dict, resume: bool) -> dict | None:
     """What the config and the files it names decide, checked before the run folder, the data and the offline
     pre-training (hours at paper scale) exist. Returns the checkpoint to resume from, if any."""
-    get_method(cfg['method']['name'])
+    get_method(cfg['method']['name']).check_config(cfg)
     if cfg['pretrain']['checkpoint']:  # missing, unreadable or not this network: found now, not after the data
         load_weights(build_model(cfg['model']), cfg['pretrain']['checkpoint'])
     last = Path(cfg['run_dir']) / 'checkpoints' / 'last.pth'

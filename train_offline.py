@@ -1,4 +1,5 @@
-"""Offline pre-training of BEVPlace++ on the first environment's training sequence (the paper's KITTI 00 step).
+"""Offline pre-training of BEVPlace++ on the first environment's training sequence (the paper's KITTI 00 step),
+or with pretrain.environments=all on every environment's training sequence at once (the joint upper bound).
 
 The BEVPlace++ recipe (official main.py, zjuluolun/BEVPlace2): positives closer than pretrain.pos_radius_m,
 negatives farther than pretrain.neg_radius_m; each epoch re-embeds every training frame (randomly rotated)
@@ -74,6 +75,17 @@ def embed_rotated(model, images: np.ndarray, gen: torch.Generator | None, device
     return np.concatenate(out)
 
 
+def training_frames(envs: list) -> tuple[np.ndarray, np.ndarray]:
+    """Images (N, S, S) uint8 and positions (N, 3) m of the environments' training sequences, one after the
+    other. Each environment has its own world frame, so environment k is shifted by k * 1e6 m in x: frames
+    of different environments are never positives of each other, and always valid negatives."""
+    if len(envs) == 1:
+        return envs[0].train.images, envs[0].train.positions
+    shift = np.array([1e6, 0.0, 0.0])
+    return (np.concatenate([np.asarray(e.train.images) for e in envs]),
+            np.concatenate([e.train.positions + k * shift for k, e in enumerate(envs)]))
+
+
 def mine_tuples(desc: np.ndarray, positions: np.ndarray, pos_r: float, neg_r: float, k: int,
                 rng: np.random.Generator, chunk: int = 1024) -> list[tuple[int, int, np.ndarray]]:
     """(query, random positive, k hardest negatives) for every frame that has a positive and k negatives.
@@ -123,16 +135,18 @@ def main(argv=None) -> None:
         ck = load_checkpoint(ckpt_path, ('model', 'optimizer', 'rng', 'torch_gen', 'epoch', 'history'))
     device = resolve_device(cfg)
 
-    # ==== run folder, seed ====
+    # ==== run folder, seed (pretrain.seed: the online seeds of one setting share this model) ====
     run_dir = start_run(cfg, 'train_offline.py', pc['run_dir'])
-    rng = seed_everything(cfg['seed'])
-    gen = torch.Generator().manual_seed(cfg['seed'])
+    rng = seed_everything(pc['seed'])
+    gen = torch.Generator().manual_seed(pc['seed'])
 
-    # ==== data: the first environment of the protocol ====
-    env = load_environments(cfg, names=environment_names(cfg)[:1])[0]
-    images, positions = env.train.images, env.train.positions
-    print(f'environment {env.name}: {len(images)} training frames {images.shape[1:]}, '
-          f'{len(env.tests)} test sequences')
+    # ==== data: the first environment of the protocol, or every one (the joint upper bound) ====
+    names = environment_names(cfg)
+    envs = load_environments(cfg, names=names if pc['environments'] == 'all' else names[:1])
+    images, positions = training_frames(envs)
+    for env in envs:
+        print(f'environment {env.name}: {len(env.train.images)} training frames {env.train.images.shape[1:]}, '
+              f'{len(env.tests)} test sequences')
 
     # ==== model and optimiser ====
     model = build_model(cfg['model']).to(device)
@@ -190,9 +204,13 @@ def main(argv=None) -> None:
         line = f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  active {rec["active"]:.2f}  tuples {len(tuples)}'
         every = pc['eval_every']
         if epoch == pc['epochs'] - 1 or (every and (epoch + 1) % every == 0):
-            rows = metrics.evaluate_environments(model, [env], device, cfg['ocl']['eval_batch'])
-            rec.update(test_max_f1=rows[0]['max_f1'], test_recall_at_1=rows[0]['recall_at_1'])
-            line += f'  {env.name} test max-F1 {rec["test_max_f1"]:.3f}  R@1 {rec["test_recall_at_1"]:.3f}'
+            rows = metrics.evaluate_environments(model, envs, device, cfg['ocl']['eval_batch'])
+            rec.update(test_max_f1=float(np.mean([r['max_f1'] for r in rows])),
+                       test_recall_at_1=float(np.mean([r['recall_at_1'] for r in rows])),
+                       test_max_f1_per_env={r['env']: r['max_f1'] for r in rows})
+            line += ''.join(f'  {r["env"]} test max-F1 {r["max_f1"]:.3f}' for r in rows)
+            if len(rows) == 1:
+                line += f'  R@1 {rec["test_recall_at_1"]:.3f}'
         history.append(rec)
         print(line)
         atomic_torch_save(ckpt_path, {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'epoch': epoch,
@@ -202,7 +220,8 @@ def main(argv=None) -> None:
     # ==== records ====
     atomic_torch_save(run_dir / 'model.pth', {'model': model.state_dict(), 'config': cfg, 'git': git_revision(),
                                               'epoch': pc['epochs'] - 1})
-    atomic_write_json(run_dir / 'results.json', {'script': 'train_offline.py', 'env': env.name,
+    atomic_write_json(run_dir / 'results.json', {'script': 'train_offline.py', 'env': envs[0].name,
+                                                 'envs': [e.name for e in envs],
                                                  'epochs': history, 'git': git_revision()})
     (run_dir / 'done').write_text('ok\n')
     print(f'saved {run_dir / "model.pth"}')

@@ -1,4 +1,4 @@
-# A tiny protocol for tests and smoke runs (seconds, not minutes): three environments of a world at a tenth
+# A tiny protocol for tests and smoke runs (seconds, not minutes): three environments of a world at a 40th
 # of the length, 33x33 images, a network with 2 rotations and 64-D descriptors, small memories.
 _base_: cpu.yaml
 progress: false
@@ -12,7 +12,7 @@ methods:
   oclplace: {forget_every: 5, pca_dim: 8, gamma_s: 5.0}
 synthetic:
   order: [roads, city, aerial]
-  world: {length_scale: 0.1, azimuth_scale: 0.1, workers: 1}
+  world: {length_scale: 0.025, azimuth_scale: 0.1, workers: 1}
   environments:              # the tiny sequences last ~5-10 s: a 2 s exclusion window keeps revisits
     roads:  {eval: {exclusion_s: 2.0}}
     city:   {eval: {exclusion_s: 2.0}}

@@ -28,6 +28,10 @@ model:                       # BEVPlace++ (REM + ResNet-34 conv1..layer2 + NetVL
 pretrain:                    # train_offline.py: BEVPlace++ recipe on the first environment's train sequence
   checkpoint: ''             # str; skip training and start the online protocol from this file (ours or official)
   run_dir: runs/pretrain     # str; where train_offline.py writes (its own folder: run_ocl.py runs use run_dir)
+  seed: 0                    # int >= 0; seeds offline training only: the seeds (`seed`) of one setting share one
+                             # offline model, as every run of the paper starts from one KITTI 00 model
+  environments: first        # first | all; train on the first environment (the paper) or on every environment's
+                             # train sequence together (the `joint` upper bound, configs/table2/joint.yaml)
   epochs: 8                  # int >= 0; passes over all queries, negatives re-mined from fresh descriptors each epoch
   lr: 1.0e-4                 # float > 0; Adam learning rate, no decay, no schedule
   batch_tuples: 4            # int >= 1; (query, positive, negatives) tuples per optimiser step
@@ -62,6 +66,7 @@ method:
 
 methods:                     # one block per method; a method reads only its own block
   source_only: {}            # no online learning: the offline model is evaluated after every step
+  joint: {}                  # the upper bound: offline on every environment (pretrain.environments=all), no online learning
   finetune: {}               # Sec. V-C; STM cleared at each boundary, ocl.batch_size STM anchors, no extra keys
   lwf:                       # Sec. V-C [26]; KL(softmax(f_old/T) || softmax(f_new/T)) over descriptor dims
     weight: 100.0            # float >= 0; lambda of the KL term (InCloud config/default.yaml incremental.weight)

@@ -1,7 +1,7 @@
 """Registry of online methods, keyed by the name used in configs (`method.name`).
 
 The key equals the file name and the class's `name`; configs/default.yaml has one `methods.<name>` block
-for each. Order is the paper's Table II order (source_only first, for Fig. 3).
+for each. Order is the paper's Table II order (source_only first, for Fig. 3), then the joint upper bound.
 """
 from methods.agem import AGEM
 from methods.base import Method
@@ -9,13 +9,14 @@ from methods.er import ER
 from methods.ewcpp import EWCpp
 from methods.finetune import FineTune
 from methods.incloud import InCloud
+from methods.joint import Joint
 from methods.lwf import LwF
 from methods.oclplace import OCLPlace
 from methods.source_only import SourceOnly
 from utils.config import ConfigError
 
 METHODS: dict[str, type[Method]] = {m.name: m for m in (SourceOnly, FineTune, LwF, EWCpp, AGEM, ER, InCloud,
-                                                        OCLPlace)}
+                                                        OCLPlace, Joint)}
 
 
 def get_method(name: str) -> type[Method]:

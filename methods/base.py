@@ -56,6 +56,10 @@ class Method:
         # wall seconds per phase of observe(), for logs and bench.py (not part of the state)
         self.timers = dict.fromkeys(('embed', 'refresh', 'memory', 'mining', 'train'), 0.0)
 
+    @staticmethod
+    def check_config(cfg: dict) -> None:
+        """Raise ConfigError when `cfg` cannot run this method; run_ocl.py calls it before any work."""
+
     # ---- hooks ----
     def begin_env(self, env: int) -> None:
         # The PairFormer never pairs frames of different environments, so it needs no reset here.

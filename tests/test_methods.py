@@ -99,7 +99,7 @@ def current_gradient(m, batch: TripletBatch) -> torch.Tensor:
 # ---- registry ----
 
 def test_registry_is_the_papers_order_and_names_match_modules():
-    assert list(METHODS) == PAPER_ORDER
+    assert list(METHODS) == PAPER_ORDER + ["joint"]  # then the upper bound (not in the paper)
     for name, cls in METHODS.items():
         assert cls.name == name and cls.__module__ == f'methods.{name}'
         assert name in load_config(None)['methods']

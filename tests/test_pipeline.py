@@ -65,6 +65,28 @@ def test_same_seed_same_results_and_clear_errors(cache, tmp_path):
     assert len(bad.stderr.strip().splitlines()) == 1  # one line, no traceback
 
 
+def test_seeds_share_one_offline_model_and_joint_trains_on_every_environment(cache, tmp_path):
+    """pretrain.seed, not the run seed, keys the offline model; the joint upper bound trains its own on all
+    environments' training sequences and refuses to run on the first one alone."""
+    def offline_model(res) -> Path:
+        line = next(x for x in res.stdout.splitlines() if x.startswith('offline model '))
+        return Path(line[len('offline model '):].split(':')[0])
+
+    seeds = [offline_model(ocl(cache, tmp_path / f's{k}', 'method.name=source_only', f'seed={k}')) for k in (0, 1)]
+    assert seeds[0] == seeds[1]  # one offline model for both seeds
+    assert json.loads((seeds[0].parent / 'results.json').read_text())['envs'] == ['roads']
+    f1 = [json.loads((tmp_path / s / 'results.json').read_text())['f1'] for s in ('s0', 's1')]
+    assert f1[0] == f1[1]  # source-only: the same model, evaluated the same way
+    other = offline_model(ocl(cache, tmp_path / 's2', 'method.name=source_only', 'pretrain.seed=1'))
+    assert other != seeds[0]
+    bad = ocl(cache, tmp_path / 'j0', 'method.name=joint', check=False)
+    assert bad.returncode != 0 and 'pretrain.environments' in bad.stderr
+    joint = offline_model(ocl(cache, tmp_path / 'j1', 'configs/table2/joint.yaml'))
+    assert json.loads((joint.parent / 'results.json').read_text())['envs'] == ['roads', 'city', 'aerial']
+    res = json.loads((tmp_path / 'j1' / 'results.json').read_text())
+    assert res['method'] == 'joint' and res['f1'][0] == res['f1'][-1] and res['f1'][0] != f1[0][0]
+
+
 def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     full = tmp_path / 'full'
     ocl(cache, full, 'method.name=oclplace', 'ocl.ckpt_every=2')

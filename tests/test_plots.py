@@ -100,7 +100,7 @@ def test_fig2_on_the_synthetic_world(tmp_path):
     from datasets import synthetic
     if not hasattr(synthetic, 'generate_world'):
         pytest.skip('datasets.synthetic.generate_world is not written yet')
-    args = ['configs/cpu.yaml', f'cache_dir={tmp_path / "cache"}', 'synthetic.world.length_scale=0.1',
+    args = ['configs/cpu.yaml', f'cache_dir={tmp_path / "cache"}', 'synthetic.world.length_scale=0.025',
             'progress=false']
     assert plots.main(['fig2', *args, '--frames', '2', '--out', str(tmp_path)]) == 0
     assert (tmp_path / 'fig2_synthetic.png').is_file() and (tmp_path / 'fig2_synthetic.pdf').is_file()

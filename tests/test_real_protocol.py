@@ -275,6 +275,21 @@ def test_prepare_builds_every_cache_once(data_root, cache):
     assert cache_entries(cache) == first  # nothing rebuilt, nothing added
 
 
+def test_prepare_stats_count_the_revisits_the_evaluation_scores(data_root, cache, tmp_path):
+    """`prepare.py --stats` reads poses only (no BEV cache) and counts the revisit queries exactly as the
+    evaluation does (test_run_ocl_fills_the_six_by_six_matrix checks n_revisits of the same sequences)."""
+    out = tmp_path / 'stats.json'
+    res = run('prepare.py', '--stats', '--out', out, f'real.data_root={data_root}', f'cache_dir={tmp_path / "c"}',
+              *OVERRIDES)
+    stats = json.loads(out.read_text())
+    assert list(stats) == ENVS and not (tmp_path / 'c' / 'bev').exists()
+    for env, s in stats.items():
+        n_tests = len(SEQUENCES[env]) - 1
+        assert s['revisit_queries'] == REVISITS.get(env, SCANS_PER_LAP) * n_tests, env
+        assert s['train_frames'] == N_SCANS and s['stream_pairs'] <= N_SCANS - 1
+        assert f'| {env} | {N_SCANS} |' in res.stdout
+
+
 def test_run_ocl_fills_the_six_by_six_matrix(data_root, cache, tmp_path):
     run_dir = tmp_path / 'run'
     run('run_ocl.py', f'real.data_root={data_root}', f'cache_dir={cache}', f'run_dir={run_dir}',

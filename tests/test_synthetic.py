@@ -16,7 +16,7 @@ from datasets.kitti import KittiSequence
 from datasets.synthetic import (DEFAULT_SETTINGS, ENVIRONMENTS, build_scene, generate_world, sensor_scan,
                                 session_trajectory, validate_settings)
 
-TINY = {'seed': 3, 'length_scale': 0.1, 'azimuth_scale': 0.05, 'frame_spacing_m': 2.0}
+TINY = {'seed': 3, 'length_scale': 0.035, 'azimuth_scale': 0.05, 'frame_spacing_m': 2.0}
 TESTS_PER_ENV = {'roads': 2, 'campus': 2, 'city': 1, 'garden': 2, 'forest': 2, 'aerial': 1}  # Table I
 
 
@@ -87,7 +87,7 @@ def test_second_call_regenerates_nothing_and_draws_no_progress_bar(tiny, capsys)
 
 
 def test_mismatching_or_partial_environment_is_regenerated(tmp_path):
-    settings = {**TINY, 'length_scale': 0.05}
+    settings = {**TINY, 'length_scale': 0.0175}
     generate_world(tmp_path, settings, envs=('city', 'garden'), progress=False)
     marker = tmp_path / 'city' / 'world.json'
     garden = _mtimes(tmp_path / 'garden')
@@ -123,34 +123,29 @@ def test_settings_are_validated():
         generate_world('unused', TINY, envs=('moon',))
 
 
-def _heading(poses: np.ndarray) -> np.ndarray:
-    return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
-
-
 @pytest.mark.parametrize('env', ENVIRONMENTS)
-def test_sessions_revisit_train_places_and_themselves(env):
-    """Full-scale trajectories (no ray casting): every test frame lies within 5 m of a train frame, both
-    directions occur, and every sequence revisits its own places more than 30 s later."""
+def test_protocol_has_statistical_power(env):
+    """Full-scale trajectories (no ray casting), scored with the evaluation's own revisit rule: the test
+    sequences hold >= 300 revisit queries in >= 4 separate segments, in both directions, at lateral offsets
+    up to ~4 m, nearly all with >= 3 database frames in the radius (the first and last query of a segment see
+    the old pass come into or leave the radius); the training stream forms >= 1000 pairs, so M = 1000 fills
+    twice; every test frame lies near a train frame."""
+    from datasets.revisits import environment_stats
+    from utils.config import load_config
+    cfg = load_config()
     settings = {'seed': 0}
     layout = build_scene(env, settings, 0)[0]
     trajectories = [session_trajectory(env, settings, k, layout) for k in range(TESTS_PER_ENV[env] + 1)]
-    train = trajectories[0][0]
-    for session, (poses, times) in enumerate(trajectories):
-        lo, hi = (150, 300) if session == 0 else (100, 240)
-        assert lo <= len(poses) <= hi, (env, session, len(poses))
-        xy = poses[:, :2, 3]
-        if session:
-            assert (cKDTree(train[:, :2, 3]).query(xy)[0] < 5.0).mean() > 0.95, (env, session)
-        pairs = cKDTree(xy).query_pairs(5.0, output_type='ndarray')
-        gaps = np.abs(times[pairs[:, 0]] - times[pairs[:, 1]])
-        assert (gaps > 30.0).sum() >= 10, (env, session)
-    # Across the test sessions, train places are revisited in the same and in the opposite direction.
-    turns = []
+    stats = environment_stats(trajectories[0], trajectories[1:], cfg['synthetic']['environments'][env]['eval'],
+                              cfg['memory'])
+    assert stats['stream_pairs'] >= 1000, stats
+    assert stats['revisit_queries'] >= 300 and stats['segments'] >= 4, stats
+    assert min(stats['same_direction'], stats['opposite_direction']) >= 50, stats
+    assert stats['lateral_offset_m'][0] < 0.5 and 2.0 <= stats['lateral_offset_m'][1] <= 4.5, stats
+    assert stats['support_below_3'] <= 0.07 * stats['revisit_queries'], stats
+    train = cKDTree(trajectories[0][0][:, :2, 3])
     for poses, _ in trajectories[1:]:
-        dist, idx = cKDTree(train[:, :2, 3]).query(poses[:, :2, 3])
-        turns.append(np.abs(np.angle(np.exp(1j * (_heading(poses) - _heading(train)[idx]))))[dist < 5.0])
-    turns = np.concatenate(turns)
-    assert (turns < np.pi / 4).sum() >= 5 and (turns > 3 * np.pi / 4).sum() >= 5, env
+        assert (train.query(poses[:, :2, 3])[0] < 5.0).mean() > 0.95, env
 
 
 def test_times_follow_the_platform_speed():
@@ -225,26 +220,40 @@ def test_forest_is_handheld_and_roads_are_driven():
     assert (attitude_std('roads') < 1.5).all()
 
 
-def _real_scans_dir() -> Path:
+def _real_scans() -> list[Path]:
+    """The six real KITTI scans of ../shared/data (kitti_real_scans and kitti_real_loop_pair)."""
     shared = os.environ.get('OCLPLACE_SHARED')
-    base = Path(shared) if shared else Path(__file__).resolve().parents[2] / 'shared'
-    return base / 'data' / 'kitti_real_scans'
+    base = (Path(shared) if shared else Path(__file__).resolve().parents[2] / 'shared') / 'data'
+    return sorted(base.glob('kitti_real_scans/*.bin')) + sorted(base.glob('kitti_real_loop_pair/*/*.bin'))
+
+
+REALISM_STATS = ('points', 'ground share', 'mean range m', 'share within 10 m', 'occupied voxels',
+                 'non-zero BEV pixels')
 
 
 def _scan_stats(points: np.ndarray) -> np.ndarray:
-    """Points per scan, share below z = -1.4 m (ground) and share of non-zero BEV density pixels."""
+    """REALISM_STATS of one scan: points, share below z = -1.4 m (ground), mean and share within 10 m of the
+    horizontal range (range profile), occupied 0.4 m voxels and the share of non-zero density pixels of the
+    BEV image, both within the +-40 m BEV crop."""
     from models.bev import density_image
-    return np.array([len(points), (points[:, 2] < -1.4).mean(), (density_image(points) > 0).mean()])
+    r = np.hypot(points[:, 0], points[:, 1])
+    crop = points[(np.abs(points[:, 0]) < 40) & (np.abs(points[:, 1]) < 40)]
+    voxels = len(np.unique(np.floor(crop[:, :3] / 0.4).astype(np.int64), axis=0))
+    return np.array([len(points), (points[:, 2] < -1.4).mean(), r.mean(), (r < 10).mean(), voxels,
+                     (density_image(points) > 0).mean()])
 
 
-def test_roads_sensor_resembles_real_kitti_scans():
-    src = _real_scans_dir()
-    if not (src / '000000.bin').is_file():
-        pytest.skip(f'real KITTI scans not found in {src}')
-    real = np.mean([_scan_stats(np.fromfile(src / f, '<f4').reshape(-1, 4)) for f in ('000000.bin', '000001.bin')],
-                   axis=0)
-    np.testing.assert_allclose(real, [124636, 0.600, 0.151], rtol=0.02)  # the README's statistics
+def test_roads_sensor_and_scene_resemble_real_kitti_scans():
+    """Ten native-resolution roads scans spread over the train session against the six real KITTI scans:
+    each statistic's mean within 15 % of the real scans' mean."""
+    files = _real_scans()
+    if len(files) < 6:
+        pytest.skip('the six real KITTI scans of ../shared/data are not beside the checkout')
+    real = np.array([_scan_stats(np.fromfile(f, '<f4').reshape(-1, 4)) for f in files])
+    assert real[:, 0].min() > 120000 and 0.45 < real[:, 1].min() < real[:, 1].max() < 0.61  # the READMEs'
     poses, _ = session_trajectory('roads', {'seed': 0}, 0)
-    frames = np.linspace(0, len(poses) - 1, 4).astype(int)
-    synthetic = np.mean([_scan_stats(sensor_scan('roads', {'seed': 0}, frame=int(f))[0]) for f in frames], axis=0)
-    np.testing.assert_allclose(synthetic, real, rtol=0.25)
+    frames = np.linspace(0, len(poses) - 1, 10).astype(int)
+    synthetic = np.array([_scan_stats(sensor_scan('roads', {'seed': 0}, frame=int(f))[0]) for f in frames])
+    ratio = synthetic.mean(0) / real.mean(0)
+    off = {name: round(float(q), 3) for name, q in zip(REALISM_STATS, ratio) if abs(q - 1) > 0.15}
+    assert not off, f'synthetic / real mean outside 1 +- 0.15: {off}'

@@ -26,6 +26,7 @@ from datasets.synthetic.layout import Layout, Terrain
 from datasets.synthetic.route import Leg, Motion, RouteShape, SessionPlan
 from datasets.synthetic.scene import SceneBuilder
 from datasets.synthetic.sensors import HDL32E, HDL64E, LIVOX_AVIA, VLP16, Sensor
+from datasets.synthetic.traffic import TrafficSpec
 
 # populate(layout, builder, static_rng, session, foliage, session_rng) adds the objects of one session.
 Populate = Callable[[Layout, SceneBuilder, np.random.Generator, int, float, np.random.Generator], None]
@@ -44,6 +45,7 @@ class EnvSpec:
     section_m: float                   # typical section length, m
     margin_m: float                    # world extent beyond the route's bounding box, m
     populate: Populate
+    traffic: TrafficSpec = TrafficSpec()  # what drives and walks by while a session runs
 
 
 def _mutable(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, xy: np.ndarray,
@@ -67,15 +69,24 @@ def _mutable(lay: Layout, b: SceneBuilder, static: np.random.Generator, session:
 
 def _cars_in_slots(lay: Layout, b: SceneBuilder, static: np.random.Generator, rng: np.random.Generator,
                    spacing_m: float, offset_m: tuple[float, float], sections: tuple[str, ...] | None,
-                   occupancy: float, perpendicular: bool = False) -> None:
-    """Parking slots fixed by the layout; which slots hold a car, and which car, changes per session."""
+                   occupancy: float, perpendicular: bool = False, turnover: float = 0.3) -> None:
+    """Parking slots fixed by the layout; which slots hold a car, and which car, changes per session, and a
+    `turnover` share of the slots changes state at a random time while the session runs (a car leaves or
+    one arrives), so a place revisited within one session is not quite the same place."""
     xy, yaw = lay.along(static, spacing_m, offset_m, sections, jitter=0.0)
     kept = lay.claim(xy, 1.3 if perpendicular else 0.95, static)
     xy, yaw = xy[kept], yaw[kept] + (np.pi / 2 if perpendicular else 0.0)
-    here = rng.random(len(xy)) < occupancy
-    k = int(here.sum())
-    shift = rng.uniform(-0.4, 0.4, k)[:, None] * np.stack([np.cos(yaw[here]), np.sin(yaw[here])], 1)
-    objects.cars(b, xy[here] + shift, yaw[here] + rng.normal(0, 0.03, k) + np.pi * (rng.random(k) < 0.5), rng)
+    n = len(xy)
+    here = rng.random(n) < occupancy
+    flips = rng.random(n) < turnover
+    when = rng.uniform(0.0, b.horizon_s, n)
+    shift = rng.uniform(-0.4, 0.4, n)[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], 1)
+    yaw = yaw + rng.normal(0, 0.03, n) + np.pi * (rng.random(n) < 0.5)
+    still = here & ~flips
+    objects.cars(b, xy[still] + shift[still], yaw[still], rng)
+    windows = np.where(here[flips, None], np.stack([np.zeros(n), when], 1)[flips],
+                       np.stack([when, np.full(n, np.inf)], 1)[flips])  # leaves at `when` / arrives then
+    objects.cars(b, xy[flips] + shift[flips], yaw[flips], rng, windows)
 
 
 def _side_streets(lay: Layout, static: np.random.Generator, spacing_m: float, half_width_m: float,
@@ -121,7 +132,18 @@ def _roads(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: i
                   foliage)
     xy = lay.scatter(static, 0.008, (10.0, 30.0), village)
     objects.bushes(b, xy[lay.claim(xy, 1.0, static)], static, (0.6, 1.6), (1.0, 2.5), 1.5, foliage)
-    _cars_in_slots(lay, b, static, rng, 6.5, (5.6, 5.9), village, 0.55)
+    _cars_in_slots(lay, b, static, rng, 6.5, (5.6, 5.9), village, 0.7)
+    # Roadside clutter everywhere but the highway: a near-continuous band of scrub, hedge and verge
+    # vegetation, sign posts, bins and garden sheds, as in KITTI's residential streets (the road is rarely
+    # open to the fields within 10 m).
+    xy, yaw = lay.along(static, 3.0, (4.8, 7.5), village + country)
+    keep = lay.claim(xy, 0.9, static) & (static.random(len(xy)) < 0.75)
+    objects.bushes(b, xy[keep], static, (0.6, 1.2), (0.8, 2.6), 1.0, foliage, (1.5, 3.0), yaw[keep])
+    xy, _ = lay.along(static, 12.0, (4.3, 4.6), village + country)
+    objects.poles(b, xy[lay.claim(xy, 0.2, static)], static, (2.0, 3.0), 0.05, refl=0.7)
+    xy, yaw = lay.along(static, 20.0, (5.0, 7.0), village)
+    keep = lay.claim(xy, 0.8, static)
+    objects.buildings(b, xy[keep], yaw[keep], static, (0.6, 1.2), (0.6, 1.0), (0.8, 1.3), roof_prob=0.0)
     # Country roads: tree rows, hedgerows, farm buildings in the fields.
     xy = _subset(lay.along(static, 9.0, (6.0, 8.0), country)[0], 0.8, static)
     objects.trees(b, xy[lay.claim(xy, 1.2, static)], static, (8, 16), (2.5, 4), (0.15, 0.4), (0.3, 0.45), 0.8,
@@ -143,7 +165,7 @@ def _roads(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: i
     xy, _ = lay.along(static, 30.0, (5.6, 5.8), village + country)
     objects.poles(b, xy[lay.claim(xy, 0.3, static)], static, (5, 7), 0.1)
     # Everywhere: scattered trees, shrubs and a few buildings beyond the roadside.
-    xy = lay.scatter(static, 0.002, (12.0, 90.0))
+    xy = lay.scatter(static, 0.004, (9.0, 90.0))
     objects.trees(b, xy[lay.claim(xy, 2.0, static)], static, (7, 18), (2, 4), (0.15, 0.4), (0.3, 0.5), 0.8, foliage)
     xy = lay.scatter(static, 0.002, (7.0, 60.0))
     objects.bushes(b, xy[lay.claim(xy, 1.2, static)], static, (0.6, 1.5), (0.8, 2.0), 2.0, foliage)
@@ -290,16 +312,34 @@ def _aerial(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: 
              lambda bb, p, y, r: objects.buildings(bb, p, y, r, (15, 30), (10, 20), (5, 8), roof_prob=0.0))
 
 
-def _plans(lane_m: float, other_m: float, tests: int, wander_m: float = 0.0, extra_height_m: float = 0.0
-           ) -> tuple[SessionPlan, ...]:
-    """Train: 1.4 laps (revisits its start after a lap). With two test sessions, 01 drives 1.15 laps against
-    the train direction and 02 half a lap, a U-turn and back at another lateral offset; a single test session
-    drives 0.8 laps against the train direction, U-turns and drives 0.4 laps with it."""
-    train = SessionPlan(0.0, (Leg(1.4, 1, lane_m),), wander_m)
-    if tests == 1:
-        return train, SessionPlan(0.5, (Leg(0.8, -1, lane_m), Leg(0.4, 1, other_m)), wander_m, extra_height_m)
-    return (train, SessionPlan(0.5, (Leg(1.15, -1, lane_m),), wander_m, extra_height_m),
-            SessionPlan(0.25, (Leg(0.55, 1, other_m), Leg(0.55, -1, other_m)), wander_m, -extra_height_m))
+def _zigzag(first_m: float, new_m: float, turns: int, perimeter_m: float, offsets_m: tuple[float, ...]
+            ) -> tuple[Leg, ...]:
+    """Legs of an exploring test session: out first_m, then `turns` U-turns, each leg going new_m beyond the
+    previous leg's far end, leg k at lateral offset offsets_m[k % len] (left of its travel direction). Every
+    leg after the first revisits the places of the earlier ones (opposite direction near its start, both
+    directions further on) and ends on new ground, so the revisits of one sequence fall into separate
+    segments: near each U-turn the older pass is inside the exclusion window."""
+    lengths = [first_m + k * new_m for k in range(turns + 1)]
+    return tuple(Leg(m / perimeter_m, 1 if k % 2 == 0 else -1, offsets_m[k % len(offsets_m)])
+                 for k, m in enumerate(lengths))
+
+
+def _plans(perimeter_m: float, train_m: float, offsets_m: tuple[float, ...],
+           tests: tuple[tuple[float, float, float, int], ...], wander_m: float = 0.0,
+           extra_height_m: float = 0.0) -> tuple[SessionPlan, ...]:
+    """Train: train_m of driving at offsets_m[0], half along the loop, a U-turn and half against it (revisits
+    in both directions for loop-aware mining, long enough that the largest memory fills twice). Tests:
+    (start fraction, first leg m, new ground per leg m, U-turns) each, an exploring zig-zag (_zigzag) whose
+    legs cycle through offsets_m, so revisits come at lateral offsets from 0 m (same side) to
+    |offset_j + offset_k| (opposite directions keep opposite sides)."""
+    half = train_m / 2 / perimeter_m
+    lane = offsets_m[0]
+    sessions = [SessionPlan(0.0, (Leg(half, 1, lane), Leg(half, -1, lane)), wander_m)]
+    for k, (start, first_m, new_m, turns) in enumerate(tests):
+        shifted = offsets_m[k:] + offsets_m[:k]  # the second test session starts in another lane
+        sessions.append(SessionPlan(start, _zigzag(first_m, new_m, turns, perimeter_m, shifted), wander_m,
+                                    (1.0 if k % 2 == 0 else -1.0) * extra_height_m))
+    return tuple(sessions)
 
 
 # Motion(speed m/s, speed jitter, mount height m, terrain_follow, hold_altitude, roll/pitch/yaw std deg,
@@ -307,41 +347,47 @@ def _plans(lane_m: float, other_m: float, tests: int, wander_m: float = 0.0, ext
 # Terrain(hill std m, hill wavelength m, roughness std m, roughness wavelength m, ...).
 ENV_SPECS: dict[str, EnvSpec] = {
     'roads': EnvSpec(
-        'roads', HDL64E, RouteShape(330.0, 1.6, 2.5, 0.12),
+        'roads', HDL64E, RouteShape(1000.0, 1.6, 2.5, 0.12),
         Terrain(1.0, 150.0, 0.03, 2.0, corridor_half_m=3.6, corridor_refl=0.3, ground_refl=0.4),
         Motion(8.0, 0.2, 1.73, True, False, (0.3, 0.3, 0.3), 0.01, 20.0),
-        sessions=_plans(-1.75, -1.75, tests=2), foliage=(1.0, 0.9, 1.1),
-        sections=('village', 'country', 'village', 'highway'), section_m=85.0, margin_m=60.0, populate=_roads),
+        sessions=_plans(1000.0, 2150.0, (-1.75, -1.5), ((0.3, 230.0, 100.0, 2), (0.7, 230.0, 100.0, 2))), foliage=(1.0, 0.9, 1.1),
+        sections=('village', 'country', 'village', 'highway'), section_m=85.0, margin_m=60.0, populate=_roads,
+        traffic=TrafficSpec(cars_per_km=8.0, car_speed_mps=(6.0, 14.0), people_per_km=2.0, people_offset_m=(-6.0, -4.5))),
     'campus': EnvSpec(
-        'campus', HDL32E, RouteShape(320.0, 1.3, 4.0, 0.08),
+        'campus', HDL32E, RouteShape(600.0, 1.3, 4.0, 0.08),
         Terrain(1.0, 120.0, 0.02, 2.0, corridor_half_m=2.0, corridor_refl=0.35, ground_refl=0.4),
         Motion(1.5, 0.15, 1.1, True, False, (0.5, 1.5, 1.0), 0.02, 6.0),
-        sessions=_plans(-0.6, 0.8, tests=2), foliage=(0.35, 1.0, 0.6),  # February, September, November
-        sections=('quad', 'halls', 'parking', 'halls'), section_m=75.0, margin_m=60.0, populate=_campus),
+        sessions=_plans(600.0, 2150.0, (-1.5, -0.5, 0.5, -1.0, 1.5), ((0.3, 50.0, 30.0, 4), (0.7, 50.0, 30.0, 4))), foliage=(0.35, 1.0, 0.6),  # February, September, November
+        sections=('quad', 'halls', 'parking', 'halls'), section_m=75.0, margin_m=60.0, populate=_campus,
+        traffic=TrafficSpec(people_per_km=40.0, people_offset_m=(-2.5, 2.5))),
     'city': EnvSpec(
-        'city', VLP16, RouteShape(340.0, 1.4, 8.0, 0.02),
+        'city', VLP16, RouteShape(900.0, 1.4, 8.0, 0.02),
         Terrain(0.5, 200.0, 0.01, 2.0, corridor_half_m=5.5, corridor_refl=0.1, ground_refl=0.35),
         Motion(8.0, 0.35, 1.9, True, False, (0.3, 0.3, 0.3), 0.01, 20.0),
-        sessions=_plans(-1.75, -2.5, tests=1), foliage=(1.0, 0.8),
+        sessions=_plans(900.0, 2150.0, (-1.5, -2.0), ((0.4, 230.0, 90.0, 4),)), foliage=(1.0, 0.8),
         sections=('downtown', 'residential', 'commercial', 'downtown'), section_m=85.0, margin_m=60.0,
-        populate=_city),
+        populate=_city, traffic=TrafficSpec(cars_per_km=16.0, car_speed_mps=(2.0, 10.0), car_offset_m=(-2.2, -1.4),
+                                            people_per_km=30.0, people_offset_m=(-9.0, -8.0))),
     'garden': EnvSpec(
-        'garden', VLP16, RouteShape(300.0, 1.2, 2.0, 0.25),
+        'garden', VLP16, RouteShape(500.0, 1.2, 2.0, 0.25),
         Terrain(1.5, 60.0, 0.05, 3.0, corridor_half_m=1.5, corridor_refl=0.3, ground_refl=0.45,
                 water=(5.0, 25.0, 0.15, 0.4)),
         Motion(1.0, 0.15, 1.0, True, False, (1.0, 1.0, 0.5), 0.02, 5.0),
-        sessions=_plans(-0.5, 0.5, tests=2), foliage=(1.0, 0.9, 1.05),
-        sections=('shrubs', 'lawn', 'grove', 'shrubs'), section_m=60.0, margin_m=50.0, populate=_garden),
+        sessions=_plans(500.0, 2150.0, (-1.2, 1.0, -0.4, 1.5, 0.2), ((0.3, 45.0, 30.0, 4), (0.7, 45.0, 30.0, 4))), foliage=(1.0, 0.9, 1.05),
+        sections=('shrubs', 'lawn', 'grove', 'shrubs'), section_m=60.0, margin_m=50.0, populate=_garden,
+        traffic=TrafficSpec(people_per_km=25.0, people_offset_m=(-1.5, 1.5))),
     'forest': EnvSpec(
-        'forest', VLP16, RouteShape(300.0, 1.1, 2.0, 0.35),
+        'forest', VLP16, RouteShape(500.0, 1.1, 2.0, 0.35),
         Terrain(3.0, 80.0, 0.08, 3.0, corridor_half_m=0.9, corridor_refl=0.25, ground_refl=0.3),
         Motion(1.2, 0.35, 1.7, False, False, (6.0, 8.0, 10.0), 0.12, 3.0),
-        sessions=_plans(0.0, 0.8, tests=2, wander_m=0.5), foliage=(1.0, 0.75, 0.9),
-        sections=('dense', 'medium', 'dense', 'open'), section_m=60.0, margin_m=50.0, populate=_forest),
+        sessions=_plans(500.0, 2150.0, (0.0, 0.8, -0.8, 1.5, -0.4), ((0.3, 45.0, 30.0, 4), (0.7, 45.0, 30.0, 4)), wander_m=0.5), foliage=(1.0, 0.75, 0.9),
+        sections=('dense', 'medium', 'dense', 'open'), section_m=60.0, margin_m=50.0, populate=_forest,
+        traffic=TrafficSpec(people_per_km=4.0, people_offset_m=(-1.0, 1.0))),
     'aerial': EnvSpec(
-        'aerial', LIVOX_AVIA, RouteShape(360.0, 1.5, 4.0, 0.05),
+        'aerial', LIVOX_AVIA, RouteShape(1000.0, 1.5, 4.0, 0.05),
         Terrain(2.0, 150.0, 0.03, 3.0, corridor_half_m=0.0, corridor_refl=0.3, ground_refl=0.3),
         Motion(6.0, 0.1, 45.0, False, True, (1.5, 1.5, 2.0), 0.5, 30.0),
-        sessions=_plans(2.0, -2.0, tests=1, extra_height_m=3.0), foliage=(1.0, 0.9),
-        sections=('town', 'fields', 'town', 'orchard'), section_m=110.0, margin_m=60.0, populate=_aerial),
+        sessions=_plans(1000.0, 2150.0, (2.0, -2.0, 0.0), ((0.4, 200.0, 90.0, 4),), extra_height_m=3.0), foliage=(1.0, 0.9),
+        sections=('town', 'fields', 'town', 'orchard'), section_m=110.0, margin_m=60.0, populate=_aerial,
+        traffic=TrafficSpec(cars_per_km=6.0, car_offset_m=(-40.0, 40.0))),
 }

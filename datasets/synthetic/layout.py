@@ -83,7 +83,7 @@ class Layout:
         natural = Ground(self.bounds[0], t.cell_m, hills, np.ones(shape))
         profile = natural.height(self.loop.xy[:, 0], self.loop.xy[:, 1])
         k = max(1, int(10.0 / max(self.loop.perimeter / len(profile), 1e-6)))
-        profile = np.convolve(np.r_[profile[-k:], profile, profile[:k]], np.ones(2 * k + 1) / (2 * k + 1), 'valid')
+        profile = np.convolve(np.pad(profile, k, mode='wrap'), np.ones(2 * k + 1) / (2 * k + 1), 'valid')  # closed loop
         blend = np.clip((dist - t.corridor_half_m) / 4.0, 0, 1)
         blend = blend * blend * (3 - 2 * blend)  # smoothstep
         z = profile[idx] * (1 - blend) + (hills + rough) * blend

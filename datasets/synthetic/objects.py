@@ -74,18 +74,20 @@ def bushes(b: SceneBuilder, xy: np.ndarray, rng: np.random.Generator, radius: Ra
                      rng.uniform(0.4, 0.6, k))
 
 
-def cars(b: SceneBuilder, xy: np.ndarray, yaw: np.ndarray, rng: np.random.Generator) -> None:
-    """Parked cars: a body box on 0.2 m of clearance and a shorter cabin box."""
+def cars(b: SceneBuilder, xy: np.ndarray, yaw: np.ndarray, rng: np.random.Generator,
+         windows: np.ndarray | None = None) -> None:
+    """Parked cars: a body box on 0.2 m of clearance and a shorter cabin box (timed: present during
+    windows (K, 2) of session time only)."""
     k = len(xy)
     length, width = rng.uniform(3.8, 4.9, k), rng.uniform(1.7, 1.95, k)
     g = b.ground.height(xy[:, 0], xy[:, 1])
     paint = rng.uniform(0.2, 0.9, k)
     b.add_boxes(xy, np.stack([length, width], 1) / 2, yaw, np.stack([g + 0.2, g + rng.uniform(0.85, 1.0, k)], 1),
-                paint)
+                paint, windows)
     cab = np.stack([length * rng.uniform(0.45, 0.6, k), width * 0.9], 1) / 2
     shift = rng.uniform(-0.3, 0.1, k) * length
     cab_xy = xy + shift[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], 1)
-    b.add_boxes(cab_xy, cab, yaw, np.stack([g + 0.9, g + rng.uniform(1.4, 1.6, k)], 1), paint * 0.7)
+    b.add_boxes(cab_xy, cab, yaw, np.stack([g + 0.9, g + rng.uniform(1.4, 1.6, k)], 1), paint * 0.7, windows)
 
 
 def walls(b: SceneBuilder, xy: np.ndarray, yaw: np.ndarray, rng: np.random.Generator, length: Range,

@@ -169,9 +169,32 @@ class RayCaster:
         keep |= dxy < 1e-6  # a vertical ray is only paired with circles around it; keep those as they are
         return ray[keep], prim[keep]
 
-    def cast(self, origin: np.ndarray, dirs: np.ndarray, max_range: float,
-             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Rays from world origin (3,) along unit world dirs (R, 3).
+    def object_hits(self, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, max_range: float,
+                    rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        """Hits on this caster's primitives nearer than t (R,) (the ground hit, or inf): ray index, range,
+        reflectance and |cos| per hit, several per ray possible (the caller keeps the nearest)."""
+        reach = np.minimum(t, max_range) * np.hypot(dirs[:, 0], dirs[:, 1])
+        ray, prim = self._pairs(origin, dirs, reach)
+        out: list[list[np.ndarray]] = [[], [], [], []]
+        families = ((self.scene.boxes, _box_hits), (self.scene.cylinders, _cylinder_hits),
+                    (self.scene.ellipsoids, functools.partial(_ellipsoid_hits, rng=rng)))
+        for fam, (store, intersect) in enumerate(families):
+            sel = self._family[prim] == fam
+            if not sel.any():
+                continue
+            r, k = ray[sel], self._index[prim[sel]]
+            th, ch = intersect(store, k, origin, dirs[r])
+            ok = th < np.minimum(t[r], max_range)
+            for part, value in zip(out, (r[ok], th[ok], store.reflectance[k[ok]], ch[ok])):
+                part.append(value)
+        if not out[0]:
+            return np.zeros(0, np.intp), np.zeros(0), np.zeros(0), np.zeros(0)
+        return tuple(np.concatenate(part) for part in out)
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray, max_range: float, rng: np.random.Generator,
+             extra: RayCaster | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rays from world origin (3,) along unit world dirs (R, 3); `extra` casts a second, usually small,
+        set of primitives with the same ground (the objects that move or come and go at this instant).
 
         Returns range (R,) m (inf: nothing within max_range, or water), reflectance (R,) and |cos| of the
         incidence angle (R,).
@@ -183,31 +206,14 @@ class RayCaster:
         cos = np.abs(dirs[:, 2] - gx * dirs[:, 0] - gy * dirs[:, 1]) / np.sqrt(gx ** 2 + gy ** 2 + 1)
         refl = ground.reflectance_at(hit[:, 0], hit[:, 1])
         refl = np.where(refl > 0, refl, -1.0)  # water: the ray stops there but returns nothing
-        reach = np.minimum(t, max_range) * np.hypot(dirs[:, 0], dirs[:, 1])
-        ray, prim = self._pairs(origin, dirs, reach)
-        hits_t, hits_refl, hits_cos, hits_ray = [], [], [], []
-        families = ((self.scene.boxes, _box_hits), (self.scene.cylinders, _cylinder_hits),
-                    (self.scene.ellipsoids, functools.partial(_ellipsoid_hits, rng=rng)))
-        for fam, (store, intersect) in enumerate(families):
-            sel = self._family[prim] == fam
-            if not sel.any():
-                continue
-            r, k = ray[sel], self._index[prim[sel]]
-            th, ch = intersect(store, k, origin, dirs[r])
-            ok = th < np.minimum(t[r], max_range)
-            hits_t.append(th[ok])
-            hits_cos.append(ch[ok])
-            hits_refl.append(store.reflectance[k[ok]])
-            hits_ray.append(r[ok])
-        if hits_ray:
-            hr, ht = np.concatenate(hits_ray), np.concatenate(hits_t)
+        parts = [c.object_hits(origin, dirs, t, max_range, rng) for c in (self, extra) if c is not None]
+        hr, ht, h_refl, h_cos = (np.concatenate(p) for p in zip(*parts))
+        if len(hr):
             order = np.lexsort((ht, hr))  # by ray, nearest first
-            hr, first = hr[order], np.ones(len(order), bool)
-            first[1:] = hr[1:] != hr[:-1]
+            first = np.ones(len(order), bool)
+            first[1:] = hr[order][1:] != hr[order][:-1]
             win = order[first]
-            rays = hr[first]
-            t[rays] = ht[win]
-            refl[rays] = np.concatenate(hits_refl)[win]
-            cos[rays] = np.concatenate(hits_cos)[win]
+            rays = hr[win]
+            t[rays], refl[rays], cos[rays] = ht[win], h_refl[win], h_cos[win]
         t = np.where((refl < 0) | (t > max_range), np.inf, t)
         return t, np.maximum(refl, 0.0), cos

@@ -7,6 +7,8 @@ Representation chosen so ray casting stays vectorised in numpy (see raycast.py):
 - Cylinders: vertical (tree trunks, poles), solid.
 - Ellipsoids: yawed, with an extinction coefficient (1/m): foliage is partially transparent (a ray entering
   it is stopped after an exponentially distributed depth, Beer-Lambert), inf is a solid body (rocks).
+- Timed boxes: boxes present only during a window of session time (parked cars that leave or arrive while
+  the session runs); they are cast per frame with the moving objects (traffic.py), not with the static scene.
 Every primitive carries a surface reflectance in [0, 1]. World frame: x east, y north, z up, metres.
 """
 from __future__ import annotations
@@ -110,14 +112,28 @@ class Scene:
     boxes: Boxes
     cylinders: Cylinders
     ellipsoids: Ellipsoids
+    timed: Boxes | None = None         # boxes present in a window of session time only
+    windows: np.ndarray | None = None  # (K, 2) their [from, until) session times, s
+
+
+def empty_boxes() -> Boxes:
+    return Boxes(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0))
+
+
+def objects_scene(ground: Ground, boxes: Boxes) -> Scene:
+    """A scene of boxes only (no cylinders, no ellipsoids) over a ground: what changes at one instant."""
+    return Scene(ground, boxes, Cylinders(np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0)),
+                 Ellipsoids(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0)))
 
 
 class SceneBuilder:
     """Collects primitives in batches (each call adds K objects as arrays) and freezes them into a Scene."""
 
-    def __init__(self, ground: Ground):
+    def __init__(self, ground: Ground, horizon_s: float = 0.0):
         self.ground = ground
+        self.horizon_s = horizon_s  # the session's duration, s: the range of the timed boxes' windows
         self._boxes: list[tuple[np.ndarray, ...]] = []
+        self._timed: list[tuple[np.ndarray, ...]] = []
         self._cylinders: list[tuple[np.ndarray, ...]] = []
         self._ellipsoids: list[tuple[np.ndarray, ...]] = []
 
@@ -128,9 +144,13 @@ class SceneBuilder:
             store.append(tuple(np.asarray(a, np.float64).reshape(k, -1) for a in arrays))
 
     def add_boxes(self, center: np.ndarray, half: np.ndarray, yaw: np.ndarray, z: np.ndarray,
-                  reflectance: np.ndarray) -> None:
-        """K boxes: center (K, 2), half (K, 2), yaw (K,), z (K, 2) bottom / top, reflectance (K,)."""
-        self._add(self._boxes, (center, half, yaw, z, reflectance))
+                  reflectance: np.ndarray, windows: np.ndarray | None = None) -> None:
+        """K boxes: center (K, 2), half (K, 2), yaw (K,), z (K, 2) bottom / top, reflectance (K,); with
+        windows (K, 2) [from, until) session seconds they are timed boxes, present only then."""
+        if windows is None:
+            self._add(self._boxes, (center, half, yaw, z, reflectance))
+        else:
+            self._add(self._timed, (center, half, yaw, z, reflectance, windows))
 
     def add_cylinders(self, center: np.ndarray, radius: np.ndarray, z: np.ndarray, reflectance: np.ndarray) -> None:
         """K vertical cylinders: center (K, 2), radius (K,), z (K, 2), reflectance (K,)."""
@@ -149,7 +169,9 @@ class SceneBuilder:
         return [c if w > 1 else c[:, 0] for c, w in zip(cols, widths)]
 
     def build(self) -> Scene:
+        *timed, windows = self._stack(self._timed, (2, 2, 1, 2, 1, 2))
         return Scene(self.ground,
                      Boxes(*self._stack(self._boxes, (2, 2, 1, 2, 1))),
                      Cylinders(*self._stack(self._cylinders, (2, 1, 2, 1))),
-                     Ellipsoids(*self._stack(self._ellipsoids, (3, 3, 1, 1, 1))))
+                     Ellipsoids(*self._stack(self._ellipsoids, (3, 3, 1, 1, 1))),
+                     Boxes(*timed), windows)

@@ -7,7 +7,8 @@ the pattern of each 0.1 s frame differs from the last. Directions are unit vecto
 level body frame and the ground lies at z ~ -altitude, as the height BEV expects.
 
 Measurement model (applied to ray-cast ranges): Gaussian range noise, random dropout that grows with range
-(weak far returns), a minimum and maximum range, reflectance quantised to 0.01 as in KITTI files.
+(weak far returns), dropout bands in azimuth, a minimum and maximum range, reflectance quantised to 0.01 as
+in KITTI files, with weak returns reading zero intensity.
 """
 from __future__ import annotations
 
@@ -117,14 +118,23 @@ def measure(ranges: np.ndarray, reflectance: np.ndarray, cos_incidence: np.ndarr
 
     ranges: (R,) m, inf where the ray hit nothing; reflectance, cos_incidence: (R,) of the hit surface;
     dirs: (R, 3) sensor-frame unit directions. Returns beyond max range, inside min range or dropped
-    (probability dropout_prob + 0.3 (r / max_range)^4) are removed. Intensity = reflectance
-    * (0.6 + 0.4 |cos|) * (1 + 10 % noise), in [0, 0.99] with 0.01 steps (the real KITTI scans' mean is 0.29).
+    (probability dropout_prob + 0.3 (r / max_range)^4) are removed, and so are 90 % of the returns in an
+    azimuth band of 2-8 deg in half of the scans (lost packets, a mast or rack in the way). Intensity =
+    reflectance * (0.6 + 0.4 |cos|) * (1 + 10 % noise), in [0, 0.99] with 0.01 steps; a share
+    0.14 (1 - reflectance) of returns reads 0, as weak returns do in real scans (the six real KITTI scans:
+    mean intensity 0.29, 10 % zeros).
     """
     r = ranges + rng.normal(0.0, sensor.range_noise_m * noise_scale, ranges.shape)
     frac = np.minimum(r / sensor.max_range_m, 1.0)
     keep = np.isfinite(ranges) & (r >= sensor.min_range_m) & (r <= sensor.max_range_m)
     keep &= rng.random(ranges.shape) >= dropout_prob + 0.3 * frac ** 4
+    if rng.random() < 0.5:
+        az = np.degrees(np.arctan2(dirs[:, 1], dirs[:, 0]))
+        start, width = rng.uniform(-180.0, 180.0), rng.uniform(2.0, 8.0)
+        band = np.mod(az - start, 360.0) < width
+        keep &= ~band | (rng.random(ranges.shape) >= 0.9)
     intensity = reflectance * (0.6 + 0.4 * cos_incidence) * (1.0 + 0.1 * rng.standard_normal(ranges.shape))
+    intensity = np.where(rng.random(ranges.shape) < 0.14 * (1.0 - reflectance), 0.0, intensity)
     intensity = np.round(np.clip(intensity, 0.0, 0.99), 2)
     out = np.concatenate([dirs[keep] * r[keep, None], intensity[keep, None]], axis=1)
     return out.astype(np.float32)
