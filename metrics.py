@@ -1,5 +1,6 @@
 """Loop-closure and continual-learning metrics (OCLPlace Sec. V-E, Eq. 18-22), as pure numpy functions;
-`evaluate_environments` embeds the test sequences of each environment with a model and scores them.
+`evaluate_environments` embeds the test sequences of each environment with a model and scores them, and
+`evaluate_scan_context` scores the training-free Scan Context descriptors by the same rules.
 
 Loop closure on one sequence (Eq. 18-20), online protocol (the single-session convention of LoGG3D-Net,
 csiro-robotics/LoGG3D-Net evaluation/eval_sequence.py, and InCloud, eval/eval_singlesession.py):
@@ -335,17 +336,27 @@ def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: in
 def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray, revisit_radius_m: float,
                       exclusion_s: float, fp_radius_m: float | None = None, planar: bool = False,
                       chunk: int = DEFAULT_CHUNK, draws_out: list | None = None) -> dict:
-    """Loop-closure scores of one sequence as a JSON-able dict (protocol in the module docstring).
-
-    desc: (N, D) descriptors; positions: (N, 3) metres; times: (N,) seconds, sorted. Keys: max_f1,
-    recall_at_1, threshold (None when no threshold gives a TP), precision, recall, tp, fp, fn, tn,
-    ignored (at the F1max threshold), n_frames, n_queries (queries with a searchable frame),
-    n_skipped, n_revisits, max_f1_ci95 (the 2.5 and 97.5 percentiles of `bootstrap_max_f1`), and settings
-    (the protocol parameters, echoed).
-    """
+    """Loop-closure scores of one sequence from (N, D) descriptors: top1_candidates, then score_top1."""
     _check_positions(positions, np.shape(desc)[0], planar)  # fail before the expensive search
     idx, dist = top1_candidates(desc, times, exclusion_s, chunk)
-    o = loop_closure_outcomes(idx, dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m, planar)
+    return score_top1(idx, dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m, planar,
+                      draws_out=draws_out)
+
+
+def score_top1(top1_idx: np.ndarray, top1_dist: np.ndarray, positions: np.ndarray, times: np.ndarray,
+               revisit_radius_m: float, exclusion_s: float, fp_radius_m: float | None = None, planar: bool = False,
+               distance: str = 'l2', draws_out: list | None = None) -> dict:
+    """Loop-closure scores of one sequence as a JSON-able dict (protocol in the module docstring), from each
+    query's top-1 (N,) index and distance (-1 / inf where no frame is searchable, as top1_candidates returns
+    them; any search that honours the same exclusion window may supply them: Scan Context does).
+
+    positions: (N, 3) metres; times: (N,) seconds, sorted. Keys: max_f1, recall_at_1, threshold (None when no
+    threshold gives a TP), precision, recall, tp, fp, fn, tn, ignored (at the F1max threshold), n_frames,
+    n_queries (queries with a searchable frame), n_skipped, n_revisits, max_f1_ci95 (the 2.5 and 97.5
+    percentiles of `bootstrap_max_f1`), and settings (the protocol parameters and `distance`, echoed).
+    """
+    o = loop_closure_outcomes(top1_idx, top1_dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m,
+                              planar)
     best = max_f1(o)
     c = best.counts
     draws = bootstrap_max_f1(o)
@@ -357,21 +368,29 @@ def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray
         "threshold": best.threshold if np.isfinite(best.threshold) else None,
         "precision": best.precision, "recall": best.recall,
         "tp": c.tp, "fp": c.fp, "fn": c.fn, "tn": c.tn, "ignored": c.ignored,
-        "n_frames": int(idx.size), "n_queries": int(o.query.size), "n_skipped": o.n_skipped,
+        "n_frames": int(np.shape(top1_idx)[0]), "n_queries": int(o.query.size), "n_skipped": o.n_skipped,
         "n_revisits": int(np.count_nonzero(o.revisit)),
         "settings": {"revisit_radius_m": float(revisit_radius_m),
                      "fp_radius_m": float(revisit_radius_m if fp_radius_m is None else fp_radius_m),
                      "exclusion_s": float(exclusion_s), "planar": bool(planar),
-                     "distance": "l2", "sweep": "exact"},
+                     "distance": distance, "sweep": "exact"},
     }
 
+
+def environment_row(name: str, per_seq: list[dict], draws: list[np.ndarray]) -> dict:
+    """An environment's result: mean max-F1 / R@1 over its sequences' score_top1 dicts (`per_seq`, each with
+    its 'sequence' name) and the bootstrap 95 % interval of that mean (`draws`, one array per sequence)."""
+    mean_draws = np.mean(draws, axis=0)  # an environment's score is the mean over its sequences: so are draws
+    return {"env": name, "max_f1": float(np.mean([r["max_f1"] for r in per_seq])),
+            "max_f1_ci95": [float(np.percentile(mean_draws, 2.5)), float(np.percentile(mean_draws, 97.5))],
+            "recall_at_1": float(np.mean([r["recall_at_1"] for r in per_seq])), "sequences": per_seq}
 
 
 def evaluate_environments(model, envs, device, batch: int, progress: bool = False, precision: str = 'fp32',
                           channels_last: bool = False) -> list[dict]:
-    """Loop-closure results per environment: mean max-F1 / R@1 over its test sequences, plus each one, and
-    the bootstrap 95 % interval of the mean max-F1 (block bootstrap per sequence, draws averaged over the
-    sequences; precision and channels_last: models.bevplace.embed_images)."""
+    """Loop-closure results per environment (environment_row) of the network's descriptors of its test
+    sequences (block bootstrap per sequence, draws averaged over the sequences; precision and channels_last:
+    models.bevplace.embed_images)."""
     # Imported here, not at the top: the rest of this module is numpy-only, and the evaluation benchmark
     # measures the peak RSS of a process that imports it (torch alone adds about 250 MB).
     from models.bevplace import embed_images
@@ -383,10 +402,48 @@ def evaluate_environments(model, envs, device, batch: int, progress: bool = Fals
                                 precision=precision, channels_last=channels_last)
             res = evaluate_sequence(desc, seq.positions, seq.times, **env.eval, draws_out=draws)
             per_seq.append({"sequence": seq.name, **res})
-        mean_draws = np.mean(draws, axis=0)  # an environment's score is the mean over its sequences: so are draws
-        rows.append({"env": env.name, "max_f1": float(np.mean([r["max_f1"] for r in per_seq])),
-                     "max_f1_ci95": [float(np.percentile(mean_draws, 2.5)), float(np.percentile(mean_draws, 97.5))],
-                     "recall_at_1": float(np.mean([r["recall_at_1"] for r in per_seq])), "sequences": per_seq})
+        rows.append(environment_row(env.name, per_seq, draws))
+    return rows
+
+
+# ==== Scan Context: the training-free reference row ====
+
+def scan_context_top1(desc: np.ndarray, times: np.ndarray, exclusion_s: float,
+                      num_candidates: int) -> tuple[np.ndarray, np.ndarray]:
+    """Top-1 of every query by Scan Context: (idx (N,) int64, dist (N,) float64); -1 / inf when none.
+
+    desc: (N, rings, sectors) descriptors in time order, times: (N,) seconds, sorted. The frames are added to
+    an online models.scan_context.ScanContextDatabase one by one; query i searches the same prefix as
+    top1_candidates (frames older than exclusion_s), ring-key candidates included.
+    """
+    from threadpoolctl import threadpool_limits
+    from models.scan_context import ScanContextDatabase  # lazily, like the network's evaluation (torch)
+    k = searchable_count(_check_times(times, len(desc)), exclusion_s)
+    db = ScanContextDatabase()
+    idx = np.full(len(desc), -1, dtype=np.int64)
+    dist = np.full(len(desc), np.inf)
+    # Each query is a (S, R*S) x (R*S, num_candidates) product: on a loaded 2-core machine a second BLAS
+    # thread only waits (measured: 6.3 ms instead of 0.34 ms a query).
+    with threadpool_limits(1, user_api='blas'):
+        for i, sc in enumerate(desc):
+            if k[i] > 0:
+                idx[i], dist[i], _ = db.query(sc, int(k[i]), num_candidates)
+            db.add(sc)  # k[i] <= i, so the database holds every searchable frame when queried
+    return idx, dist
+
+
+def evaluate_scan_context(envs, num_candidates: int) -> list[dict]:
+    """evaluate_environments for Scan Context: envs whose tests carry `descriptors` (N, rings, sectors)
+    (datasets.protocol.load_scan_contexts), scored by the same rules as the network's descriptors."""
+    rows = []
+    for env in envs:
+        per_seq, draws = [], []
+        for seq in env.tests:
+            idx, dist = scan_context_top1(seq.descriptors, seq.times, env.eval['exclusion_s'], num_candidates)
+            res = score_top1(idx, dist, seq.positions, seq.times, **env.eval, distance='scan_context',
+                             draws_out=draws)
+            per_seq.append({"sequence": seq.name, **res})
+        rows.append(environment_row(env.name, per_seq, draws))
     return rows
 
 

@@ -1,11 +1,13 @@
 """Scan Context (models/scan_context.py): the descriptor on a real KITTI loop pair, the yaw shift, the
-vectorised distance against the definition and the online database's searchable prefix."""
+vectorised distance against the definition, the online database's searchable prefix and the evaluation's
+exclusion window."""
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import metrics
 from models.scan_context import (ScanContextDatabase, pairwise_sc_distance, ring_key, sc_distance,
                                  scan_context)
 from tests.scans import hdl64_like_scan
@@ -124,3 +126,14 @@ def test_database_compares_only_the_nearest_ring_keys():
     full, _ = pairwise_sc_distance(query[None], sc[cand])
     idx, dist, _ = db.query(query, searchable=30, num_candidates=3)
     assert idx == cand[int(np.argmin(full[0]))] and dist == pytest.approx(float(full[0].min()), abs=1e-6)
+
+
+def test_scan_context_top1_respects_the_exclusion_window():
+    rng = np.random.default_rng(6)
+    sc = random_descriptors(rng, 25)
+    sc[24] = np.roll(sc[23], 2, axis=1)  # a near copy of the previous frame, inside the exclusion window
+    times = np.arange(25.0)
+    idx, dist = metrics.scan_context_top1(sc, times, exclusion_s=3.0, num_candidates=10)
+    k = metrics.searchable_count(times, 3.0)
+    assert np.all(idx[k == 0] == -1) and np.all(np.isinf(dist[k == 0]))
+    assert np.all(idx[k > 0] < k[k > 0]) and idx[24] != 23
