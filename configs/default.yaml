@@ -58,7 +58,8 @@ memory:                      # shared by every method that stores data (Sec. IV-
   refresh_every: 200         # int >= 1; frames between re-embeddings of the stored images (feature refreshing)
 
 method:
-  name: oclplace             # str; a key of methods/__init__.py METHODS (source_only, finetune, er, ...)
+  name: oclplace             # str; a key of methods/__init__.py METHODS (source_only, finetune, er, ...) or
+                             # of its REFERENCE_ROWS (scan_context: no network, no online learning)
 
 methods:                     # one block per method; a method reads only its own block
   source_only: {}            # no online learning: the offline model is evaluated after every step
@@ -94,6 +95,14 @@ methods:                     # one block per method; a method reads only its own
     memory_forgetting: true  # bool; off: the STM is a pure reservoir (no hardness pruning)
     hardness_consolidation: true  # bool; off: the LTM is filled with uniformly drawn STM triplets and the
                                   # budgeted pass downsamples uniformly instead of by hardness
+  scan_context:              # reference row, no network (Kim & Kim, IROS 2018; models/scan_context.py):
+                             # run_ocl.py evaluates it once, eval.py --scan-context prints it
+    rings: 20                # int >= 1; N_r, rings of the polar grid
+    sectors: 60              # int >= 1; N_s, sectors (one column shift = 360/sectors degrees of yaw)
+    max_range_m: 80.0        # float > 0, m; horizontal radius of the grid (points beyond are dropped)
+    lidar_height_m: 2.0      # float, m; added to z so the ground is near 0 (heights below 0 count as 0)
+    voxel_m: 0.5             # float >= 0, m; voxel-centroid downsampling before binning (0 = off)
+    num_candidates: 10       # int >= 1; nearest ring keys compared in full (authors: NUM_CANDIDATES_FROM_TREE)
 
 synthetic:                   # the embedded LiDAR world (datasets/synthetic); protocol order below
   order: [roads, campus, city, garden, forest, aerial]  # non-empty, each environment once

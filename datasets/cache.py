@@ -16,6 +16,9 @@ scans in all; `skipped_rows` the ground-truth rows it dropped (`datasets.base.RO
 `nonfinite_points` of `points_read` the points with a NaN/inf coordinate dropped from the scans read. Every
 use of an entry prints this on one line. A sequence that loses more than `max_skip_share` of its scans, or of the points
 read, is an error (a ground truth covering half the recording is a broken download, not a smaller dataset).
+
+Scan Context (the training-free reference row): `load_or_build_scan_context` caches the descriptors of the
+frames a BEV entry kept in one file `<cache_dir>/scan_context/<name>-<key>.npy`, (N, rings, sectors) float32.
 """
 from __future__ import annotations
 
@@ -30,7 +33,9 @@ from tqdm import tqdm
 
 from datasets.base import ROW_REASONS, DatasetError, LidarSequence, aggregate
 from models.bev import bev_image
+from models.scan_context import scan_context
 from utils.config import config_hash
+from utils.io import atomic_save_npy
 from utils.locks import build_once
 
 CACHE_VERSION = 1  # bump when the BEV code changes its output
@@ -43,6 +48,7 @@ class BevSequence:
     images: np.ndarray     # (N, S, S) uint8 BEV images
     positions: np.ndarray  # (N, 3) float64 sensor positions, m, in the sequence's world frame
     times: np.ndarray      # (N,) float64 timestamps, s
+    source_index: np.ndarray | None = None  # (N,) int64 scan of the raw sequence behind each frame
 
     def __len__(self) -> int:
         return len(self.times)
@@ -58,6 +64,11 @@ def subsample_by_distance(positions: np.ndarray, min_dist_m: float) -> np.ndarra
             keep.append(i)
             last = positions[i]
     return np.asarray(keep)
+
+
+def frame_points(seq: LidarSequence, i: int, aggregate_n: int) -> np.ndarray:
+    """(M, 3) points of frame i: scan i alone, or the latest aggregate_n scans in its sensor frame (aggregate)."""
+    return aggregate(seq, i, aggregate_n) if aggregate_n > 1 else seq.points(i)[:, :3]
 
 
 class _CountingReads:
@@ -128,15 +139,21 @@ def load_or_build(seq: LidarSequence, source: dict, bev: dict, cache_dir: Path,
     max_skip_share: the largest share of skipped scans or non-finite points a build accepts (module docstring).
     """
     settings = {'source': source, 'bev': bev, 'version': CACHE_VERSION}
-    safe = ''.join(c if c.isalnum() or c in '-_' else '_' for c in seq.name)[-60:]
-    entry = Path(cache_dir) / 'bev' / f'{safe}-{config_hash(settings, 12)}'
+    entry = Path(cache_dir) / 'bev' / _entry_name(seq.name, settings)
     build_once(Path(cache_dir) / 'locks' / f'bev-{entry.name}.lock',  # bev/ holds entries only
                lambda: (entry / 'meta.json').is_file(), lambda: _build(seq, settings, bev, entry, progress, max_skip_share))
     meta = json.loads((entry / 'meta.json').read_text())
     if 'skipped' in meta:  # entries built before skips were counted lack it
         print(describe(seq.name, meta['frames'], meta), flush=True)  # on every use, built now or before
     return BevSequence(name=seq.name, images=np.load(entry / 'images.npy', mmap_mode='r'),
-                       positions=np.load(entry / 'positions.npy'), times=np.load(entry / 'times.npy'))
+                       positions=np.load(entry / 'positions.npy'), times=np.load(entry / 'times.npy'),
+                       source_index=np.load(entry / 'source_index.npy'))
+
+
+def _entry_name(seq_name: str, settings: dict) -> str:
+    """File-system-safe cache entry name: the sequence name (last 60 characters) and a hash of `settings`."""
+    safe = ''.join(c if c.isalnum() or c in '-_' else '_' for c in seq_name)[-60:]
+    return f'{safe}-{config_hash(settings, 12)}'
 
 
 def _build(seq: LidarSequence, settings: dict, bev: dict, entry: Path, progress: bool, max_skip_share: float) -> None:
@@ -147,8 +164,7 @@ def _build(seq: LidarSequence, settings: dict, bev: dict, entry: Path, progress:
     reads = _CountingReads(seq)
     images, kept, empty = [], [], 0
     for i in tqdm(keep, desc=f'BEV {seq.name}', unit='scan', disable=not progress, leave=False):
-        pts = aggregate(reads, int(i), bev['aggregate']) if bev['aggregate'] > 1 else reads.points(int(i))[:, :3]
-        img = bev_image(pts, kind=bev['kind'], **geometry, **extra)
+        img = bev_image(frame_points(reads, int(i), bev['aggregate']), kind=bev['kind'], **geometry, **extra)
         if not img.any():
             empty += 1
             continue
@@ -173,3 +189,41 @@ def _build(seq: LidarSequence, settings: dict, bev: dict, entry: Path, progress:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+# ==== Scan Context descriptors (the training-free reference row) ====
+
+SCAN_CONTEXT_VERSION = 1  # bump when models/scan_context.py changes its output
+
+
+@dataclass
+class ScanContextSequence:
+    name: str
+    descriptors: np.ndarray  # (N, rings, sectors) float32 Scan Context of each frame
+    positions: np.ndarray    # (N, 3) float64 sensor positions, m
+    times: np.ndarray        # (N,) float64 timestamps, s
+
+
+def load_or_build_scan_context(seq: LidarSequence, frames: BevSequence, source: dict, settings: dict,
+                               aggregate_n: int, cache_dir: Path, progress: bool = True) -> ScanContextSequence:
+    """Scan Context of the frames of `seq` that its BEV cache entry `frames` kept (so the network and Scan
+    Context are scored on the same frames), from `<cache_dir>/scan_context/<name>-<key>.npy` when present.
+
+    settings: models.scan_context.scan_context keywords; aggregate_n: latest scans merged into each frame, as
+    for the BEV. The key hashes the source, the kept scans, aggregate_n and settings; the file is written
+    atomically and concurrent runs build it once.
+    """
+    key = {'source': source, 'scans': config_hash({'index': frames.source_index.tolist()}, 12),
+           'aggregate': aggregate_n, 'scan_context': settings, 'version': SCAN_CONTEXT_VERSION}
+    path = Path(cache_dir) / 'scan_context' / f'{_entry_name(seq.name, key)}.npy'
+
+    def build() -> None:
+        desc = np.zeros((len(frames), settings['rings'], settings['sectors']), np.float32)
+        for k, i in enumerate(tqdm(frames.source_index, desc=f'Scan Context {seq.name}', unit='scan',
+                                   disable=not progress, leave=False)):
+            desc[k] = scan_context(frame_points(seq, int(i), aggregate_n), **settings)
+        atomic_save_npy(path, desc)
+
+    build_once(Path(cache_dir) / 'locks' / f'scan_context-{path.stem}.lock', path.is_file, build)
+    return ScanContextSequence(name=seq.name, descriptors=np.load(path), positions=frames.positions,
+                               times=frames.times)

@@ -3,6 +3,7 @@
 `load_environments(cfg)` reads `cfg['protocol']` ('synthetic' or 'real'): the synthetic world is generated
 into the cache on first use and read back through the KITTI loader, exactly like real KITTI; the real
 datasets are read by their native-format loaders. Either way every sequence goes through the BEV cache.
+`load_scan_contexts(cfg)` gives the test sequences as Scan Context descriptors instead, on the BEV cache's frames.
 """
 from __future__ import annotations
 
@@ -10,15 +11,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from datasets.base import DatasetError, LidarSequence
-from datasets.cache import MAX_SKIP_SHARE, BevSequence, load_or_build
+from datasets.cache import MAX_SKIP_SHARE, BevSequence, ScanContextSequence, load_or_build, load_or_build_scan_context
 from utils.config import config_hash
 
 
 @dataclass
 class Environment:
     name: str
-    train: BevSequence
-    tests: list[BevSequence]
+    train: BevSequence | None  # None where only the tests are read (load_scan_contexts)
+    tests: list[BevSequence] | list[ScanContextSequence]
     eval: dict  # revisit_radius_m, fp_radius_m (None = revisit radius), exclusion_s
 
 
@@ -91,19 +92,44 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
     return out
 
 
+def _source_key(source: dict, seq: LidarSequence) -> dict:
+    """What identifies one sequence's raw data in cache keys: its environment's `source` and the sequence;
+    a loader that chooses its ground truth (MARS-LVIG 'auto') adds the choice it made."""
+    return {**source, 'seq': seq.name, **({'ground_truth': seq.ground_truth} if hasattr(seq, 'ground_truth') else {})}
+
+
+def _bev_sequence(cfg: dict, env_cfg: dict, seq: LidarSequence, source: dict) -> BevSequence:
+    block = cfg[cfg['protocol']]
+    return load_or_build(seq, _source_key(source, seq), bev_settings(cfg, env_cfg), Path(cfg['cache_dir']),
+                         cfg['progress'], block.get('max_skip_share', MAX_SKIP_SHARE))
+
+
 def load_environments(cfg: dict, names: list[str] | None = None, tests: bool = True) -> list[Environment]:
     """Environments `names` (default: the protocol order) with BEV caches built on first use."""
     block = cfg[cfg['protocol']]
-    names = names or environment_names(cfg)
-    cache, progress = Path(cfg['cache_dir']), cfg['progress']
     envs = []
-    for n, (train_seq, test_seqs, source) in open_sequences(cfg, names, tests).items():
+    for n, (train_seq, test_seqs, source) in open_sequences(cfg, names or environment_names(cfg), tests).items():
         e = block['environments'][n]
-        bev = bev_settings(cfg, e)
-        # a loader that chooses its ground truth (MARS-LVIG 'auto') keys the cache by the choice it made
-        build = lambda s: load_or_build(s, {**source, 'seq': s.name,  # noqa: E731
-                                            **({'ground_truth': s.ground_truth} if hasattr(s, 'ground_truth') else {})},
-                                        bev, cache, progress, block.get('max_skip_share', MAX_SKIP_SHARE))
-        envs.append(Environment(name=n, train=build(train_seq), tests=[build(s) for s in test_seqs],
-                                eval=dict(e['eval'])))
+        envs.append(Environment(name=n, train=_bev_sequence(cfg, e, train_seq, source),
+                                tests=[_bev_sequence(cfg, e, s, source) for s in test_seqs], eval=dict(e['eval'])))
+    return envs
+
+
+# models.scan_context.scan_context settings in the methods.scan_context block (num_candidates is the search's)
+SCAN_CONTEXT_KEYS = ('rings', 'sectors', 'max_range_m', 'lidar_height_m', 'voxel_m')
+
+
+def load_scan_contexts(cfg: dict, names: list[str] | None = None) -> list[Environment]:
+    """The test sequences of environments `names` (default: the protocol order) as Scan Context descriptors
+    (methods.scan_context settings), on the frames their BEV caches keep, both caches built on first use;
+    train is None."""
+    block = cfg[cfg['protocol']]
+    settings = {k: cfg['methods']['scan_context'][k] for k in SCAN_CONTEXT_KEYS}
+    envs = []
+    for n, (_, test_seqs, source) in open_sequences(cfg, names or environment_names(cfg)).items():
+        e = block['environments'][n]
+        tests = [load_or_build_scan_context(s, _bev_sequence(cfg, e, s, source), _source_key(source, s), settings,
+                                            e['aggregate'], Path(cfg['cache_dir']), cfg['progress'])
+                 for s in test_seqs]
+        envs.append(Environment(name=n, train=None, tests=tests, eval=dict(e['eval'])))
     return envs

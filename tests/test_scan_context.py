@@ -11,6 +11,7 @@ import metrics
 from models.scan_context import (ScanContextDatabase, pairwise_sc_distance, ring_key, sc_distance,
                                  scan_context)
 from tests.scans import hdl64_like_scan
+from utils.config import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -137,3 +138,14 @@ def test_scan_context_top1_respects_the_exclusion_window():
     k = metrics.searchable_count(times, 3.0)
     assert np.all(idx[k == 0] == -1) and np.all(np.isinf(dist[k == 0]))
     assert np.all(idx[k > 0] < k[k > 0]) and idx[24] != 23
+
+
+def test_scan_context_settings_are_validated():
+    cfg = load_config(None, ['method.name=scan_context', 'methods.scan_context.rings=10'])
+    assert cfg['methods']['scan_context']['rings'] == 10
+    with pytest.raises(ConfigError, match="methods.scan_context.sectors"):
+        load_config(None, ['methods.scan_context.sectors=0'])
+    with pytest.raises(ConfigError, match="methods.scan_context.voxel_m"):
+        load_config(None, ['methods.scan_context.voxel_m=fine'])
+    with pytest.raises(ConfigError, match="unknown key 'methods.scan_context.range_m'"):
+        load_config(None, ['methods.scan_context.range_m=40'])

@@ -82,6 +82,10 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + '\n')
 
 
+def atomic_save_npy(path: Path, array: np.ndarray) -> None:
+    _atomic(path, lambda f: np.save(f, array))
+
+
 def _to_torch(obj: Any) -> Any:
     # torch.load(weights_only=True) refuses numpy arrays, so checkpoints hold tensors instead.
     if isinstance(obj, np.ndarray):
