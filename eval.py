@@ -9,11 +9,16 @@ distinct top-1 distance. An environment's score is the mean over its test sequen
     python eval.py --checkpoint runs/demo/oclplace/checkpoints/env5.pth   # on the protocol the run used
     python eval.py --checkpoint runs/pretrain/model.pth synthetic.order=[roads]   # ... with an override
     python eval.py configs/cpu.yaml --checkpoint model_best.pth.tar protocol=real real.data_root=/data   # official
+    python eval.py --scan-context configs/cpu.yaml          # the training-free Scan Context reference row
 
 A checkpoint of this repository stores its config: it is evaluated with the network, images, protocol and
 world it was trained for, and config files and key=value given here change that config (never the network or
 the images). Official checkpoints store none: default.yaml plus the files and overrides given. The results
 JSON goes next to the checkpoint (<name>_eval.json) unless --out says otherwise.
+
+--scan-context scores Scan Context (models/scan_context.py, settings methods.scan_context) instead of a network,
+by the same rules and on the same frames, on the protocol of default.yaml plus the files and overrides given;
+its descriptors are cached under cache_dir, and the JSON is written only with --out.
 """
 from __future__ import annotations
 
@@ -21,7 +26,7 @@ import argparse
 from pathlib import Path
 
 import metrics
-from datasets.protocol import load_environments
+from datasets.protocol import load_environments, load_scan_contexts
 from models.bevplace import build_model, load_weights, set_precision
 from utils.config import ConfigError, load_config, merge, split_args
 from utils.io import CheckpointError, atomic_write_json, git_revision, torch_load
@@ -32,8 +37,11 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value',
                    help='delta YAML files (applied in order on configs/default.yaml), then dotted overrides, e.g. synthetic.order=[roads,city]')
-    p.add_argument('--checkpoint', required=True, help="this repo's .pth or the official model_best.pth.tar")
-    p.add_argument('--out', default=None, help='results JSON (default: next to the checkpoint)')
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument('--checkpoint', help="this repo's .pth or the official model_best.pth.tar")
+    what.add_argument('--scan-context', action='store_true',
+                      help='evaluate the training-free Scan Context descriptor instead (no network)')
+    p.add_argument('--out', default=None, help='results JSON (default: next to the checkpoint; --scan-context: none)')
     return p.parse_intermixed_args(argv)
 
 
@@ -69,9 +77,23 @@ def eval_config(ckpt: Path, trained: dict | None, files: list[str], overrides: l
     return cfg
 
 
+def scan_context_main(files: list[str], overrides: list[str], out: str | None) -> None:
+    cfg = load_config(files, overrides)
+    rows = metrics.evaluate_scan_context(load_scan_contexts(cfg), cfg['methods']['scan_context']['num_candidates'])
+    print(format_table(rows))
+    if out:
+        atomic_write_json(Path(out), {'method': 'scan_context', 'protocol': cfg['protocol'],
+                                      'scan_context': cfg['methods']['scan_context'], 'git': git_revision(),
+                                      'environments': rows})
+        print(f'wrote {out}')
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     files, overrides = split_args(args.args)
+    if args.scan_context:
+        scan_context_main(files, overrides, args.out)
+        return
     ckpt = Path(args.checkpoint)
     stored = torch_load(ckpt)
     trained = stored.get('config') if isinstance(stored, dict) else None

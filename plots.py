@@ -29,8 +29,9 @@ from utils.records import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_
 from utils.config import ConfigError, load_config, split_args
 
 # Display names in the paper's row order (as tables.py's; entry scripts do not import each other).
-METHOD_NAMES = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++',
-                'agem': 'A-GEM', 'er': 'ER', 'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
+METHOD_NAMES = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'lwf': 'LwF',
+                'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER', 'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
+NO_MEMORY = ('scan_context', 'source_only')  # reference rows: they store nothing, so their runs have no M
 
 
 class PlotError(ValueError):
@@ -65,9 +66,9 @@ def matrices(records: list[dict]) -> tuple[np.ndarray, list[str]]:
 
 def variant(rec: dict) -> str:
     """File-name key of a run's method: e.g. er_m200, oclplace_m500, oclplace_m500_a (Table III row [a]);
-    source_only has no memory, so no M."""
-    if rec['method'] == 'source_only':
-        return 'source_only'
+    the reference rows (NO_MEMORY) have no memory, so no M."""
+    if rec['method'] in NO_MEMORY:
+        return rec['method']
     name = f'{rec["method"]}_m{rec["memory_size"]}'
     flags = switches(rec)
     if rec['method'] != 'oclplace' or all(flags):
@@ -79,7 +80,7 @@ def variant(rec: dict) -> str:
 def display_name(rec: dict) -> str:
     """A run's method as a paper figure names it: 'Source-only', 'ER, M = 200', 'OCLPlace [a], M = 500'."""
     name = METHOD_NAMES.get(rec['method'], rec['method'])
-    if rec['method'] == 'source_only':
+    if rec['method'] in NO_MEMORY:
         return name
     flags = switches(rec)
     if rec['method'] == 'oclplace' and not all(flags):
@@ -109,10 +110,10 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     """Top: F1 on environment `env` after each step; bottom: final F1 on each environment (grouped bars).
 
     Every method found at memory size `memory_size` (OCLPlace with all components on), in the paper's order;
-    source-only stores nothing, so any of its runs counts. The paper's Fig. 3 shows source-only, fine-tuning
-    and OCLPlace; the demo's ER is drawn too.
+    the reference rows (Scan Context, source-only) store nothing, so any of their runs counts. The paper's
+    Fig. 3 shows source-only, fine-tuning and OCLPlace; the demo's ER is drawn too.
     """
-    groups = {m: one_per_seed([r for r in records if r['method'] == m and (m == 'source_only' or (
+    groups = {m: one_per_seed([r for r in records if r['method'] == m and (m in NO_MEMORY or (
         r['memory_size'] == memory_size and all(switches(r))))]) for m in METHOD_NAMES}
     groups = {m: rs for m, rs in groups.items() if rs}
     if not groups:

@@ -13,6 +13,11 @@ the matrix, mF1 (Eq. 21) and forgetting F (Eq. 22), then a `done` marker.
 
 The offline model is pretrain.checkpoint when set; otherwise train_offline.py runs once (same config and
 seed) into <cache_dir>/pretrained/<hash>/ and every method and run with those settings reuses it.
+
+    python run_ocl.py configs/cpu.yaml configs/table2/scan_context.yaml   # the training-free reference row
+
+A reference row (method.name in methods.REFERENCE_ROWS: scan_context) needs neither the offline model nor the
+stream: each environment is evaluated once and, since nothing learns, that row is every row of the matrix.
 """
 from __future__ import annotations
 
@@ -30,9 +35,9 @@ import torch
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import environment_names, load_environments
+from datasets.protocol import environment_names, load_environments, load_scan_contexts
 from datasets.stream import Stream
-from methods import get_method
+from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, load_weights, set_precision
 from utils.config import ConfigError, config_hash, load_config, split_args
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
@@ -113,12 +118,42 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     return state
 
 
+def write_results(run_dir: Path, cfg: dict, progress: dict, t_start: float) -> None:
+    """results.json (the F1 matrix, mF1, F, per-environment evaluations, config) and then the done marker."""
+    f1 = np.asarray(progress['f1'])
+    names = [r['env'] for r in progress['rows'][0]]
+    results = {'method': cfg['method']['name'], 'seed': cfg['seed'], 'protocol': cfg['protocol'],
+               'memory_size': cfg['memory']['size'], 'envs': names, 'f1': f1.tolist(), 'recall_at_1': progress['r1'],
+               'mf1': metrics.mean_f1(f1), 'forgetting': metrics.forgetting(f1), 'git': git_revision(),
+               'time_s': time.time() - t_start, 'mechanisms': progress['mechanisms'],
+               'evaluations': progress['rows'], 'config': cfg}
+    atomic_write_json(run_dir / 'results.json', results)
+    (run_dir / 'done').write_text('ok\n')
+    print(f'mF1 {100 * results["mf1"]:.2f}%  F {100 * results["forgetting"]:.2f}%  ({results["time_s"]:.0f} s)'
+          f'  -> {run_dir / "results.json"}')
+
+
+def run_reference(cfg: dict) -> None:
+    """A training-free reference row (Scan Context): every environment's test sequences are evaluated once,
+    and that row stands for each step of the matrix (it scores the same after every step; forgetting 0)."""
+    run_dir = start_run(cfg, 'run_ocl.py')
+    t_start = time.time()
+    rows = metrics.evaluate_scan_context(load_scan_contexts(cfg), cfg['methods']['scan_context']['num_candidates'])
+    print(f'{cfg["method"]["name"]}: F1 ' + ' '.join(f'{r["env"]}={r["max_f1"]:.3f}' for r in rows))
+    progress = {'f1': [[r['max_f1'] for r in rows]] * len(rows), 'r1': [[r['recall_at_1'] for r in rows]] * len(rows),
+                'rows': [rows] * len(rows), 'mechanisms': []}
+    write_results(run_dir, cfg, progress, t_start)
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     files, overrides = split_args(args.args)
     cfg = load_config(files, overrides)
     if (Path(cfg['run_dir']) / 'done').is_file():  # checked first: a finished run's files stay untouched
         print(f'{cfg["run_dir"]} is finished already (delete its done file to run again)')
+        return
+    if cfg['method']['name'] in REFERENCE_ROWS:
+        run_reference(cfg)
         return
     state = check_before_work(cfg, args.resume)
     device = resolve_device(cfg)
@@ -198,17 +233,7 @@ def main(argv=None) -> None:
         save(f'env{e}.pth')
         save('last.pth')
 
-    # ==== records ====
-    f1 = np.asarray(progress['f1'])
-    results = {'method': cfg['method']['name'], 'seed': cfg['seed'], 'protocol': cfg['protocol'],
-               'memory_size': cfg['memory']['size'], 'envs': names, 'f1': f1.tolist(), 'recall_at_1': progress['r1'],
-               'mf1': metrics.mean_f1(f1), 'forgetting': metrics.forgetting(f1), 'git': git_revision(),
-               'time_s': time.time() - t_start, 'mechanisms': progress['mechanisms'],
-               'evaluations': progress['rows'], 'config': cfg}
-    atomic_write_json(run_dir / 'results.json', results)
-    (run_dir / 'done').write_text('ok\n')
-    print(f'mF1 {100 * results["mf1"]:.2f}%  F {100 * results["forgetting"]:.2f}%  ({results["time_s"]:.0f} s)'
-          f'  -> {run_dir / "results.json"}')
+    write_results(run_dir, cfg, progress, t_start)
 
 
 if __name__ == '__main__':

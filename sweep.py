@@ -8,7 +8,7 @@ incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI)
     python sweep.py configs/table2/*.yaml --workers 2 --preset configs/cpu.yaml
     python sweep.py configs/table3/*.yaml --slurm --slurm-partition gpu
     python sweep.py configs/debug.yaml --seeds 2 --slurm --slurm-cluster local --slurm-gpus 0   # try it here
-    python sweep.py --quick              # Table II at M = 200 + source-only, 2 seeds, configs/quick.yaml
+    python sweep.py --quick              # Table II at M = 200 + source-only + Scan Context, 2 seeds, configs/quick.yaml
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ from utils.config import ConfigError, load_config
 from utils.locks import folder_holder
 
 REPO = Path(__file__).resolve().parent
-QUICK_CONFIGS = ['configs/table2/*_m200.yaml', 'configs/table2/source_only.yaml']
+QUICK_CONFIGS = ['configs/table2/*_m200.yaml', 'configs/table2/source_only.yaml', 'configs/table2/scan_context.yaml']
 QUICK_PRESET = str(REPO / 'configs' / 'quick.yaml')  # the CPU preset, one step per 4 scans
 RESERVED = ('seed', 'run_dir')  # set by the sweep for every run; an override would break the layout
 

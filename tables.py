@@ -10,8 +10,9 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/table2 --table 2 --latex     # booktabs LaTeX
     python tables.py runs/quick --paper                # the paper's numbers beside ours
 
-Table II takes every Table II method at every M, OCLPlace only with its three components on, and source-only
-(the offline model, no memory) as a reference row repeated under every M and never bold; Table III takes the
+Table II takes every Table II method at every M, OCLPlace only with its three components on, and the reference
+rows Scan Context (training-free) and source-only (the offline model, no memory), repeated under every M and
+never bold; Table III takes the
 OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one run per seed.
 """
 from __future__ import annotations
@@ -27,8 +28,12 @@ import numpy as np
 from utils.io import atomic_write_text
 from utils.records import TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
 
-TABLE2_METHODS = {'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
-                  'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
+TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'lwf': 'LwF',
+                  'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER', 'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
+
+# Reference rows: they store nothing, so their runs stand under every M, above the methods, never bold. Scan
+# Context (training-free, methods.REFERENCE_ROWS) and source-only (the offline model, no online learning).
+REFERENCES = ('scan_context', 'source_only')
 
 # The paper's numbers, typed in from its Table II and Table III: (mF1 mean, std), (F mean, std), in %.
 PAPER_TABLE2 = {
@@ -72,7 +77,7 @@ class Table:
     label_headers: list[str]                      # headers of the leading text columns
     columns: list[Column]                         # the value columns
     rows: list[tuple[list, list[Stat | None]]]    # (label cells: str or bool mark, value cells; None = no runs)
-    references: int = 0                           # leading rows shown for reference, never bold (source-only)
+    references: int = 0                           # leading rows shown for reference, never bold (REFERENCES)
 
 
 def stats(records: list[dict]) -> tuple[Stat, Stat] | None:
@@ -95,8 +100,7 @@ def paper(pair: tuple | None) -> tuple[Stat | None, Stat | None]:
 def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None:
     full = [r for r in records if r['method'] in TABLE2_METHODS and
             (r['method'] != 'oclplace' or all(switches(r)))]
-    # Source-only stores nothing, so its runs stand under every M of the other methods.
-    sizes = sorted({r['memory_size'] for r in full if r['method'] != 'source_only'}) or \
+    sizes = sorted({r['memory_size'] for r in full if r['method'] not in REFERENCES}) or \
         sorted({r['memory_size'] for r in full})
     methods = [m for m in TABLE2_METHODS if any(r['method'] == m for r in full)]
     if not methods:
@@ -110,12 +114,12 @@ def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None
         cells: list[Stat | None] = []
         for m_size in sizes:
             ours = stats([r for r in full if r['method'] == method and
-                          (method == 'source_only' or r['memory_size'] == m_size)]) or (None, None)
-            theirs = paper(PAPER_TABLE2.get(method, {}).get(m_size))  # the paper has no source-only row
+                          (method in REFERENCES or r['memory_size'] == m_size)]) or (None, None)
+            theirs = paper(PAPER_TABLE2.get(method, {}).get(m_size))  # the paper has no reference rows
             cells += [ours[0], theirs[0], ours[1], theirs[1]] if with_paper else list(ours)
         rows.append(([TABLE2_METHODS[method]], cells))
     return Table(f'Table II: quantitative results under the OCL protocol ({protocol})', ['Method'], columns, rows,
-                 references=int(methods[0] == 'source_only'))
+                 references=sum(m in REFERENCES for m in methods))
 
 
 def table3(records: list[dict], protocol: str, with_paper: bool, memory_size: int) -> Table | None:

@@ -1,13 +1,19 @@
-"""Scan Context (models/scan_context.py): the descriptor on a real KITTI loop pair, the yaw shift, the
-vectorised distance against the definition, the online database's searchable prefix and the evaluation's
-exclusion window."""
+"""Scan Context (models/scan_context.py) and its reference row: the descriptor on a real KITTI loop pair, the yaw
+shift, the vectorised distance against the definition, the online database's searchable prefix, and the row
+through run_ocl.py, eval.py --scan-context and tables.py on the tiny protocol (configs/debug.yaml)."""
+import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import metrics
+import tables
+from datasets import cache as cache_module
+from datasets.protocol import load_scan_contexts
 from models.scan_context import (ScanContextDatabase, pairwise_sc_distance, ring_key, sc_distance,
                                  scan_context)
 from tests.scans import hdl64_like_scan
@@ -149,3 +155,39 @@ def test_scan_context_settings_are_validated():
         load_config(None, ['methods.scan_context.voxel_m=fine'])
     with pytest.raises(ConfigError, match="unknown key 'methods.scan_context.range_m'"):
         load_config(None, ['methods.scan_context.range_m=40'])
+
+
+# ---- the reference row, end to end on the tiny protocol ----
+
+def run(*args):
+    res = subprocess.run([sys.executable, *map(str, args)], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, f'{args} failed:\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}'
+    return res
+
+
+def test_reference_row_through_run_ocl_eval_and_tables(tmp_path, monkeypatch, capsys):
+    cache, runs = tmp_path / 'cache', tmp_path / 'runs'
+    run_dir = runs / 'scan_context' / 's0'
+    run('run_ocl.py', 'configs/debug.yaml', 'configs/table2/scan_context.yaml', f'cache_dir={cache}',
+        f'run_dir={run_dir}')
+    res = json.loads((run_dir / 'results.json').read_text())
+    assert res['method'] == 'scan_context' and res['envs'] == ['roads', 'city', 'aerial']
+    assert res['f1'] == [res['f1'][0]] * 3 and res['forgetting'] == 0.0  # nothing learns: one row, three steps
+    assert any(v > 0 for v in res['f1'][0]) and (run_dir / 'done').is_file()
+    seq = res['evaluations'][0][0]['sequences'][0]
+    assert seq['settings']['distance'] == 'scan_context' and seq['n_queries'] > 0
+
+    out = run('eval.py', '--scan-context', 'configs/debug.yaml', f'cache_dir={cache}', '--out', tmp_path / 'sc.json')
+    rows = json.loads((tmp_path / 'sc.json').read_text())['environments']
+    assert [r['max_f1'] for r in rows] == res['f1'][0] and '| roads |' in out.stdout
+
+    assert tables.main([str(runs), '--table', '2']) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith('| Scan Context |'))
+    assert f'{100 * res["mf1"]:.2f}' in row
+
+    # the descriptors come from the cache now: building one would fail
+    monkeypatch.setattr(cache_module, 'scan_context', lambda *a, **k: 1 / 0)
+    cfg = load_config('configs/debug.yaml', [f'cache_dir={cache}'])
+    envs = load_scan_contexts(cfg)
+    assert [len(s.descriptors) for e in envs for s in e.tests] == [seq_['n_frames'] for r in res['evaluations'][0]
+                                                                   for seq_ in r['sequences']]
