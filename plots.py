@@ -29,9 +29,9 @@ from utils.records import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_
 from utils.config import ConfigError, load_config, split_args
 
 # Display names in the paper's row order (as tables.py's; entry scripts do not import each other).
-METHOD_NAMES = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'lwf': 'LwF',
-                'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER', 'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
-NO_MEMORY = ('scan_context', 'source_only')  # reference rows: they store nothing, so their runs have no M
+METHOD_NAMES = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'joint': 'Joint', 'finetune': 'Fine-tuning',
+                'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER', 'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
+NO_MEMORY = ('scan_context', 'source_only', 'joint')  # reference rows: they store nothing, so their runs have no M
 
 
 class PlotError(ValueError):

@@ -8,7 +8,7 @@ incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI)
     python sweep.py configs/table2/*.yaml --workers 2 --preset configs/cpu.yaml
     python sweep.py configs/table3/*.yaml --slurm --slurm-partition gpu
     python sweep.py configs/debug.yaml --seeds 2 --slurm --slurm-cluster local --slurm-gpus 0   # try it here
-    python sweep.py --quick              # Table II at M = 200 + source-only + Scan Context, 2 seeds, configs/quick.yaml
+    python sweep.py --quick              # Table II at M = 500 + the reference rows, 3 seeds, configs/quick.yaml
 """
 from __future__ import annotations
 
@@ -27,7 +27,8 @@ from utils.config import ConfigError, load_config
 from utils.locks import folder_holder
 
 REPO = Path(__file__).resolve().parent
-QUICK_CONFIGS = ['configs/table2/*_m200.yaml', 'configs/table2/source_only.yaml', 'configs/table2/scan_context.yaml']
+QUICK_CONFIGS = ['configs/table2/*_m500.yaml', 'configs/table2/source_only.yaml', 'configs/table2/scan_context.yaml',
+                 'configs/table2/joint.yaml']
 QUICK_PRESET = str(REPO / 'configs' / 'quick.yaml')  # the CPU preset, one step per 4 scans
 RESERVED = ('seed', 'run_dir')  # set by the sweep for every run; an override would break the layout
 
@@ -200,8 +201,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--clean', action='store_true', help='delete the incomplete run folders (no `done`) of this '
                                                         'sweep and stop; never while the sweep is running')
     p.add_argument('--quick', action='store_true',
-                   help=f'the CPU quick mode: {" ".join(QUICK_CONFIGS)}, 2 seeds, 2 workers, '
-                        '--preset configs/quick.yaml, sweep name "quick" (under one hour on 2 cores)')
+                   help=f'the CPU quick mode: {" ".join(QUICK_CONFIGS)}, 3 seeds, 2 workers, '
+                        '--preset configs/quick.yaml, sweep name "quick"')
     p.add_argument('--slurm', action='store_true', help='submit to SLURM through submitit instead of running here')
     p.add_argument('--slurm-partition', default='', help='SLURM partition (default: the cluster default)')
     p.add_argument('--slurm-time-min', type=int, default=240, help='time limit per run in minutes (default: 240)')
@@ -223,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.configs:
             raise SweepError('--quick chooses its own configs; drop the config arguments')
         args.configs, args.name = QUICK_CONFIGS, args.name or 'quick'
-        args.seeds = 2 if args.seeds is None else args.seeds
+        args.seeds = 3 if args.seeds is None else args.seeds
         args.workers = 2 if args.workers is None else args.workers
         args.preset = [QUICK_PRESET, *args.preset]
     if not args.configs:

@@ -28,12 +28,14 @@ import numpy as np
 from utils.io import atomic_write_text
 from utils.records import TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
 
-TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'finetune': 'Fine-tuning', 'lwf': 'LwF',
-                  'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER', 'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
+TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'joint': 'Joint (upper bound)',
+                  'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
+                  'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
 
 # Reference rows: they store nothing, so their runs stand under every M, above the methods, never bold. Scan
-# Context (training-free, methods.REFERENCE_ROWS) and source-only (the offline model, no online learning).
-REFERENCES = ('scan_context', 'source_only')
+# Context (training-free, methods.REFERENCE_ROWS), source-only (the offline model, no online learning) and
+# joint (one offline model trained on every environment: the upper bound).
+REFERENCES = ('scan_context', 'source_only', 'joint')
 
 # The paper's numbers, typed in from its Table II and Table III: (mF1 mean, std), (F mean, std), in %.
 PAPER_TABLE2 = {

@@ -16,4 +16,5 @@ ocl:
   stream_batch: 2            # one optimiser step per 2 scans (the paper network steps every scan)
 synthetic:
   world:
-    azimuth_scale: 0.25      # a quarter of the native horizontal resolution: 4x fewer rays per scan
+    azimuth_scale: 0.2       # a fifth of the native horizontal resolution: 5x fewer rays per scan (the world
+                             # then takes about 1.7 GB on disk)

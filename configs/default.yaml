@@ -125,7 +125,8 @@ synthetic:                   # the embedded LiDAR world (datasets/synthetic); pr
     city:    {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
     garden:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
     forest:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
-    aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0}}
+    aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0},
+              scan_context_height_m: 47.0}  # aerial only: Scan Context's lidar_height_m (45 m flight altitude + 2 m)
 
 # Evaluation settings of the real datasets (the paper states none): revisit radius 5 m and a 20 m false-
 # positive radius with a grey zone between (LoGG3D-Net eval_sequence.py / InCloud eval_singlesession.py);

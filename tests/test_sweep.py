@@ -121,13 +121,13 @@ def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch
         'configs': ['configs/table3/a_none.yaml'], 'sets': []}
 
 
-def test_quick_mode_is_table2_at_m200_with_the_reference_rows_2_seeds_quick_preset(tmp_path, fake_launch, capsys):
+def test_quick_mode_is_table2_at_m500_with_the_reference_rows_3_seeds_quick_preset(tmp_path, fake_launch, capsys):
     assert sweep.main(['--quick', '--dry-run', '--root', str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert f'sweep {tmp_path / "quick"}: 18 runs' in out and fake_launch == []
+    assert f'sweep {tmp_path / "quick"}: 30 runs' in out and fake_launch == []
     cells = {line.split()[3].rsplit('/', 1)[1] for line in out.splitlines() if 'run_ocl.py' in line}
-    assert cells == {f'{m}_m200.yaml' for m in ('finetune', 'lwf', 'ewcpp', 'agem', 'er', 'incloud', 'oclplace')} | {
-        'source_only.yaml', 'scan_context.yaml'}
+    assert cells == {f'{m}_m500.yaml' for m in ('finetune', 'lwf', 'ewcpp', 'agem', 'er', 'incloud', 'oclplace')} | {
+        'source_only.yaml', 'scan_context.yaml', 'joint.yaml'}
     assert all(line.split()[2].endswith('configs/quick.yaml') for line in out.splitlines() if 'run_ocl.py' in line)
 
 

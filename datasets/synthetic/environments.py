@@ -67,6 +67,18 @@ def _mutable(lay: Layout, b: SceneBuilder, static: np.random.Generator, session:
         make(b, xy[k:k + 1], yaw[k:k + 1], np.random.default_rng(seeds[k]))
 
 
+def _prototypes(b: SceneBuilder, static: np.random.Generator, xy: np.ndarray, yaw: np.ndarray, kinds: int,
+                make: Callable[..., None]) -> None:
+    """Objects built from a few designs: each position takes one of `kinds` designs, and every object of a
+    design has the same shape (its own generator, seeded once per design). Campuses, parks and streets repeat
+    the same building, tree and fence designs, which is what makes different places look alike (perceptual
+    aliasing), the main source of confident false matches in real place recognition."""
+    design = static.integers(0, kinds, len(xy))
+    seeds = static.integers(0, 2 ** 63, kinds)
+    for k in range(len(xy)):
+        make(b, xy[k:k + 1], yaw[k:k + 1], np.random.default_rng(seeds[design[k]]))
+
+
 def _cars_in_slots(lay: Layout, b: SceneBuilder, static: np.random.Generator, rng: np.random.Generator,
                    spacing_m: float, offset_m: tuple[float, float], sections: tuple[str, ...] | None,
                    occupancy: float, perpendicular: bool = False, turnover: float = 0.3) -> None:
@@ -181,22 +193,26 @@ def _roads(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: i
 def _campus(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
             rng: np.random.Generator) -> None:
     quad, halls, parking = ('quad',), ('halls',), ('parking',)
-    # Large teaching buildings set back from the walkways.
-    xy, yaw = lay.along(static, 40.0, (16.0, 28.0), quad + halls)
+    # Large teaching buildings set back from the walkways, of three designs (a campus repeats its halls).
+    xy, yaw = lay.along(static, 40.0, (20.0, 21.0), quad + halls, jitter=0.05)
     keep = lay.claim(xy, 14.0, static)
-    objects.buildings(b, xy[keep], yaw[keep], static, (25, 50), (14, 24), (8, 18), roof_prob=0.5)
-    # Deciduous trees along walkways and on lawns (bare in the February train session), lamps, low walls.
-    xy, _ = lay.along(static, 8.0, (3.5, 6.0), quad + halls)
-    objects.trees(b, xy[lay.claim(xy, 1.5, static)], static, (6, 14), (2, 4), (0.15, 0.35), (0.3, 0.45), 1.0,
-                  foliage)
-    xy = lay.scatter(static, 0.004, (5.0, 70.0), quad + parking)
+    _prototypes(b, static, xy[keep], yaw[keep], 1, lambda bb, p, y, r: objects.buildings(
+        bb, p, y, r, (25, 35), (14, 20), (8, 18), roof_prob=0.5))
+    # An avenue of one tree species along the walkways (bare in the February train session), lamps and low
+    # walls at regular spacing; free-standing trees on the lawns.
+    xy, _ = lay.along(static, 8.0, (3.5, 4.5), quad + halls, jitter=0.05)
+    xy = xy[lay.claim(xy, 1.5, static)]
+    _prototypes(b, static, xy, np.zeros(len(xy)), 1, lambda bb, p, y, r: objects.trees(
+        bb, p, r, (8, 12), (2, 3.5), (0.15, 0.3), (0.3, 0.45), 1.0, foliage))
+    xy = lay.scatter(static, 0.0015, (5.0, 70.0), quad + parking)
     objects.trees(b, xy[lay.claim(xy, 2.0, static)], static, (8, 18), (2.5, 5), (0.2, 0.45), (0.3, 0.5), 1.0,
                   foliage)
-    xy, _ = lay.along(static, 22.0, (2.5, 2.8))
+    xy, _ = lay.along(static, 22.0, (2.5, 2.8), jitter=0.0)
     objects.poles(b, xy[lay.claim(xy, 0.3, static)], static, (4, 5), 0.08)
-    xy, yaw = lay.along(static, 25.0, (3.0, 4.0), halls)
+    xy, yaw = lay.along(static, 25.0, (3.0, 4.0), halls, jitter=0.05)
     keep = lay.claim(xy, 1.0, static)
-    objects.walls(b, xy[keep], yaw[keep], static, (3, 8), (0.5, 1.0), 0.3)
+    _prototypes(b, static, xy[keep], yaw[keep], 2, lambda bb, p, y, r: objects.walls(bb, p, y, r, (3, 8), (0.5, 1.0),
+                                                                                       0.3))
     # Parking lots: two rows of perpendicular slots.
     for offset in (7.5, 13.0):
         _cars_in_slots(lay, b, static, rng, 2.7, (offset, offset), parking, 0.5, perpendicular=True)
@@ -213,9 +229,10 @@ def _city(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: in
           rng: np.random.Generator) -> None:
     # Street canyons: near-continuous facades whose height depends on the district.
     for district, height in (('downtown', (18, 45)), ('residential', (8, 16)), ('commercial', (6, 12))):
-        xy, yaw = lay.along(static, 11.0, (17.0, 20.0), (district,), jitter=0.15)
+        xy, yaw = lay.along(static, 11.0, (17.0, 18.0), (district,), jitter=0.05)
         keep = lay.claim(xy, 5.0, static)
-        objects.buildings(b, xy[keep], yaw[keep], static, (11, 20), (12, 18), height, roof_prob=0.4)
+        _prototypes(b, static, xy[keep], yaw[keep], 3, lambda bb, p, y, r, h=height: objects.buildings(
+            bb, p, y, r, (11, 14), (12, 18), h, roof_prob=0.4))  # a district repeats a few block designs
     # Kerbside parking, street trees, lamp posts.
     _cars_in_slots(lay, b, static, rng, 6.0, (7.0, 7.2), None, 0.7)
     xy, _ = lay.along(static, 10.0, (9.0, 9.5), ('residential', 'commercial'))
@@ -232,13 +249,17 @@ def _city(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: in
 def _garden(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
             rng: np.random.Generator) -> None:
     shrubs, lawn, grove = ('shrubs',), ('lawn',), ('grove',)
-    # Dense planted shrubs and clipped hedges lining the paths.
-    xy, _ = lay.along(static, 3.0, (2.4, 5.0), shrubs + grove)
-    objects.bushes(b, xy[lay.claim(xy, 0.8, static)], static, (0.6, 1.4), (0.8, 2.2), 2.5, foliage)
+    # Planted shrubs of two designs at regular spacing and clipped hedges of one design lining the paths
+    # (a garden repeats its plantings: places along one path look alike).
+    xy, yaw = lay.along(static, 3.0, (2.8, 3.2), shrubs + grove, jitter=0.05)
+    keep = lay.claim(xy, 0.8, static)
+    _prototypes(b, static, xy[keep], yaw[keep], 2, lambda bb, p, y, r: objects.bushes(
+        bb, p, r, (0.6, 1.4), (0.8, 2.2), 2.5, foliage, yaw=y))
     xy, yaw = lay.along(static, 7.0, (2.2, 2.4), shrubs, jitter=0.05)
     keep = lay.claim(xy, 0.5, static)
-    objects.bushes(b, xy[keep], static, (0.4, 0.6), (1.2, 1.8), 4.0, foliage, (5.5, 6.5), yaw[keep])
-    xy = lay.scatter(static, 0.03, (3.0, 30.0), shrubs)
+    _prototypes(b, static, xy[keep], yaw[keep], 1, lambda bb, p, y, r: objects.bushes(
+        bb, p, r, (0.4, 0.6), (1.2, 1.8), 4.0, foliage, (5.5, 6.5), y))
+    xy = lay.scatter(static, 0.01, (3.0, 30.0), shrubs)
     objects.bushes(b, xy[lay.claim(xy, 1.0, static)], static, (0.7, 2.0), (1.0, 3.0), 2.0, foliage)
     # Groves of broad crowns and conifers; specimen trees and flower beds on the lawns.
     xy = lay.scatter(static, 0.012, (3.0, 70.0), grove + shrubs)
@@ -359,7 +380,7 @@ ENV_SPECS: dict[str, EnvSpec] = {
         Motion(1.5, 0.15, 1.1, True, False, (0.5, 1.5, 1.0), 0.02, 6.0),
         sessions=_plans(600.0, 2150.0, (-1.5, -0.5, 0.5, -1.0, 1.5), ((0.3, 50.0, 30.0, 4), (0.7, 50.0, 30.0, 4))), foliage=(0.35, 1.0, 0.6),  # February, September, November
         sections=('quad', 'halls', 'parking', 'halls'), section_m=75.0, margin_m=60.0, populate=_campus,
-        traffic=TrafficSpec(people_per_km=40.0, people_offset_m=(-2.5, 2.5))),
+        traffic=TrafficSpec(people_per_km=120.0, people_offset_m=(-2.5, 2.5))),
     'city': EnvSpec(
         'city', VLP16, RouteShape(900.0, 1.4, 8.0, 0.02),
         Terrain(0.5, 200.0, 0.01, 2.0, corridor_half_m=5.5, corridor_refl=0.1, ground_refl=0.35),
@@ -375,7 +396,7 @@ ENV_SPECS: dict[str, EnvSpec] = {
         Motion(1.0, 0.15, 1.0, True, False, (1.0, 1.0, 0.5), 0.02, 5.0),
         sessions=_plans(500.0, 2150.0, (-1.2, 1.0, -0.4, 1.5, 0.2), ((0.3, 45.0, 30.0, 4), (0.7, 45.0, 30.0, 4))), foliage=(1.0, 0.9, 1.05),
         sections=('shrubs', 'lawn', 'grove', 'shrubs'), section_m=60.0, margin_m=50.0, populate=_garden,
-        traffic=TrafficSpec(people_per_km=25.0, people_offset_m=(-1.5, 1.5))),
+        traffic=TrafficSpec(people_per_km=60.0, people_offset_m=(-1.5, 1.5))),
     'forest': EnvSpec(
         'forest', VLP16, RouteShape(500.0, 1.1, 2.0, 0.35),
         Terrain(3.0, 80.0, 0.08, 3.0, corridor_half_m=0.9, corridor_refl=0.25, ground_refl=0.3),
