@@ -1,4 +1,4 @@
-"""Speed and memory benchmarks: writes JSON and prints a table (README "Performance").
+"""Speed and memory benchmarks: writes JSON and prints a table (DESIGN.md "Performance").
 
     python bench.py              # everything (CPU; CUDA too when available), ~10-30 min on 2 CPU cores
     python bench.py --quick      # fewer repeats and sizes, ~3-5 min

@@ -110,17 +110,15 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
     On one machine the caches are locked (utils.locks), so this only saves workers from waiting on a lock;
     on SLURM, runs on different nodes may share a network file system that ignores the locks.
 
-    Wave 1: the first job alone (it generates the synthetic world and the BEV caches, shared by every run,
-    and the offline model of its seed). Wave 2: the first job of every other seed (each trains the offline
-    model of its seed, shared by the methods), beside the other jobs of the first seed, whose caches exist by
-    then (so the workers are not idle while the other seeds pre-train). Wave 3: the rest. Assumes the cells
-    share data and offline settings, as the table configs do.
+    Wave 1: the first job alone (it generates the synthetic world and the BEV caches, shared by every run, and
+    the offline model, shared by every seed: pretrain.seed). Wave 2: the first seed of every other cell (each
+    builds what only its cell uses: the joint upper bound's offline model, Scan Context's descriptors). Wave 3:
+    the other seeds. Assumes the cells share data and offline settings, as the table configs do.
     """
-    firsts = [next(j for j in jobs if j.seed == seed) for seed in dict.fromkeys(j.seed for j in jobs)]
+    cells = list(dict.fromkeys(j.run_dir.parent for j in jobs))
+    firsts = [next(j for j in jobs if j.run_dir.parent == cell) for cell in cells]
     rest = [j for j in jobs if j not in firsts]
-    ready = [j for j in rest if j.seed == firsts[0].seed]
-    later = [j for j in rest if j.seed != firsts[0].seed]
-    return [w for w in (firsts[:1], firsts[1:] + ready, later) if w]
+    return [w for w in (firsts[:1], firsts[1:], rest) if w]
 
 
 def run_local(jobs: list[Job], workers: int) -> list[Job]:

@@ -56,7 +56,7 @@ def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch):
 def test_waves_keep_shared_caches_single_writer():
     jobs = sweep.plan([Path(c) for c in CELLS], 3, Path('runs/t'), [], [])
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
-    assert names == [['a_none/s0'], ['a_none/s1', 'a_none/s2', 'd_all/s0'], ['d_all/s1', 'd_all/s2']]
+    assert names == [['a_none/s0'], ['d_all/s0'], ['a_none/s1', 'a_none/s2', 'd_all/s1', 'd_all/s2']]
 
 
 def test_command_applies_preset_then_cell_then_overrides(tmp_path):
