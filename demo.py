@@ -1,7 +1,9 @@
 """`make demo`: the whole online protocol on the embedded synthetic world, on a 2-core CPU.
 
 Generates the six-environment world (cached), pre-trains BEVPlace++ (CPU preset) on the first environment,
-runs the online protocol for each demo method, and prints their F1 rows, mF1 and forgetting side by side.
+runs OCLPlace through the online protocol beside its two references (the training-free Scan Context and the
+offline model unchanged), and prints their F1 rows, mF1 and forgetting side by side. The baselines take as
+long as OCLPlace each on protocol v2 (6 500 stream frames); `make quick` runs them all.
 Every run is a plain `run_ocl.py` call, so any row can be re-run or resumed by hand:
 
     python run_ocl.py configs/demo.yaml method.name=oclplace run_dir=runs/demo/oclplace
@@ -14,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-METHODS = ['source_only', 'finetune', 'er', 'oclplace']
+METHODS = ['scan_context', 'source_only', 'oclplace']
 CONFIG = 'configs/demo.yaml'
 OUT = Path('runs/demo')
 
@@ -34,8 +36,6 @@ def main() -> None:
     for m, r in results.items():
         row = ' | '.join(f'{100 * v:.1f}' for v in r['f1'][-1])
         print(f'| {m} | {row} | {100 * r["mf1"]:.2f} | {100 * r["forgetting"]:.2f} |')
-    src = results['source_only']['f1'][0]
-    print('\nSource-only (offline model) max F1: ' + ', '.join(f'{e} {100 * v:.1f}' for e, v in zip(envs, src)))
     print(f'\ndemo finished in {(time.time() - t0) / 60:.1f} min; runs in {OUT}/')
 
 

@@ -114,7 +114,7 @@ def test_missing_or_empty_run_folder_is_named(tmp_path, figure):
         plots.main([figure, str(tmp_path), '--out', str(tmp_path / 'figures')])
 
 
-DEMO = Path(__file__).parent / 'fixtures' / 'demo_runs'  # make demo: 4 methods, seed 0, M = 500
+DEMO = Path(__file__).parent / 'fixtures' / 'demo_runs'  # 4 finished runs (seed 0, M = 500) of the first protocol
 
 
 def test_fig3_of_the_demo_draws_all_four_methods_without_zero_width_errors():

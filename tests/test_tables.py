@@ -98,10 +98,10 @@ def test_missing_run_folder_is_named(tmp_path):
         tables.main([str(tmp_path / 'nope')])
 
 
-DEMO = FIXTURES / 'demo_runs'  # what `make demo` leaves: source_only, finetune, er, oclplace; seed 0; M = 500
+DEMO = FIXTURES / 'demo_runs'  # 4 finished runs of the first protocol: source_only, finetune, er, oclplace; seed 0
 
 
-def test_demo_runs_give_readme_demo_table():
+def test_one_seed_per_cell_gives_a_table_without_std():
     md = tables.markdown(tables.table2(tables.load_records([DEMO]), 'synthetic', with_paper=False))
     assert '(one seed per cell, so no std; best per column in bold)' in md and 'seeds' not in md
     assert md.splitlines()[4:] == ['| Source-only | 30.00 | 0.00 |', '| Fine-tuning | 42.50 | 15.00 |',
