@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from memory.items import Items
-from memory.mining import mine_negatives, select_positives
+from memory.mining import LoopGate, mine_negatives, select_positives
 
 
 @dataclass
@@ -34,12 +34,14 @@ class TripletBatch:
 
 
 def mine_triplets(pool: Items, anchors: np.ndarray, tau_pos_m: float, tau_neg_m: float, k: int,
-                  gamma_s: float, loop_aware: bool, source: str) -> TripletBatch | None:
-    """Mine (positive, K negatives) for pool rows `anchors`; anchors without a positive are dropped."""
+                  gamma_s: float, loop_aware: bool, source: str, loop_gate: LoopGate | None = None
+                  ) -> TripletBatch | None:
+    """Mine (positive, K negatives) for pool rows `anchors`; anchors without a positive are dropped.
+    loop_gate: see memory.mining.select_positives (None: loops by position, the protocol's ground truth)."""
     anchors = np.asarray(anchors, dtype=np.int64)
     if len(anchors) == 0:
         return None
-    pos, branch = select_positives(anchors, pool, tau_pos_m, gamma_s, loop_aware=loop_aware)
+    pos, branch = select_positives(anchors, pool, tau_pos_m, gamma_s, loop_aware=loop_aware, loop_gate=loop_gate)
     keep = pos >= 0
     anchors, pos, branch = anchors[keep], pos[keep], branch[keep]
     if len(anchors) == 0:

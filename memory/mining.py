@@ -11,6 +11,8 @@ valid frames exist, as Sec. IV-C.2 selects "the K closest" candidates.
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 from memory.hardness import feature_sq_dists, position_sq_dists
@@ -24,9 +26,12 @@ BRANCH_PARTNER = 2  # the stored partner i ^ 1
 BRANCH_NEAREST = 3  # nearest spatial candidate in C+(i)
 BRANCH_NAMES = ("none", "loop", "partner", "nearest")
 
+# loop_gate(anchor frame ids (B,), pool frame ids (n,)) -> (B, n) bool: which pairs are verified loops.
+LoopGate = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
 
 def select_positives(anchor_idx: np.ndarray, pool: Items, tau_pos_m: float, gamma_s: float,
-                     loop_aware: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                     loop_aware: bool = True, loop_gate: LoopGate | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Positive item for each anchor (Eq. 14-16): returns pos int64 (B,) (-1: none) and branch int8 (B,).
 
     anchor_idx (B,) rows of `pool`. C+(i) = {j: another frame than i, same env, |p_i - p_j|^2 <= tau_pos_m^2};
@@ -34,6 +39,11 @@ def select_positives(anchor_idx: np.ndarray, pool: Items, tau_pos_m: float, gamm
     (BRANCH_LOOP), else the stored partner if it is in C+(i) (BRANCH_PARTNER), else argmin over C+(i)
     (BRANCH_NEAREST), else -1 (BRANCH_NONE). loop_aware=False is the ablation without loop-aware mining
     (plain pair replay): the positive is the stored partner whenever there is one, else -1.
+
+    loop_gate (SLAM, `loop_closure.py`: positions are odometry, which drifts): pairs of frames at least
+    gamma_s apart in time are in C+(i) exactly when loop_gate(anchor frame ids (B,), pool frame ids (n,))
+    marks them (a (B, n) bool of geometrically verified loops), whatever their positions say; pairs closer
+    in time keep the position rule. So every loop positive is a verified loop.
     """
     anchor_idx = np.asarray(anchor_idx, dtype=np.int64)
     partner = np.asarray(pool.partner, dtype=np.int64)
@@ -49,13 +59,17 @@ def select_positives(anchor_idx: np.ndarray, pool: Items, tau_pos_m: float, gamm
     d_pos = position_sq_dists(pool.positions[anchor_idx], pool.env[anchor_idx], pool.positions, pool.env)
     d_pos[np.equal.outer(pool.frame_id[anchor_idx], pool.frame_id)] = np.inf  # j is another frame than i
     in_c = d_pos <= tau_pos_m ** 2  # C+(i), Eq. 14
-    in_loop = in_c & (np.abs(np.subtract.outer(pool.times[anchor_idx], pool.times)) >= gamma_s)  # L(i), Eq. 15
+    revisit = np.abs(np.subtract.outer(pool.times[anchor_idx], pool.times)) >= gamma_s
+    if loop_gate is not None:
+        verified = loop_gate(pool.frame_id[anchor_idx], pool.frame_id) & np.isfinite(d_pos)  # same env, other frame
+        in_c = np.where(revisit, verified, in_c)
+    in_loop = in_c & revisit  # L(i), Eq. 15
 
     has_loop = in_loop.any(axis=1)
     has_c = in_c.any(axis=1)
     partner_ok = (anchor_partner >= 0) & in_c[rows, np.maximum(anchor_partner, 0)]
     loop_best = np.where(in_loop, d_pos, np.inf).argmin(axis=1)
-    nearest = d_pos.argmin(axis=1)  # lies outside C+ only where has_c is False, and is then unused
+    nearest = np.where(in_c, d_pos, np.inf).argmin(axis=1)  # unused where has_c is False
 
     pos = np.select([has_loop, partner_ok, has_c], [loop_best, anchor_partner, nearest], default=-1)
     branch = np.select([has_loop, partner_ok, has_c], [BRANCH_LOOP, BRANCH_PARTNER, BRANCH_NEAREST],

@@ -53,6 +53,9 @@ class Method:
         self.recent = RecentPairs(self.ocl['batch_size'])  # newest (query, positive) pairs of the stream
         self.env, self.frames_seen, self.steps = 0, 0, 0  # frames_seen also numbers the frames (frame_id)
         self.counters = dict.fromkeys(COUNTERS, 0)
+        # None: loop positives by position (the protocol's ground truth); loop_closure.py sets its verified
+        # loops here, since odometry positions drift (memory.mining.select_positives)
+        self.loop_gate = None
         # wall seconds per phase of observe(), for logs and bench.py (not part of the state)
         self.timers = dict.fromkeys(('embed', 'refresh', 'memory', 'mining', 'train'), 0.0)
 
@@ -141,7 +144,7 @@ class Method:
 
     def mine(self, pool: Items, anchors: np.ndarray, source: str, loop_aware: bool = False) -> TripletBatch | None:
         return mine_triplets(pool, anchors, self.mem['tau_pos_m'], self.mem['tau_neg_m'], self.mem['negatives'],
-                             self.hp.get('gamma_s', 0.0), loop_aware, source)
+                             self.hp.get('gamma_s', 0.0), loop_aware, source, self.loop_gate)
 
     def stm_items(self) -> Items | None:
         """The STM's items, or None while it holds fewer than one pair."""
