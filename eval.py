@@ -23,8 +23,8 @@ from pathlib import Path
 import metrics
 from datasets.protocol import load_environments
 from models.bevplace import build_model, load_weights, set_precision
-from utils.config import ConfigError, load_config, merge, split_args
-from utils.io import CheckpointError, atomic_write_json, git_revision, torch_load
+from utils.config import checkpoint_config, load_config, split_args
+from utils.io import atomic_write_json, git_revision, torch_load
 from utils.runtime import resolve_device, script_main
 
 
@@ -47,23 +47,11 @@ def format_table(rows: list[dict]) -> str:
 
 
 def eval_config(ckpt: Path, trained: dict | None, files: list[str], overrides: list[str]) -> dict:
-    """The config to evaluate with: the checkpoint's own (`trained`) or default.yaml, then files and overrides.
-
-    The network and the images it was trained on (global BEV geometry and each environment's kind, z crop and
-    aggregation) always come from the checkpoint: other images would not fit its weights.
-    """
+    """The config to evaluate with: the checkpoint's own (`trained`, utils.config.checkpoint_config: network and
+    images stay the checkpoint's) or default.yaml, then files and overrides."""
     if not isinstance(trained, dict):
         return load_config(files, overrides)
-    try:
-        base = merge(load_config(), trained, str(ckpt))
-    except ConfigError as e:
-        raise CheckpointError(f'{ckpt}: its config is not a config of this repository ({e})') from None
-    cfg = load_config(files, overrides, base=base)
-    cfg['model'], cfg['bev'] = base['model'], base['bev']
-    for name, env in cfg[cfg['protocol']]['environments'].items():
-        old = base[cfg['protocol']]['environments'].get(name)
-        if old:
-            env.update({k: old[k] for k in ('bev', 'z_range_m', 'aggregate')})
+    cfg = checkpoint_config(ckpt, trained, files, overrides)
     print(f'evaluating on the protocol stored in {ckpt.name}: {cfg["protocol"]} '
           f'({", ".join(cfg[cfg["protocol"]]["order"])}); config files and key=value given here override it')
     return cfg

@@ -366,6 +366,30 @@ def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray
     }
 
 
+def detection_scores(match: np.ndarray, positions: np.ndarray, times: np.ndarray, revisit_radius_m: float,
+                     exclusion_s: float, fp_radius_m: float | None = None) -> dict:
+    """Precision, recall and F1 of an online detector's own decisions on one sequence (no threshold sweep).
+
+    match: (N,) int, the earlier frame each frame was closed with (-1: no closure); positions (N, 3) m and
+    times (N,) s of the ground truth. The outcomes follow the protocol above: a closure within
+    revisit_radius_m of its query is a TP, one beyond fp_radius_m (default: the revisit radius) an FP, one in
+    between ignored; a revisit (a frame older than exclusion_s lies within the radius) without a closure is
+    an FN. Keys: tp, fp, fn, ignored, precision, recall, f1 (0 when undefined), n_revisits.
+    """
+    match = np.asarray(match, dtype=np.int64)
+    p = _check_positions(positions, match.shape[0], planar=False)
+    revisit = distance_to_past(p, times, exclusion_s) <= _check_length("revisit_radius_m", revisit_radius_m, True)
+    fp_radius = revisit_radius_m if fp_radius_m is None else _check_length("fp_radius_m", fp_radius_m, True)
+    closed = match >= 0
+    dist = np.full(match.shape[0], np.inf)
+    dist[closed] = np.linalg.norm(p[closed] - p[match[closed]], axis=1)
+    tp = int(np.count_nonzero(closed & (dist <= revisit_radius_m)))
+    fp = int(np.count_nonzero(closed & (dist > fp_radius)))
+    fn = int(np.count_nonzero(revisit & ~closed))
+    return {"tp": tp, "fp": fp, "fn": fn, "ignored": int(np.count_nonzero(closed)) - tp - fp,
+            "precision": tp / (tp + fp) if tp + fp else 0.0, "recall": tp / (tp + fn) if tp + fn else 0.0,
+            "f1": 2 * tp / (2 * tp + fp + fn) if tp else 0.0, "n_revisits": int(np.count_nonzero(revisit))}
+
 
 def evaluate_environments(model, envs, device, batch: int, progress: bool = False, precision: str = 'fp32',
                           channels_last: bool = False) -> list[dict]:

@@ -95,6 +95,36 @@ methods:                     # one block per method; a method reads only its own
     hardness_consolidation: true  # bool; off: the LTM is filled with uniformly drawn STM triplets and the
                                   # budgeted pass downsamples uniformly instead of by hardness
 
+loop_closure:                # loop_closure.py / slam_demo.py: online loop detection inside a SLAM pipeline
+  environment: ''            # str; environment whose BEV kind and z crop the scans get ('' = the protocol's first)
+  exclusion_s: 30.0          # float >= 0, s; a query never matches frames newer than its stamp - exclusion_s
+  threshold: 1.0             # float >= 0; a candidate is a closure when its L2 descriptor distance is <= this
+                             # (descriptors are unit vectors: distances lie in [0, 2])
+  top_k: 3                   # int >= 1; nearest database frames per query that the threshold and verification see
+  odometry: auto             # auto | kiss_icp | given: poses of scans added without one (auto: KISS-ICP when
+                             # installed); given: every scan needs its pose
+  kiss_icp: {max_range_m: 100.0, voxel_m: 1.0}  # float > 0, m; KISS-ICP's max range and voxel size
+  learning: background       # frozen | sync | background: online learning after each answer (sync: inline,
+                             # reproducible; background: a worker thread, frames skipped when it falls behind)
+  learn_loops: true          # bool; verified closures become loop positives of the learner (slam/learner.py)
+  publish_every: 10          # int >= 1, optimiser steps; the query network takes the learner's weights this
+                             # often and the database is re-embedded with them
+  max_lag_frames: 50         # int >= 1; frames the background learner may have queued; later ones are skipped
+  verify:                    # geometric verification: point-to-point ICP of the two scans (slam/icp.py)
+    enabled: true            # bool; off: every accepted candidate counts as verified
+    voxel_m: 1.0             # float > 0, m; voxel size of the stored scans
+    max_range_m: 40.0        # float > 0, m; horizontal range of the stored scans (the BEV's crop)
+    ground_m: 0.5            # float >= 0, m; points this close above the scan's ground (10th height percentile)
+                             # are dropped: the ground plane fits in any two scans
+    max_points: 3000         # int >= 3; points kept per stored scan (fixed stride)
+    iterations: 20           # int >= 1; ICP steps, correspondence distance max_corr_m -> inlier_m
+    max_corr_m: 3.0          # float > 0, m; first correspondence distance (lateral offsets of a revisit)
+    inlier_m: 0.6            # float > 0, m; last correspondence distance and the inlier radius of fitness
+    min_fitness: 0.5         # float in [0, 1]; share of query points within inlier_m of the match scan
+    max_rmse_m: 0.45         # float > 0, m; RMS distance of those inliers (1 m voxel centroids of one surface
+                             # differ by ~0.3 m RMS between two scans: this rejects only loose fits)
+    max_translation_m: 10.0  # float >= 0, m; a verified closure lies at most this far from its match
+
 synthetic:                   # the embedded LiDAR world (datasets/synthetic); protocol order below
   order: [roads, campus, city, garden, forest, aerial]  # non-empty, each environment once
   world:                     # generation settings passed to datasets.synthetic.generate_world

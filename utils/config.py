@@ -127,6 +127,8 @@ CHOICES = {
     'real.environments.*.bev': ('density', 'height'),
     'real.environments.*.loader': ('kitti', 'nclt', 'helipr', 'botanic', 'wildplaces', 'mars'),
     'real.environments.*.ground_truth': ('auto', 'rtk', 'tum'),
+    'loop_closure.odometry': ('auto', 'kiss_icp', 'given'),
+    'loop_closure.learning': ('frozen', 'sync', 'background'),
 }
 
 # Allowed ranges of numeric keys ('*' as in CHOICES; null values, where allowed, are not checked). A rule is
@@ -156,6 +158,14 @@ RANGES = {
     'real.environments.*.subsample_m': '>= 0', 'real.max_skip_share': 'in [0, 1]',
     '*.environments.*.eval.revisit_radius_m': '>= 0', '*.environments.*.eval.fp_radius_m': '>= 0',
     '*.environments.*.eval.exclusion_s': '>= 0',
+    'loop_closure.exclusion_s': '>= 0', 'loop_closure.threshold': '>= 0', 'loop_closure.top_k': '>= 1',
+    'loop_closure.kiss_icp.*': '> 0', 'loop_closure.publish_every': '>= 1',
+    'loop_closure.max_lag_frames': '>= 1',
+    'loop_closure.verify.voxel_m': '> 0', 'loop_closure.verify.max_range_m': '> 0',
+    'loop_closure.verify.ground_m': '>= 0', 'loop_closure.verify.max_points': '>= 3', 'loop_closure.verify.iterations': '>= 1',
+    'loop_closure.verify.max_corr_m': '> 0', 'loop_closure.verify.inlier_m': '> 0',
+    'loop_closure.verify.min_fitness': 'in [0, 1]', 'loop_closure.verify.max_rmse_m': '> 0',
+    'loop_closure.verify.max_translation_m': '>= 0',
 }
 
 # Folders the scripts write into: '' would mean the current directory, filling it with caches and run files.
@@ -210,6 +220,10 @@ def _check_values(cfg: dict) -> None:
     if cfg['memory']['tau_min_m'] > cfg['memory']['tau_pos_m']:
         raise ConfigError(f'keys memory.tau_min_m ({cfg["memory"]["tau_min_m"]}) and memory.tau_pos_m '
                           f'({cfg["memory"]["tau_pos_m"]}) must satisfy tau_min_m <= tau_pos_m')
+    env = cfg['loop_closure']['environment']
+    if env and env not in cfg[cfg['protocol']]['environments']:
+        raise ConfigError(f'key loop_closure.environment names {env!r}, which is not in '
+                          f'{cfg["protocol"]}.environments')
     for name in ('synthetic', 'real'):
         order = cfg[name]['order']
         if not order:
@@ -239,6 +253,24 @@ def load_config(paths: str | Path | list | None = None, overrides: list[str] = (
             delta = {k: delta}
         cfg = merge(cfg, delta, 'command line')
     _check_values(cfg)
+    return cfg
+
+
+def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrides: list[str]) -> dict:
+    """The config of a checkpoint of this repository (`trained`, the config stored in it), then files and
+    overrides. The network and the images it was trained on (global BEV geometry and each environment's kind,
+    z crop and aggregation) always stay the checkpoint's: other images would not fit its weights."""
+    from utils.io import CheckpointError
+    try:
+        base = merge(load_config(), trained, str(ckpt))
+    except ConfigError as e:
+        raise CheckpointError(f'{ckpt}: its config is not a config of this repository ({e})') from None
+    cfg = load_config(files, overrides, base=base)
+    cfg['model'], cfg['bev'] = base['model'], base['bev']
+    for name, env in cfg[cfg['protocol']]['environments'].items():
+        old = base[cfg['protocol']]['environments'].get(name)
+        if old:
+            env.update({k: old[k] for k in ('bev', 'z_range_m', 'aggregate')})
     return cfg
 
 
