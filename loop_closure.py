@@ -1,0 +1,360 @@
+"""Online loop-closure detection for a SLAM pipeline with OCLPlace (the dashed box of the paper's Fig. 1).
+
+    detector = LoopDetector.from_checkpoint('runs/pretrain/model.pth', 'configs/cpu.yaml', 'loop_closure.top_k=5')
+    for points, stamp in scans:                      # (M, >=3) sensor-frame points, seconds
+        for c in detector.add(points, stamp):        # pose=None: KISS-ICP odometry (or pass a (4, 4) pose)
+            if c.verified:
+                graph.add_edge(c.query_id, c.match_id, c.pose)   # match <- query, from ICP
+    detector.save('detector.pth')                    # database, memories, networks; LoopDetector.load(...)
+    print(detector.latency(), detector.lag())
+
+Per scan `add` runs, in this order: odometry (when no pose is given), the BEV image, the descriptor of the
+query network, the search (L2 over database frames older than loop_closure.exclusion_s, the top_k nearest,
+accepted when their distance is <= loop_closure.threshold), geometric verification of each accepted candidate
+(BEV yaw estimate, slam/yaw.py, then ICP of the two stored scans, slam/icp.py), then the scan joins the
+database and the answer is complete. Only then does the configured method (method.name, OCLPlace by default)
+learn from the scan (slam/learner.py: inline or in a background thread), with odometry positions and verified
+closures only, never ground truth. The query network is a copy of the learner's, refreshed every
+loop_closure.publish_every optimiser steps, when the database is re-embedded with it (feature refreshing of
+Sec. IV-B3 applied to the database), so database and query descriptors always come from one network.
+
+The network and its BEV geometry come from the checkpoint (utils.config.checkpoint_config); config files and
+key=value words given to from_checkpoint set the rest (the loop_closure block of configs/default.yaml).
+`latency()` gives per-stage percentiles of the wall time per scan; `lag()` how far the background learner is
+behind the stream.
+"""
+from __future__ import annotations
+
+import copy
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from datasets.protocol import bev_settings
+from datasets.stream import Frame
+from methods import get_method
+from methods.base import numpy_tree
+from models.bev import bev_image
+from models.bevplace import build_model, embed_images, load_weights
+from slam.icp import downsample, icp, yaw_pose
+from slam.learner import OnlineLearner
+from slam.odometry import KissOdometry, kiss_icp_available
+from slam.yaw import relative_yaw
+from utils.config import ConfigError, checkpoint_config, load_config, split_args
+from utils.io import CheckpointError, atomic_torch_save, torch_load
+from utils.runtime import resolve_device
+
+STAGES = ('odometry', 'bev', 'descriptor', 'search', 'verification', 'learning')
+QUERY_STAGES = ('bev', 'descriptor', 'search')  # the query latency of the issue's target
+FORMAT = 1  # layout of a saved detector
+
+
+@dataclass
+class Closure:
+    query_id: int        # index of the query scan (0, 1, ... in the order of add)
+    match_id: int        # index of the matched database scan
+    query_stamp: float   # s
+    match_stamp: float   # s
+    distance: float      # L2 descriptor distance, [0, 2]
+    yaw_deg: float       # BEV estimate of the yaw from the query's sensor frame to the match's, (-180, 180]
+    verified: bool       # passed geometric verification (always True when loop_closure.verify.enabled is off)
+    fitness: float       # ICP inlier share (nan without verification)
+    rmse_m: float        # ICP inlier RMS distance, m (nan without verification)
+    pose: np.ndarray | None  # (4, 4) match <- query from ICP; None without verification
+
+
+class Database:
+    """Every added scan: descriptor, BEV image, stamp, pose and the downsampled scan for verification, in
+    arrays that double when full (a reader holding an old array still sees its rows)."""
+
+    def __init__(self, desc_dim: int, image_size: int):
+        self.size = 0
+        self.desc = np.zeros((64, desc_dim), np.float32)
+        self.sq_norm = np.zeros(64, np.float32)  # |desc|^2, for the distance by one matrix product
+        self.images = np.zeros((64, image_size, image_size), np.uint8)
+        self.stamps = np.zeros(64)
+        self.poses = np.zeros((64, 4, 4))
+        self.scans: list[np.ndarray] = []  # (n_i, 3) float32 each
+
+    def append(self, desc: np.ndarray, image: np.ndarray, stamp: float, pose: np.ndarray, scan: np.ndarray) -> None:
+        if self.size == len(self.stamps):
+            for name in ('desc', 'sq_norm', 'images', 'stamps', 'poses'):
+                old = getattr(self, name)
+                grown = np.zeros((2 * len(old), *old.shape[1:]), old.dtype)
+                grown[:len(old)] = old
+                setattr(self, name, grown)
+        i = self.size
+        self.desc[i], self.sq_norm[i] = desc, desc @ desc
+        self.images[i], self.stamps[i], self.poses[i] = image, stamp, pose
+        self.scans.append(scan)
+        self.size += 1
+
+    def set_desc(self, desc: np.ndarray) -> None:
+        self.desc[:len(desc)], self.sq_norm[:len(desc)] = desc, np.einsum('nd,nd->n', desc, desc)
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return {'desc': self.desc[:n], 'images': self.images[:n], 'stamps': self.stamps[:n], 'poses': self.poses[:n],
+                'scan_points': np.concatenate(self.scans) if self.scans else np.zeros((0, 3), np.float32),
+                'scan_sizes': np.array([len(s) for s in self.scans], dtype=np.int64)}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.__init__(sd['desc'].shape[1], sd['images'].shape[1])
+        splits = np.cumsum(sd['scan_sizes'])[:-1]
+        for d, img, t, p, s in zip(sd['desc'], sd['images'], sd['stamps'], sd['poses'],
+                                   np.split(sd['scan_points'], splits) if len(sd['stamps']) else []):
+            self.append(d, img, float(t), p, s)
+
+
+class LoopDetector:
+    def __init__(self, cfg: dict, weights: dict):
+        self.cfg, self.lc = cfg, cfg['loop_closure']
+        self.device = resolve_device(cfg)
+        env = self.lc['environment'] or cfg[cfg['protocol']]['order'][0]
+        bev = bev_settings(cfg, cfg[cfg['protocol']]['environments'][env])
+        if bev['aggregate'] > 1:
+            raise ConfigError(f'key loop_closure.environment: {env!r} aggregates {bev["aggregate"]} scans per '
+                              'image; the detector takes one scan per add (choose another environment)')
+        self.geometry = {'kind': bev['kind'], 'range_m': bev['range_m'], 'z_range_m': bev['z_range_m'],
+                         'voxel_m': bev['voxel_m'], 'pixel_m': bev['pixel_m'],
+                         **({'cap': bev['density_cap']} if bev['kind'] == 'density'
+                            else {'height_clip_m': bev['height_clip_m']})}
+        self.query_model = build_model(cfg['model'])
+        self.query_model.load_state_dict(weights)
+        self.query_model.to(self.device).eval()
+        size = 2 * round(bev['range_m'] / bev['pixel_m']) + 1
+        self.db = Database(self.query_model.descriptor_dim, size)
+        self.closures: list[Closure] = []
+        self.timings: list[dict] = []  # per scan: stage -> wall seconds
+        self._lock = threading.Lock()  # query network and database descriptors change together (publish)
+        self._odometry = None
+        if self.lc['odometry'] == 'kiss_icp':
+            self._odometry = self._make_odometry(np.eye(4))
+        self.last_pose = np.eye(4)
+        self.session, self.first_id = 0, 0  # session number; learner frame id of this session's scan 0
+        self.rng = np.random.default_rng(cfg['seed'])
+        self.method = self.learner = None
+        if self.lc['learning'] != 'frozen':
+            model = copy.deepcopy(self.query_model).to(self.device)
+            self._staging = copy.deepcopy(self.query_model)  # re-embeds the database off the query's lock
+            self.method = get_method(cfg['method']['name'])(model, cfg, (size, size), self.device, self.rng)
+            self.method.begin_env(0)
+            self.learner = OnlineLearner(self.method, self.lc['learning'], cfg['ocl']['stream_batch'],
+                                         self.lc['publish_every'], self.lc['max_lag_frames'], self._publish)
+
+    # ---- construction ----
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, *config: str) -> 'LoopDetector':
+        """A detector with the network of checkpoint `path` (this repository's or the official BEVPlace++ file);
+        `config`: YAML files and key=value overrides, as on the scripts' command lines."""
+        files, overrides = split_args(list(config))
+        stored = torch_load(path)
+        trained = stored.get('config') if isinstance(stored, dict) else None
+        cfg = checkpoint_config(path, trained, files, overrides) if isinstance(trained, dict) \
+            else load_config(files, overrides)
+        model = build_model(cfg['model'])
+        load_weights(model, path)
+        return cls(cfg, model.state_dict())
+
+    def _make_odometry(self, origin: np.ndarray) -> KissOdometry:
+        k = self.lc['kiss_icp']
+        return KissOdometry(k['max_range_m'], k['voxel_m'], origin)
+
+    def _pose(self, points: np.ndarray, stamp: float, pose: np.ndarray | None) -> np.ndarray:
+        mode = self.lc['odometry']
+        if pose is not None and mode != 'kiss_icp':
+            return np.asarray(pose, dtype=np.float64)
+        if pose is not None:
+            raise ValueError('LoopDetector.add: a pose was given but loop_closure.odometry is kiss_icp')
+        if mode == 'given':
+            raise ValueError('LoopDetector.add: no pose given and loop_closure.odometry is given')
+        if self._odometry is None:
+            if not kiss_icp_available():
+                raise ValueError('LoopDetector.add: no pose given and kiss-icp is not installed '
+                                 '(pip install kiss-icp, or pass each pose)')
+            self._odometry = self._make_odometry(self.last_pose)
+        return self._odometry.update(points, stamp)
+
+    def new_session(self) -> None:
+        """Start another mapping session (another sequence): an empty database, odometry from a new origin;
+        the networks and the learner's memories carry over (each session is one environment id of the method,
+        so pairs never join two sessions' coordinate frames)."""
+        self.drain()
+        with self._lock:
+            self.first_id += self.db.size
+            self.db = Database(self.db.desc.shape[1], self.db.images.shape[1])
+        self.closures, self.last_pose = [], np.eye(4)
+        self._odometry = self._make_odometry(self.last_pose) if self.lc['odometry'] == 'kiss_icp' else None
+        self.session += 1
+        if self.method is not None:
+            self.method.begin_env(self.session)
+
+    # ---- the stream ----
+    def add(self, points: np.ndarray, stamp: float, pose: np.ndarray | None = None) -> list[Closure]:
+        """Add one scan ((M, >=3) sensor-frame points, stamp s, optional (4, 4) world <- sensor pose) and return
+        its closures with earlier scans, nearest first: the accepted top-k candidates, each marked verified
+        or not."""
+        if self.db.size and stamp < self.db.stamps[self.db.size - 1]:
+            raise ValueError(f'LoopDetector.add: stamp {stamp} s precedes the previous scan\'s '
+                             f'{self.db.stamps[self.db.size - 1]} s')
+        t = {}
+        t0 = time.perf_counter()
+        pose = self.last_pose = self._pose(points, stamp, pose)
+        t1 = time.perf_counter()
+        image = bev_image(np.asarray(points)[:, :3], **self.geometry)
+        t2 = time.perf_counter()
+        qid = self.db.size
+        with self._lock:
+            q = embed_images(self.query_model, image[None], self.device, 1, precision=self.cfg['precision'],
+                             channels_last=self.cfg['channels_last'])[0]
+            t3 = time.perf_counter()
+            candidates = self._search(q, stamp)
+            t4 = time.perf_counter()
+            scan = self._verify_scan(points)
+            closures = [self._closure(qid, stamp, image, scan, m, d) for m, d in candidates]
+            self.db.append(q, image, stamp, pose, scan)
+        t5 = time.perf_counter()
+        t.update(odometry=t1 - t0, bev=t2 - t1, descriptor=t3 - t2, search=t4 - t3, verification=t5 - t4)
+        self.closures += closures
+        if self.learner is not None:  # after the answer: learning never delays this query
+            query = Frame(index=self.first_id + qid, image=image, position=pose[:3, 3].copy(), time=float(stamp),
+                          env=self.session)
+            loops = [(query, self._placed_match(c, pose)) for c in closures
+                     if c.verified and self.lc['learn_loops']]
+            self.learner.submit(query, loops)
+        t['learning'] = time.perf_counter() - t5
+        self.timings.append(t)
+        return closures
+
+    def _search(self, q: np.ndarray, stamp: float) -> list[tuple[int, float]]:
+        """(database index, L2 distance) of the top_k nearest frames older than the exclusion window that pass
+        the threshold, nearest first."""
+        n = int(np.searchsorted(self.db.stamps[:self.db.size], stamp - self.lc['exclusion_s'], side='left'))
+        if n == 0:
+            return []
+        d2 = self.db.sq_norm[:n] + q @ q - 2.0 * (self.db.desc[:n] @ q)
+        k = min(self.lc['top_k'], n)
+        top = np.argpartition(d2, k - 1)[:k]
+        top = top[np.argsort(d2[top], kind='stable')]
+        dist = np.sqrt(np.maximum(d2[top], 0.0))
+        return [(int(i), float(d)) for i, d in zip(top, dist) if d <= self.lc['threshold']]
+
+    def _verify_scan(self, points: np.ndarray) -> np.ndarray:
+        v = self.lc['verify']
+        if not v['enabled']:
+            return np.zeros((0, 3), np.float32)
+        return downsample(points, v['voxel_m'], v['max_range_m'], v['max_points'], v['ground_m'])
+
+    def _closure(self, qid: int, stamp: float, image: np.ndarray, scan: np.ndarray, m: int, dist: float) -> Closure:
+        v = self.lc['verify']
+        yaw = relative_yaw(image, self.db.images[m])
+        base = dict(query_id=qid, match_id=m, query_stamp=float(stamp), match_stamp=float(self.db.stamps[m]),
+                    distance=dist, yaw_deg=yaw)
+        if not v['enabled']:
+            return Closure(**base, verified=True, fitness=float('nan'), rmse_m=float('nan'), pose=None)
+        target = self.db.scans[m]
+        reg = icp(scan, target, yaw_pose(yaw), v['iterations'], v['max_corr_m'], v['inlier_m'],
+                  cKDTree(target) if len(target) >= 3 else None)
+        ok = reg.fitness >= v['min_fitness'] and reg.rmse_m <= v['max_rmse_m'] and \
+            reg.translation_m <= v['max_translation_m']
+        return Closure(**base, verified=bool(ok), fitness=reg.fitness, rmse_m=reg.rmse_m, pose=reg.pose)
+
+    def _placed_match(self, c: Closure, query_pose: np.ndarray) -> Frame:
+        """The matched frame as a learning sample: at the position the registration gives it relative to the
+        query, in the query's odometry frame (odometry drift since the first visit does not move it away)."""
+        if c.pose is None:  # no verification: trust the database pose
+            position = self.db.poses[c.match_id][:3, 3].copy()
+        else:  # match origin in query coordinates is -R^T t (p_match = R p_query + t)
+            rot, t = c.pose[:3, :3], c.pose[:3, 3]
+            position = query_pose[:3, :3] @ (-rot.T @ t) + query_pose[:3, 3]
+        return Frame(index=self.first_id + c.match_id, image=self.db.images[c.match_id].copy(), position=position,
+                     time=c.match_stamp, env=self.session)
+
+    def _embed(self, model: torch.nn.Module, images: np.ndarray) -> np.ndarray:
+        return embed_images(model, images, self.device, self.cfg['ocl']['eval_batch'],
+                            precision=self.cfg['precision'], channels_last=self.cfg['channels_last'])
+
+    def _publish(self) -> None:
+        """The learner's weights become the query network's and the database is re-embedded with them; the
+        bulk of the re-embedding runs outside the lock, so queries wait only for the frames added meanwhile."""
+        state = {k: v.detach().clone() for k, v in self.method.model.state_dict().items()}
+        self._staging.load_state_dict(state)
+        n = self.db.size
+        fresh = self._embed(self._staging, self.db.images[:n])
+        with self._lock:
+            self.query_model.load_state_dict(state)
+            newer = self._embed(self.query_model, self.db.images[n:self.db.size])
+            self.db.set_desc(np.concatenate([fresh, newer]))
+
+    # ---- reports ----
+    def latency(self) -> dict:
+        """Per stage (and `query` = BEV + descriptor + search): p50 / p95 / max wall milliseconds per scan."""
+        if not self.timings:
+            return {}
+        per = {s: np.array([t[s] for t in self.timings]) for s in STAGES}
+        per['query'] = sum(per[s] for s in QUERY_STAGES)
+        return {s: {'p50_ms': 1e3 * float(np.percentile(v, 50)), 'p95_ms': 1e3 * float(np.percentile(v, 95)),
+                    'max_ms': 1e3 * float(v.max())} for s, v in per.items()}
+
+    def lag(self) -> dict:
+        """How far learning is behind the stream: frames queued and age of the oldest queued frame at each add
+        (background mode), frames learned and skipped, and learning seconds per frame."""
+        if self.learner is None:
+            return {}
+        lr = self.learner
+        frames = np.array([f for f, _ in lr.lag]) if lr.lag else np.zeros(1)
+        seconds = np.array([s for _, s in lr.lag]) if lr.lag else np.zeros(1)
+        learn = np.array(lr.learn_s) if lr.learn_s else np.zeros(1)
+        return {'mode': lr.mode, 'learned': lr.learned, 'skipped': lr.skipped, 'loop_pairs': lr.loop_pairs,
+                'publishes': lr.publishes, 'steps': self.method.steps,
+                'frames_behind_p95': float(np.percentile(frames, 95)), 'frames_behind_max': int(frames.max()),
+                'seconds_behind_max': float(seconds.max()), 'learn_ms_per_frame_p50': 1e3 * float(np.median(learn)),
+                'learn_ms_per_frame_mean': 1e3 * float(learn.mean())}
+
+    # ---- persistence ----
+    def drain(self) -> None:
+        """Wait for the background learner to finish the frames it has queued."""
+        if self.learner is not None:
+            self.learner.drain()
+
+    def close(self) -> None:
+        """Stop the background learner (after the frames it has queued)."""
+        if self.learner is not None:
+            self.learner.close()
+
+    def save(self, path: str | Path) -> None:
+        """Database, memories, both networks, optimiser, RNG and the last pose, atomically in one file (the
+        background learner finishes its queue first)."""
+        self.drain()
+        with self._lock:
+            state = {'format': FORMAT, 'config': self.cfg, 'query_model': self.query_model.state_dict(),
+                     'db': self.db.state_dict(), 'last_pose': self.last_pose,
+                     'session': [self.session, self.first_id], 'rng': self.rng.bit_generator.state,
+                     'torch_rng': torch.get_rng_state(),
+                     'method': self.method.state_dict() if self.method is not None else {},
+                     'learner': self.learner.state_dict() if self.learner is not None else {}}
+        atomic_torch_save(Path(path), state)
+
+    @classmethod
+    def load(cls, path: str | Path) -> 'LoopDetector':
+        """A detector saved by `save`, continuing where it stopped (KISS-ICP restarts from the last pose)."""
+        sd = torch_load(path)
+        if not isinstance(sd, dict) or sd.get('format') != FORMAT:
+            raise CheckpointError(f'{path}: not a saved LoopDetector (format {FORMAT})')
+        detector = cls(sd['config'], sd['query_model'])
+        detector.db.load_state_dict(numpy_tree(sd['db']))
+        detector.last_pose = np.asarray(sd['last_pose'], dtype=np.float64)
+        detector.session, detector.first_id = (int(v) for v in sd['session'])
+        if detector._odometry is not None:
+            detector._odometry = detector._make_odometry(detector.last_pose)
+        detector.rng.bit_generator.state = sd['rng']
+        torch.set_rng_state(sd['torch_rng'])
+        if detector.method is not None and sd['method']:
+            detector.method.load_state_dict(sd['method'])
+            detector.learner.load_state_dict(numpy_tree(sd['learner']))
+        return detector
