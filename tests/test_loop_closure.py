@@ -1,0 +1,205 @@
+"""The online loop detector (loop_closure.py, slam/) on scans of the debug world: a revisit is closed and nothing
+inside the exclusion window is; save/load continues with the same closures; learning runs on odometry
+positions and takes loop positives only from verified closures; the optional extras skip cleanly."""
+import builtins
+import sys
+
+import numpy as np
+import pytest
+
+from datasets.synthetic import sensor_scan, session_trajectory
+from loop_closure import LoopDetector
+from memory.items import Items
+from memory.mining import BRANCH_LOOP, BRANCH_NEAREST, select_positives
+from metrics import detection_scores
+from slam.icp import downsample, icp, yaw_pose
+from slam.odometry import kiss_icp_available
+from slam.yaw import relative_yaw
+from utils.config import ConfigError, load_config
+from utils.io import atomic_torch_save
+
+WORLD = {'length_scale': 0.1, 'azimuth_scale': 0.1}  # configs/debug.yaml's world
+EXCLUSION_S = 2.0  # debug.yaml's: route 'roads' returns to its start after ~5.6 s
+
+
+@pytest.fixture(scope='module')
+def ckpt(tmp_path_factory):
+    """A debug-size model.pth with its config, as train_offline.py writes it (untrained weights)."""
+    from models.bevplace import build_model
+    cfg = load_config(['configs/debug.yaml'])
+    path = tmp_path_factory.mktemp('lc') / 'model.pth'
+    atomic_torch_save(path, {'model': build_model(cfg['model']).state_dict(), 'config': cfg})
+    return path
+
+
+@pytest.fixture(scope='module')
+def scans():
+    """Session 0 of the debug 'roads' route (31 scans, back at its start from scan 22 on): points, poses,
+    times."""
+    poses, times = session_trajectory('roads', WORLD, 0)
+    points = [sensor_scan('roads', WORLD, 0, i, azimuth_scale=0.25)[0] for i in range(len(times))]
+    return points, poses, times
+
+
+def detector(ckpt, *extra):
+    return LoopDetector.from_checkpoint(ckpt, 'loop_closure.odometry=given', f'loop_closure.exclusion_s={EXCLUSION_S}',
+                                        'loop_closure.threshold=2.0', 'loop_closure.top_k=5', *extra)
+
+
+def feed(det, scans, frames):
+    points, poses, times = scans
+    return [det.add(points[i], float(times[i]), poses[i]) for i in frames]
+
+
+def test_revisit_is_closed_and_nothing_inside_the_exclusion_window(ckpt, scans):
+    points, poses, times = scans
+    out = feed(detector(ckpt, 'loop_closure.learning=frozen'), scans, range(len(times)))
+    closures = [c for per in out for c in per]
+    assert closures and all(c.match_stamp < c.query_stamp - EXCLUSION_S for c in closures)
+    gt = poses[:, :3, 3]
+    verified = [c for c in closures if c.verified]
+    true = [c for c in verified if np.linalg.norm(gt[c.query_id] - gt[c.match_id]) <= 5.0]
+    assert len(true) >= 5 and all(c.query_id >= 20 for c in true)  # the return to the start is closed
+    assert len(true) >= 0.8 * len(verified)  # verification rejects most wrong candidates of a random network
+    for c in true:  # the registration puts the query where it is relative to its match
+        rel = np.linalg.inv(poses[c.match_id]) @ poses[c.query_id]
+        assert np.linalg.norm(c.pose[:3, 3] - rel[:3, 3]) < 1.0 and 0.0 <= c.distance <= 2.0
+
+
+def test_save_and_load_continue_with_the_same_closures(ckpt, scans, tmp_path):
+    n = len(scans[2])
+    whole = feed(detector(ckpt, 'loop_closure.learning=sync', 'loop_closure.publish_every=2'), scans, range(n))
+    first = detector(ckpt, 'loop_closure.learning=sync', 'loop_closure.publish_every=2')
+    feed(first, scans, range(20))
+    first.save(tmp_path / 'det.pth')
+    rest = feed(LoopDetector.load(tmp_path / 'det.pth'), scans, range(20, n))
+    key = lambda per: [(c.query_id, c.match_id, round(c.distance, 5), c.verified) for c in per]  # noqa: E731
+    assert [key(p) for p in whole[20:]] == [key(p) for p in rest] and any(rest)
+    assert first.lag()['publishes'] >= 1  # the round trip covers refreshed query weights too
+
+
+def test_learning_without_ground_truth_uses_only_verified_loops(ckpt, scans):
+    """Poses with 8 m of drift by the return to the start: position mining alone would miss or fake loops;
+    every loop positive the learner trains on is a pair that ICP verified."""
+    points, poses, times = scans
+    drifted = poses.copy()
+    drifted[:, 0, 3] += np.linspace(0.0, 8.0, len(times))
+    det = detector(ckpt, 'loop_closure.learning=sync', 'methods.oclplace.gamma_s=2.0')
+    loop_pairs = []
+    count = det.method.count_batch
+
+    def record(batch):  # every (anchor, positive) chosen by the loop rule of Eq. 16
+        fid = batch.items.frame_id
+        loop = batch.branch == BRANCH_LOOP
+        loop_pairs.extend(zip(fid[batch.anchor[loop]], fid[batch.positive[loop]]))
+        count(batch)
+    det.method.count_batch = record
+    out = [det.add(points[i], float(times[i]), drifted[i]) for i in range(len(times))]
+    verified = {frozenset((c.query_id, c.match_id)) for per in out for c in per if c.verified}
+    assert det.method.steps > 0 and det.learner.loop_pairs == sum(c.verified for per in out for c in per)
+    assert loop_pairs and {frozenset(map(int, p)) for p in loop_pairs} <= verified
+
+
+def test_loop_gate_decides_revisits_whatever_the_positions_say():
+    """memory.mining with a gate: a pair far apart in time is a positive exactly when the gate says so."""
+    items = Items.empty(3, (4, 4), 2)
+    items.positions[:] = [[0, 0, 0], [1, 0, 0], [30, 0, 0]]  # frame 2: the same place, 30 m of drift
+    items.times[:] = [0.0, 1.0, 100.0]
+    items.frame_id[:] = [0, 1, 2]
+    pos, branch = select_positives(np.array([0]), items, 5.0, 10.0, loop_gate=lambda a, b: np.isin(b, [2])[None])
+    assert pos[0] == 2 and branch[0] == BRANCH_LOOP
+    items.positions[2] = [0.5, 0, 0]  # close in position but never verified: not a loop positive
+    pos, branch = select_positives(np.array([0]), items, 5.0, 10.0, loop_gate=lambda a, b: np.zeros((1, 3), bool))
+    assert pos[0] == 1 and branch[0] == BRANCH_NEAREST
+    assert select_positives(np.array([0]), items, 5.0, 10.0)[1][0] == BRANCH_LOOP  # without a gate: positions
+
+
+def test_background_learning_reports_its_lag(ckpt, scans):
+    det = detector(ckpt, 'loop_closure.learning=background', 'loop_closure.max_lag_frames=2')
+    feed(det, scans, range(len(scans[2])))
+    det.close()
+    lag = det.lag()
+    assert lag['learned'] + lag['skipped'] == len(scans[2]) and lag['learned'] > 0
+    assert lag['frames_behind_max'] <= 2 and lag['seconds_behind_max'] >= 0.0
+    lat = det.latency()
+    assert set(lat) == {'odometry', 'bev', 'descriptor', 'search', 'verification', 'learning', 'query'}
+
+
+def test_new_session_starts_an_empty_database_and_keeps_learning(ckpt, scans):
+    det = detector(ckpt, 'loop_closure.learning=sync')
+    feed(det, scans, range(10))
+    det.new_session()
+    assert det.db.size == 0 and det.first_id == 10 and det.method.env == 1
+    assert feed(det, scans, range(3)) == [[], [], []]  # no match into the earlier session
+
+
+def test_bev_yaw_and_icp_recover_a_known_motion(scans):
+    from models.bev import density_image
+    points = scans[0][3][:, :3].astype(np.float64)
+    a = np.deg2rad(30.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    moved = points @ rot.T  # the same scene seen by a sensor turned by -30 deg: landmarks at +30 deg
+    img = lambda p: density_image(p, 40.0, 0.4, 1.25)  # noqa: E731
+    yaw = relative_yaw(img(moved), img(points))  # query = moved, match = original: Rz(yaw) moved -> original
+    assert abs(yaw + 30.0) <= 3.0
+    q, m = (downsample(p, 1.0, 40.0, 3000, 0.5) for p in (moved, points))
+    reg = icp(q, m, yaw_pose(yaw), 20, 3.0, 0.6)
+    assert reg.fitness > 0.9 and reg.rmse_m < 0.35 and np.allclose(reg.pose[:3, :3], rot.T, atol=0.02)
+
+
+def test_detection_scores_by_hand():
+    pos = np.array([[0, 0, 0], [10, 0, 0], [20, 0, 0], [0.5, 0, 0], [10, 7, 0], [30, 0, 0]], float)
+    times = np.arange(6) * 10.0
+    # scan 3 closes with 0 (TP), scan 4 with 0 (FP: 12 m away), scan 5 none (not a revisit)
+    s = detection_scores(np.array([-1, -1, -1, 0, 0, -1]), pos, times, 5.0, 5.0)
+    assert (s['tp'], s['fp'], s['fn'], s['n_revisits']) == (1, 1, 0, 1) and s['f1'] == pytest.approx(2 / 3)
+    s = detection_scores(np.array([-1, -1, -1, -1, 1, -1]), pos, times, 5.0, 5.0, fp_radius_m=8.0)
+    assert (s['tp'], s['fp'], s['fn'], s['ignored']) == (0, 0, 1, 1) and s['f1'] == 0.0
+
+
+def test_loop_closure_config_is_strict():
+    with pytest.raises(ConfigError, match="loop_closure.learning' must be one of frozen, sync, background"):
+        load_config(overrides=['loop_closure.learning=fast'])
+    with pytest.raises(ConfigError, match="unknown key 'loop_closure.verify.fitness'"):
+        load_config(overrides=['loop_closure.verify.fitness=0.3'])
+    with pytest.raises(ConfigError, match=r"loop_closure.verify.min_fitness' must be in \[0, 1\]"):
+        load_config(overrides=['loop_closure.verify.min_fitness=1.5'])
+    with pytest.raises(ConfigError, match="loop_closure.environment names 'moon'"):
+        load_config(overrides=['loop_closure.environment=moon'])
+
+
+@pytest.fixture
+def no_extras(monkeypatch):
+    """kiss_icp and map_closures not importable, whether installed or not."""
+    real_import = builtins.__import__
+
+    def fake_import(name, *args, **kw):
+        if name.split('.')[0] in ('kiss_icp', 'map_closures'):
+            raise ImportError(f'No module named {name!r}')
+        return real_import(name, *args, **kw)
+    for mod in [m for m in sys.modules if m.split('.')[0] in ('kiss_icp', 'map_closures')]:
+        monkeypatch.delitem(sys.modules, mod)
+    monkeypatch.setattr(builtins, '__import__', fake_import)
+
+
+def test_without_kiss_icp_a_pose_is_needed_and_the_message_says_how(ckpt, scans, no_extras):
+    assert not kiss_icp_available()
+    det = LoopDetector.from_checkpoint(ckpt, 'loop_closure.learning=frozen')  # odometry=auto
+    with pytest.raises(ValueError, match='kiss-icp is not installed'):
+        det.add(scans[0][0], 0.0)
+    assert det.add(scans[0][0], 0.0, scans[1][0]) == []  # with a pose it works
+    with pytest.raises(ImportError, match='pip install kiss-icp'):
+        LoopDetector.from_checkpoint(ckpt, 'loop_closure.odometry=kiss_icp')
+
+
+@pytest.mark.skipif(not kiss_icp_available(), reason='kiss-icp not installed (optional extra)')
+def test_kiss_icp_odometry_follows_a_known_motion(ckpt):
+    """One 'campus' scan seen from a sensor that moves 1 m forward per scan: KISS-ICP's poses follow it."""
+    points = sensor_scan('campus', WORLD, 0, 0, azimuth_scale=0.25)[0].copy()
+    det = LoopDetector.from_checkpoint(ckpt, 'loop_closure.learning=frozen', 'loop_closure.odometry=kiss_icp')
+    for k in range(8):
+        scan = points.copy()
+        scan[:, 0] -= k  # the scene 1 m further back each scan
+        det.add(scan, 0.1 * k)
+    assert np.allclose(det.db.poses[:8, 0, 3], np.arange(8), atol=0.2)
+    assert np.allclose(det.db.poses[:8, 1:3, 3], 0.0, atol=0.2)
