@@ -11,11 +11,17 @@ $(STAMP): requirements.txt requirements-extra.txt
 	$(PY) -m pip install -q -r requirements.txt -r requirements-extra.txt pytest
 	rm -f .venv/.installed-* && touch $@
 
-.PHONY: install demo test bench bench-gpu quick paper-cpu clean
+.PHONY: install demo slam-demo test bench bench-gpu quick paper-cpu clean
 install: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) demo.py
+
+# OCLPlace as the online loop detector of a SLAM front end (slam_demo.py). KISS-ICP and MapClosures are
+# optional: `.venv/bin/pip install kiss-icp map-closures` (map-closures pins numpy < 2.3); without them the
+# demo uses the ground-truth poses as odometry and leaves the MapClosures row out.
+slam-demo: $(STAMP)
+	$(PY) slam_demo.py configs/cpu.yaml num_threads=1 --envs campus
 
 test: $(STAMP)
 	$(PY) -m pytest

@@ -1,0 +1,271 @@
+"""`make slam-demo`: OCLPlace as the loop-closure detector of a LiDAR SLAM front end, on the synthetic world.
+
+For each environment (default: every shifted one, i.e. not the pre-training environment, with single-scan BEV
+images), with KISS-ICP odometry on the raw scans (`pip install kiss-icp`; without it the ground-truth poses
+stand in, and a line says so) and no ground truth in the loop:
+  * OCLPlace online: the environment's training sequence streams first as an earlier session (learning only,
+    not scored), then each test sequence as a session of its own, learning online (loop_closure.learning=sync
+    here, so the numbers are reproducible; a SLAM system runs it in the background, see the lag below);
+  * the frozen offline model: the same detector with learning off, on the same odometry poses;
+  * Scan Context (models/scan_context.py) with the same exclusion window and the same ICP verification;
+  * MapClosures (`pip install map-closures`), the KISS-ICP authors' detector, on local maps of the same
+    odometry; it closes local maps, not scans, so its row is scored per local map (a closure is true when its
+    relative pose is within the revisit radius of the true one; a map is a revisit when one of its scans is).
+Each scan's decision is its nearest verified closure; precision, recall and F1 against the ground truth follow
+metrics.detection_scores (revisit radius and exclusion window of the environment's eval block), averaged over
+the test sequences. Then: latency percentiles per stage, how far background learning falls behind a 10 Hz
+stream (one test sequence replayed at 10 Hz), and a plot of each environment's first test trajectory with
+true and false closures.
+
+    python slam_demo.py                                      # CPU preset, pre-trains once into runs/slam_demo
+    python slam_demo.py --envs campus --checkpoint runs/pretrain/model.pth
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import metrics
+from datasets.protocol import open_sequences
+from loop_closure import STAGES, LoopDetector
+from slam.icp import downsample, icp, yaw_pose
+from slam.odometry import kiss_icp_available
+from utils.config import load_config, split_args
+from utils.io import atomic_write_json
+from utils.runtime import script_main, set_threads
+
+PRESET = 'configs/cpu.yaml'
+MAP_TRAVEL_M = 40.0  # MapClosures: a new local map after this much travel (the BEV's half width)
+SC_THRESHOLD = 0.4   # Scan Context distance accepted as a candidate (its usual operating point, 0.3-0.5)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value',
+                   help=f'config files and overrides (default: {PRESET}), e.g. loop_closure.top_k=5')
+    p.add_argument('--checkpoint', default='', help='offline model (default: train_offline.py into --out once)')
+    p.add_argument('--envs', nargs='*', default=None, help='environments (default: every shifted one)')
+    p.add_argument('--out', default='runs/slam_demo', help='folder for results.json and trajectories.png')
+    return p.parse_intermixed_args(argv)
+
+
+def offline_model(files: list[str], overrides: list[str], out: Path) -> Path:
+    """The pre-trained network: trained once with the given config into <out>/pretrain."""
+    run = out / 'pretrain'
+    if not (run / 'done').is_file():
+        print(f'no offline model yet: running train_offline.py into {run}', flush=True)
+        cmd = [sys.executable, 'train_offline.py', *files, *overrides, f'pretrain.run_dir={run}']
+        if subprocess.run(cmd).returncode != 0:
+            raise SystemExit(f'error: train_offline.py failed (log: {run / "log.txt"})')
+    return run / 'model.pth'
+
+
+def stream(detector: LoopDetector, seq, poses: np.ndarray | None) -> np.ndarray:
+    """Every scan of seq through the detector (poses None: its odometry); returns (N,) the database frame each
+    scan was closed with (nearest verified closure, -1: none)."""
+    match = np.full(len(seq), -1, dtype=np.int64)
+    for i in range(len(seq)):
+        closures = detector.add(seq.points(i), float(seq.times[i]), None if poses is None else poses[i])
+        verified = [c for c in closures if c.verified]
+        if verified:
+            match[i] = verified[0].match_id
+    return match
+
+
+def scan_context_run(seq, cfg: dict, sc) -> np.ndarray:
+    """Scan Context top-1 within the exclusion window, verified by the detector's ICP (yaw from its shift)."""
+    lc, v = cfg['loop_closure'], cfg['loop_closure']['verify']
+    db, scans = sc.ScanContextDatabase(), []
+    match = np.full(len(seq), -1, dtype=np.int64)
+    for i in range(len(seq)):
+        points = seq.points(i)
+        desc = sc.scan_context(points)
+        searchable = int(np.searchsorted(seq.times[:i], seq.times[i] - lc['exclusion_s'], side='left'))
+        j, dist, shift = db.query(desc, searchable)
+        scans.append(downsample(points, v['voxel_m'], v['max_range_m'], v['max_points'], v['ground_m']))
+        db.add(desc)
+        if j >= 0 and dist <= SC_THRESHOLD:
+            yaw = 360.0 * shift / desc.shape[1]
+            reg = icp(scans[i], scans[j], yaw_pose(yaw), v['iterations'], v['max_corr_m'], v['inlier_m'])
+            if reg.fitness >= v['min_fitness'] and reg.rmse_m <= v['max_rmse_m'] and \
+                    reg.translation_m <= v['max_translation_m']:
+                match[i] = j
+    return match
+
+
+def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> dict:
+    """MapClosures on local maps of MAP_TRAVEL_M of odometry travel, scored per local map."""
+    from map_closures.config import MapClosuresConfig
+    from map_closures.map_closures import MapClosures
+    closer, cfg = MapClosures(MapClosuresConfig()), MapClosuresConfig()
+    maps, start, points = [], 0, []  # maps: scan index ranges [start, end)
+    found = []  # (query map, match map, (4, 4) pose)
+    for i in range(len(seq)):
+        rel = np.linalg.inv(odom[start]) @ odom[i]  # local map frame <- scan i
+        p = seq.points(i)[:, :3].astype(np.float64)
+        points.append(p @ rel[:3, :3].T + rel[:3, 3])
+        if np.linalg.norm(rel[:3, 3]) > MAP_TRAVEL_M or i == len(seq) - 1:
+            for c in closer.get_closures(len(maps), np.concatenate(points)):
+                if c.number_of_inliers > cfg.inliers_threshold:
+                    found.append((max(c.source_id, c.target_id), min(c.source_id, c.target_id), np.asarray(c.pose)))
+            maps.append((start, i + 1))
+            start, points = i, []
+    radius, exclusion = env_eval['revisit_radius_m'], env_eval['exclusion_s']
+    t = seq.times
+    revisit = np.zeros(len(maps), bool)  # some scan of map a lies within the radius of an older map's scan
+    for a, (s0, s1) in enumerate(maps):
+        for b, (r0, r1) in enumerate(maps[:a]):
+            d = np.linalg.norm(gt[s0:s1, None] - gt[None, r0:r1], axis=2)
+            gap = t[s0:s1, None] - t[None, r0:r1] > exclusion
+            revisit[a] |= bool((d[gap] <= radius).any())
+    tp = fp = 0
+    closed = set()
+    for a, b, pose in found:
+        true_rel = np.linalg.inv(gt[maps[b][0]]) @ gt[maps[a][0]]  # map b <- map a, ground truth
+        ok = np.linalg.norm(pose[:3, 3] - true_rel[:3, 3]) <= radius or \
+            np.linalg.norm(np.linalg.inv(pose)[:3, 3] - true_rel[:3, 3]) <= radius  # either pose direction
+        tp, fp = tp + ok, fp + (not ok)
+        closed |= {a} if ok else set()
+    fn = int(np.count_nonzero(revisit)) - len(closed & set(np.flatnonzero(revisit).tolist()))
+    return {'tp': tp, 'fp': fp, 'fn': fn, 'precision': tp / (tp + fp) if tp + fp else 0.0,
+            'recall': tp / (tp + fn) if tp + fn else 0.0, 'f1': 2 * tp / (2 * tp + fp + fn) if tp else 0.0,
+            'maps': len(maps)}
+
+
+def paced_lag(ckpt: Path, config: list[str], seq, poses: np.ndarray, hz: float = 10.0) -> dict:
+    """One sequence fed at `hz` scans per second with background learning: how far learning falls behind."""
+    detector = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=background')
+    t0 = time.perf_counter()
+    for i in range(len(seq)):
+        points = seq.points(i)
+        time.sleep(max(0.0, t0 + i / hz - time.perf_counter()))
+        detector.add(points, float(seq.times[i]), poses[i])
+    behind = time.perf_counter()
+    detector.close()
+    lag = detector.lag()
+    lag['catch_up_s'] = time.perf_counter() - behind  # time the learner needed after the last scan
+    return lag
+
+
+def plot(out: Path, panels: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, float]]) -> None:
+    """One panel per environment: ground-truth and odometry trajectory, true closures green, false red."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 5), squeeze=False)
+    for ax, (name, gt, odom, match, radius) in zip(axes[0], panels):
+        ax.plot(gt[:, 0], gt[:, 1], color='0.3', lw=1, label='ground truth')
+        ax.plot(odom[:, 0], odom[:, 1], color='tab:blue', lw=0.8, ls='--', label='odometry (aligned at scan 0)')
+        for i in np.flatnonzero(match >= 0):
+            true = np.linalg.norm(gt[i] - gt[match[i]]) <= radius
+            ax.plot(*np.stack([gt[i, :2], gt[match[i], :2]]).T, color='tab:green' if true else 'tab:red', lw=1.5)
+        ax.set_title(f'{name}: true (green) and false (red) closures')
+        ax.set_aspect('equal')
+        ax.legend(loc='best', fontsize=7)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110, bbox_inches='tight')
+    plt.close(fig)
+
+
+def mean_row(rows: list[dict]) -> dict:
+    return {k: float(np.mean([r[k] for r in rows])) for k in ('precision', 'recall', 'f1')}
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    files, overrides = split_args(args.args)
+    files = files or [PRESET]
+    cfg = load_config(files, overrides)
+    set_threads(cfg['num_threads'])
+    out = Path(args.out)
+    ckpt = Path(args.checkpoint) if args.checkpoint else offline_model(files, overrides, out)
+    block = cfg['synthetic']
+    envs = args.envs or [e for e in block['order'][1:] if block['environments'][e]['aggregate'] == 1]
+    kiss = kiss_icp_available()
+    print('odometry: KISS-ICP on the raw scans' if kiss else
+          'odometry: kiss-icp is not installed (pip install kiss-icp): the ground-truth poses stand in for it')
+    try:
+        import models.scan_context as sc
+    except ImportError:
+        sc = None
+        print('Scan Context: not available (models/scan_context.py is missing)')
+    try:
+        import map_closures  # noqa: F401
+        mapc = True
+    except ImportError:
+        mapc = False
+        print('MapClosures: not installed (pip install map-closures): its column is left out')
+
+    rows = {'OCLPlace online': {}, 'frozen offline': {}, 'Scan Context': {}, 'MapClosures (per local map)': {}}
+    latency, panels, lag = [], [], None
+    t_start = time.time()
+    for env in envs:
+        ev = block['environments'][env]['eval']
+        config = [*files, *overrides, f'loop_closure.environment={env}',
+                  f'loop_closure.exclusion_s={ev["exclusion_s"]}']
+        train, tests, _ = open_sequences(cfg, [env])[env]
+        online = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=sync')
+        frozen = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=frozen')
+        stream(online, train, None if kiss else train.poses)  # an earlier session: learning only
+        per = {k: [] for k in rows}
+        for s, seq in enumerate(tests):
+            print(f'{env}: {seq.name} ({len(seq)} scans)', flush=True)
+            online.new_session()
+            frozen.new_session()
+            gt = seq.poses[:, :3, 3]
+            match = stream(online, seq, None if kiss else seq.poses)
+            odom = online.db.poses[:len(seq)].copy()  # the detector's odometry, reused by the other rows
+            score = lambda m: metrics.detection_scores(m, gt, seq.times, ev['revisit_radius_m'],  # noqa: E731
+                                                       ev['exclusion_s'], ev['fp_radius_m'])
+            per['OCLPlace online'].append(score(match))
+            per['frozen offline'].append(score(stream(frozen, seq, odom)))
+            if sc is not None:
+                per['Scan Context'].append(score(scan_context_run(seq, online.cfg, sc)))
+            if mapc:
+                per['MapClosures (per local map)'].append(map_closures_run(seq, odom, seq.poses, ev))
+            if s == 0:
+                aligned = odom[:, :3, 3] @ seq.poses[0][:3, :3].T + gt[0]  # odometry starts at the origin
+                panels.append((env, gt, aligned, match, ev['revisit_radius_m']))
+                if lag is None:
+                    print(f'replaying {seq.name} at 10 Hz with background learning ...', flush=True)
+                    lag = paced_lag(ckpt, config, seq, odom)
+        latency += online.timings
+        online.close()
+        for k, v in per.items():
+            if v:
+                rows[k][env] = mean_row(v)
+
+    # ==== report ====
+    shown = [k for k, v in rows.items() if v]
+    print('\nClosure precision / recall / F1 against the ground truth (mean over test sequences):\n')
+    print('| detector | ' + ' | '.join(f'{e} P / R / F1' for e in envs) + ' | mean F1 |')
+    print('|---' * (len(envs) + 2) + '|')
+    for k in shown:
+        cells = [f'{r["precision"]:.2f} / {r["recall"]:.2f} / **{r["f1"]:.3f}**' for r in rows[k].values()]
+        print(f'| {k} | ' + ' | '.join(cells) + f' | {np.mean([r["f1"] for r in rows[k].values()]):.3f} |')
+    per_stage = {s: 1e3 * np.array([t[s] for t in latency]) for s in STAGES}
+    per_stage['query (BEV + descriptor + search)'] = sum(per_stage[s] for s in ('bev', 'descriptor', 'search'))
+    print('\nOCLPlace online, wall ms per scan (sync learning: the learning stage runs after each answer):\n')
+    print('| stage | p50 | p95 | max |\n|---|---|---|---|')
+    for s, v in per_stage.items():
+        print(f'| {s} | {np.percentile(v, 50):.1f} | {np.percentile(v, 95):.1f} | {v.max():.1f} |')
+    print(f'\nBackground learning against a 10 Hz stream: {lag["learned"]} scans learned, {lag["skipped"]} skipped '
+          f'(queue full), at most {lag["frames_behind_max"]} scans / {lag["seconds_behind_max"]:.2f} s behind '
+          f'(p95 {lag["frames_behind_p95"]:.0f} scans), {lag["learn_ms_per_frame_mean"]:.0f} ms learning per '
+          f'scan, {lag["catch_up_s"]:.1f} s to catch up after the last scan')
+    plot(out / 'trajectories.png', panels)
+    atomic_write_json(out / 'results.json', {
+        'checkpoint': str(ckpt), 'envs': envs, 'odometry': 'kiss_icp' if kiss else 'ground truth',
+        'scores': rows, 'latency_ms': {s: {'p50': float(np.percentile(v, 50)), 'p95': float(np.percentile(v, 95))}
+                                       for s, v in per_stage.items()},
+        'lag': lag, 'time_s': time.time() - t_start})
+    print(f'\nwrote {out / "results.json"} and {out / "trajectories.png"} ({(time.time() - t_start) / 60:.1f} min)')
+
+
+if __name__ == '__main__':
+    script_main(main)
