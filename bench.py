@@ -10,6 +10,8 @@ Sections (each a module of the benchmarks/ package with `run(quick) -> dict`):
   descriptor  BEVPlace++ images/s (paper and CPU presets, batch 1 and 32) vs a faithful official forward
   online      one OCLPlace step at M = 1000, K = 3: embed / train / memory split, scans/s, real-time factor
   negatives   distinct frames among an anchor's K negatives through OCLPlace's path (M = 500, 600 frames)
+  loop_closure  loop detector query latency per stage with 5 000 frames (CPU preset), background-learning lag
+                against a 10 Hz stream
 Targets are checked inside the sections and reported as booleans; nothing here is a unit test.
 """
 from __future__ import annotations
@@ -28,7 +30,8 @@ from utils.io import atomic_write_json, git_revision
 # eval first: with --quick it reports this process's peak RSS, which the online section's paper-preset
 # training batch (several GB of activations) would otherwise dominate
 SECTIONS = {'eval': 'benchmarks.eval_bench', 'bev': 'benchmarks.bev', 'descriptor': 'benchmarks.descriptor',
-            'online': 'benchmarks.online', 'negatives': 'benchmarks.negatives'}
+            'online': 'benchmarks.online', 'negatives': 'benchmarks.negatives',
+            'loop_closure': 'benchmarks.loop_closure'}
 
 
 def machine() -> dict:
