@@ -28,6 +28,10 @@ model:                       # BEVPlace++ (REM + ResNet-34 conv1..layer2 + NetVL
 pretrain:                    # train_offline.py: BEVPlace++ recipe on the first environment's train sequence
   checkpoint: ''             # str; skip training and start the online protocol from this file (ours or official)
   run_dir: runs/pretrain     # str; where train_offline.py writes (its own folder: run_ocl.py runs use run_dir)
+  seed: 0                    # int >= 0; seeds offline training only: the seeds (`seed`) of one setting share one
+                             # offline model, as every run of the paper starts from one KITTI 00 model
+  environments: first        # first | all; train on the first environment (the paper) or on every environment's
+                             # train sequence together (the `joint` upper bound, configs/table2/joint.yaml)
   epochs: 8                  # int >= 0; passes over all queries, negatives re-mined from fresh descriptors each epoch
   lr: 1.0e-4                 # float > 0; Adam learning rate, no decay, no schedule
   batch_tuples: 4            # int >= 1; (query, positive, negatives) tuples per optimiser step
@@ -58,10 +62,12 @@ memory:                      # shared by every method that stores data (Sec. IV-
   refresh_every: 200         # int >= 1; frames between re-embeddings of the stored images (feature refreshing)
 
 method:
-  name: oclplace             # str; a key of methods/__init__.py METHODS (source_only, finetune, er, ...)
+  name: oclplace             # str; a key of methods/__init__.py METHODS (source_only, finetune, er, ...) or
+                             # of its REFERENCE_ROWS (scan_context: no network, no online learning)
 
 methods:                     # one block per method; a method reads only its own block
   source_only: {}            # no online learning: the offline model is evaluated after every step
+  joint: {}                  # the upper bound: offline on every environment (pretrain.environments=all), no online learning
   finetune: {}               # Sec. V-C; STM cleared at each boundary, ocl.batch_size STM anchors, no extra keys
   lwf:                       # Sec. V-C [26]; KL(softmax(f_old/T) || softmax(f_new/T)) over descriptor dims
     weight: 100.0            # float >= 0; lambda of the KL term (InCloud config/default.yaml incremental.weight)
@@ -94,6 +100,14 @@ methods:                     # one block per method; a method reads only its own
     memory_forgetting: true  # bool; off: the STM is a pure reservoir (no hardness pruning)
     hardness_consolidation: true  # bool; off: the LTM is filled with uniformly drawn STM triplets and the
                                   # budgeted pass downsamples uniformly instead of by hardness
+  scan_context:              # reference row, no network (Kim & Kim, IROS 2018; models/scan_context.py):
+                             # run_ocl.py evaluates it once, eval.py --scan-context prints it
+    rings: 20                # int >= 1; N_r, rings of the polar grid
+    sectors: 60              # int >= 1; N_s, sectors (one column shift = 360/sectors degrees of yaw)
+    max_range_m: 80.0        # float > 0, m; horizontal radius of the grid (points beyond are dropped)
+    lidar_height_m: 2.0      # float, m; added to z so the ground is near 0 (heights below 0 count as 0)
+    voxel_m: 0.5             # float >= 0, m; voxel-centroid downsampling before binning (0 = off)
+    num_candidates: 10       # int >= 1; nearest ring keys compared in full (authors: NUM_CANDIDATES_FROM_TREE)
 
 loop_closure:                # loop_closure.py / slam_demo.py: online loop detection inside a SLAM pipeline
   environment: ''            # str; environment whose BEV kind and z crop the scans get ('' = the protocol's first)
@@ -141,7 +155,8 @@ synthetic:                   # the embedded LiDAR world (datasets/synthetic); pr
     city:    {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
     garden:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
     forest:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
-    aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0}}
+    aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0},
+              scan_context_height_m: 47.0}  # aerial only: Scan Context's lidar_height_m (45 m flight altitude + 2 m)
 
 # Evaluation settings of the real datasets (the paper states none): revisit radius 5 m and a 20 m false-
 # positive radius with a grey zone between (LoGG3D-Net eval_sequence.py / InCloud eval_singlesession.py);
