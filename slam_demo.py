@@ -78,15 +78,17 @@ def stream(detector: LoopDetector, seq, poses: np.ndarray | None) -> np.ndarray:
 
 
 def scan_context_run(seq, cfg: dict, sc) -> np.ndarray:
-    """Scan Context top-1 within the exclusion window, verified by the detector's ICP (yaw from its shift)."""
+    """Scan Context top-1 within the exclusion window (methods.scan_context settings), verified by the
+    detector's ICP (yaw from its column shift)."""
     lc, v = cfg['loop_closure'], cfg['loop_closure']['verify']
+    settings = {k: x for k, x in cfg['methods']['scan_context'].items() if k != 'num_candidates'}
     db, scans = sc.ScanContextDatabase(), []
     match = np.full(len(seq), -1, dtype=np.int64)
     for i in range(len(seq)):
         points = seq.points(i)
-        desc = sc.scan_context(points)
+        desc = sc.scan_context(points, **settings)
         searchable = int(np.searchsorted(seq.times[:i], seq.times[i] - lc['exclusion_s'], side='left'))
-        j, dist, shift = db.query(desc, searchable)
+        j, dist, shift = db.query(desc, searchable, cfg['methods']['scan_context']['num_candidates'])
         scans.append(downsample(points, v['voxel_m'], v['max_range_m'], v['max_points'], v['ground_m']))
         db.add(desc)
         if j >= 0 and dist <= SC_THRESHOLD:

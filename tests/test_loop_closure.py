@@ -18,8 +18,8 @@ from slam.yaw import relative_yaw
 from utils.config import ConfigError, load_config
 from utils.io import atomic_torch_save
 
-WORLD = {'length_scale': 0.1, 'azimuth_scale': 0.1}  # configs/debug.yaml's world
-EXCLUSION_S = 2.0  # debug.yaml's: route 'roads' returns to its start after ~5.6 s
+WORLD = {'length_scale': 0.025, 'azimuth_scale': 0.1}  # configs/debug.yaml's world
+EXCLUSION_S = 2.0  # debug.yaml's: route 'roads' (30 scans, 7 s) revisits its start from scan 16 on
 
 
 @pytest.fixture(scope='module')
@@ -34,7 +34,7 @@ def ckpt(tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def scans():
-    """Session 0 of the debug 'roads' route (31 scans, back at its start from scan 22 on): points, poses,
+    """Session 0 of the debug 'roads' route (30 scans, revisiting from scan 16 on): points, poses,
     times."""
     poses, times = session_trajectory('roads', WORLD, 0)
     points = [sensor_scan('roads', WORLD, 0, i, azimuth_scale=0.25)[0] for i in range(len(times))]
@@ -59,7 +59,7 @@ def test_revisit_is_closed_and_nothing_inside_the_exclusion_window(ckpt, scans):
     gt = poses[:, :3, 3]
     verified = [c for c in closures if c.verified]
     true = [c for c in verified if np.linalg.norm(gt[c.query_id] - gt[c.match_id]) <= 5.0]
-    assert len(true) >= 5 and all(c.query_id >= 20 for c in true)  # the return to the start is closed
+    assert len(true) >= 5 and all(c.query_id >= 16 for c in true)  # the return to the start is closed
     assert len(true) >= 0.8 * len(verified)  # verification rejects most wrong candidates of a random network
     for c in true:  # the registration puts the query where it is relative to its match
         rel = np.linalg.inv(poses[c.match_id]) @ poses[c.query_id]
