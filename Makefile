@@ -19,8 +19,8 @@ demo: $(STAMP)
 
 # OCLPlace as the online loop detector of a SLAM front end (slam_demo.py). KISS-ICP and MapClosures are
 # optional: `.venv/bin/pip install kiss-icp map-closures` (map-closures declares numpy < 2.3, so they stay out
-# of requirements-extra.txt); without them the
-# demo uses the ground-truth poses as odometry and leaves the MapClosures row out.
+# of requirements-extra.txt); without them the demo uses the ground-truth poses as odometry and leaves the
+# MapClosures row out.
 slam-demo: $(STAMP)
 	$(PY) slam_demo.py configs/cpu.yaml num_threads=1 --envs campus
 
