@@ -68,8 +68,14 @@ def learning_lag(frames: int, rng: np.random.Generator, hz: float = 10.0) -> dic
 
 
 def run(quick: bool = False) -> dict:
+    """Torch on one thread: on 2 cores the query and the background learner each get one (two threads each
+    oversubscribe the cores and spin)."""
     rng = np.random.default_rng(0)
-    with stream_blas_limits():
-        out = {'threads': torch.get_num_threads(), 'query': query_latency(50 if quick else 300, rng),
-               'lag_cpu': learning_lag(50 if quick else 200, rng)}
-    return out
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with stream_blas_limits():
+            return {'threads': 1, 'query': query_latency(50 if quick else 300, rng),
+                    'lag_cpu': learning_lag(50 if quick else 200, rng)}
+    finally:
+        torch.set_num_threads(threads)
