@@ -77,8 +77,10 @@ class OnlineLearner:
         if self._worker is None:
             self._learn(frame, loop_pairs)
             return
-        oldest = self._queue.queue[0][2] if self._queue.qsize() else time.perf_counter()
-        self.lag.append((self._queue.qsize(), time.perf_counter() - oldest))
+        now = time.perf_counter()
+        with self._queue.mutex:  # the worker pops under this lock
+            pending = list(self._queue.queue)
+        self.lag.append((len(pending), now - pending[0][2] if pending else 0.0))
         try:
             self._queue.put_nowait((frame, loop_pairs, time.perf_counter()))
         except queue.Full:
