@@ -129,8 +129,8 @@ def load_scan_contexts(cfg: dict, names: list[str] | None = None) -> list[Enviro
     for n, (_, test_seqs, source) in open_sequences(cfg, names or environment_names(cfg)).items():
         e = block['environments'][n]
         # a sensor far above the ground (the UAV) needs its own height offset, or every bin stays empty
-        settings['lidar_height_m'] = e.get('scan_context_height_m', cfg['methods']['scan_context']['lidar_height_m'])
-        tests = [load_or_build_scan_context(s, _bev_sequence(cfg, e, s, source), _source_key(source, s), settings,
+        env_settings = {**settings, 'lidar_height_m': e.get('scan_context_height_m', settings['lidar_height_m'])}
+        tests = [load_or_build_scan_context(s, _bev_sequence(cfg, e, s, source), _source_key(source, s), env_settings,
                                             e['aggregate'], Path(cfg['cache_dir']), cfg['progress'])
                  for s in test_seqs]
         envs.append(Environment(name=n, train=None, tests=tests, eval=dict(e['eval'])))

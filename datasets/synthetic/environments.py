@@ -96,8 +96,8 @@ def _cars_in_slots(lay: Layout, b: SceneBuilder, static: np.random.Generator, rn
     yaw = yaw + rng.normal(0, 0.03, n) + np.pi * (rng.random(n) < 0.5)
     still = here & ~flips
     objects.cars(b, xy[still] + shift[still], yaw[still], rng)
-    windows = np.where(here[flips, None], np.stack([np.zeros(n), when], 1)[flips],
-                       np.stack([when, np.full(n, np.inf)], 1)[flips])  # leaves at `when` / arrives then
+    t = when[flips]  # a parked car leaves at t; an empty slot gets a car at t
+    windows = np.where(here[flips, None], np.stack([np.zeros_like(t), t], 1), np.stack([t, np.full_like(t, np.inf)], 1))
     objects.cars(b, xy[flips] + shift[flips], yaw[flips], rng, windows)
 
 
