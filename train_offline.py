@@ -65,14 +65,22 @@ def random_rotate(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
 
 
 @torch.no_grad()
-def embed_rotated(model, images: np.ndarray, gen: torch.Generator | None, device, batch: int = 64) -> np.ndarray:
+def embed_rotated(model, images: np.ndarray, gen: torch.Generator | None, device, batch: int = 64,
+                  channels_last: bool = False) -> np.ndarray:
     """Descriptors (N, D) of uint8 images (N, S, S), each randomly rotated first when gen is given."""
     model.eval()
     out = []
     for s in range(0, len(images), batch):
         x = to_network_input(np.asarray(images[s:s + batch]))
-        out.append(model((random_rotate(x, gen) if gen is not None else x).to(device)).cpu().numpy())
+        out.append(model(_device_input(random_rotate(x, gen) if gen is not None else x, device, channels_last))
+                   .cpu().numpy())
     return np.concatenate(out)
+
+
+def _device_input(x: torch.Tensor, device, channels_last: bool) -> torch.Tensor:
+    """The (B, 3, S, S) batch on `device`, NHWC when channels_last (oneDNN's fast layout: ~1.5x on CPU)."""
+    x = x.to(device)
+    return x.contiguous(memory_format=torch.channels_last) if channels_last else x
 
 
 def training_frames(envs: list) -> tuple[np.ndarray, np.ndarray]:
@@ -150,6 +158,8 @@ def main(argv=None) -> None:
 
     # ==== model and optimiser ====
     model = build_model(cfg['model']).to(device)
+    if cfg['channels_last']:
+        model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=pc['lr'])
     start_epoch, history = 0, []
     if ck is not None:
@@ -176,7 +186,8 @@ def main(argv=None) -> None:
     # ==== epochs: re-mine, then one pass over the tuples ====
     for epoch in range(start_epoch, pc['epochs']):
         # descriptors of randomly rotated copies: mining sees the same augmentation as training
-        desc = embed_rotated(model, images, gen if pc['rotate_aug'] else None, device)
+        desc = embed_rotated(model, images, gen if pc['rotate_aug'] else None, device,
+                             channels_last=cfg['channels_last'])
         tuples = mine_tuples(desc, positions, pc['pos_radius_m'], pc['neg_radius_m'], pc['negatives'], rng)
         order = rng.permutation(len(tuples))
         if pc['max_queries']:
@@ -191,7 +202,7 @@ def main(argv=None) -> None:
             x = to_network_input(np.asarray(images[idx]))
             if pc['rotate_aug']:
                 x = random_rotate(x, gen)
-            z = model(x.to(device)).view(len(batch), 2 + pc['negatives'], -1)  # (B, 2+K, D)
+            z = model(_device_input(x, device, cfg['channels_last'])).view(len(batch), 2 + pc['negatives'], -1)  # (B, 2+K, D)
             loss = lazy_triplet_loss(z[:, 0], z[:, 1], z[:, 2:], margin=pc['margin'])
             opt.zero_grad()
             loss.backward()
@@ -204,7 +215,8 @@ def main(argv=None) -> None:
         line = f'epoch {epoch:3d}  loss {rec["loss"]:.4f}  active {rec["active"]:.2f}  tuples {len(tuples)}'
         every = pc['eval_every']
         if epoch == pc['epochs'] - 1 or (every and (epoch + 1) % every == 0):
-            rows = metrics.evaluate_environments(model, envs, device, cfg['ocl']['eval_batch'])
+            rows = metrics.evaluate_environments(model, envs, device, cfg['ocl']['eval_batch'],
+                                                 channels_last=cfg['channels_last'])
             rec.update(test_max_f1=float(np.mean([r['max_f1'] for r in rows])),
                        test_recall_at_1=float(np.mean([r['recall_at_1'] for r in rows])),
                        test_max_f1_per_env={r['env']: r['max_f1'] for r in rows})

@@ -56,7 +56,10 @@ def _measure(preset: str, steps: int, device: torch.device, memory_size: int, fo
     cfg = load_config(PRESETS[preset], [f'memory.size={memory_size}', 'progress=false'])
     rng = seed_everything(0)
     size = 2 * round(cfg['bev']['range_m'] / cfg['bev']['pixel_m']) + 1
-    method = OCLPlace(build_model(cfg['model']).to(device), cfg, (size, size), device, rng)
+    model = build_model(cfg['model']).to(device)
+    if cfg['channels_last']:  # as run_ocl.py: NHWC weights beside the NHWC inputs
+        model.to(memory_format=torch.channels_last)
+    method = OCLPlace(model, cfg, (size, size), device, rng)
     method.begin_env(1)
     # Fill the STM (M/2 pairs) and the LTM without training: descriptors are random unit vectors.
     fill = _frames(cfg['memory']['size'] + 2, size, rng)
