@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from utils.io import atomic_write_text
-from utils.records import TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
+from utils.records import TABLE3_ROWS, RecordError, f1_ci95, load_records, one_per_seed, switches
 
 TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'joint': 'Joint (upper bound)',
                   'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
@@ -266,6 +266,47 @@ def mechanisms(records: list[dict]) -> str:
                       ['| ' + ' | '.join(r) + ' |' for r in rows]) + '\n'
 
 
+def _run_group(rec: dict) -> str:
+    """A run's setting: the folder above its seed folder (e.g. 'oclplace_m500' of oclplace_m500/s0)."""
+    return (Path(rec['run']) if 'run' in rec else Path(rec['_dir'])).parent.name
+
+
+def steps(records: list[dict]) -> str:
+    """Markdown, one table per setting (run folder): F1 (%) on each environment after each step (Fig. 3's
+    numbers), mean ± std over seeds, with the mean over environments (the last row's is mF1) and, below, the
+    last step's R@1 and, for one seed, its bootstrap 95 % interval. A method that never changes its model
+    (Scan Context, source-only) gets one row for every step."""
+    groups: dict[str, list[dict]] = {}
+    for rec in sorted(records, key=lambda r: r['_dir']):
+        groups.setdefault(_run_group(rec), []).append(rec)
+    out = []
+    for name, recs in groups.items():
+        recs = one_per_seed(recs)
+        envs = recs[0]['envs']
+        f1 = 100 * np.array([r['f1'] for r in recs])                      # (S, T, T)
+        f1 = np.concatenate([f1, f1.mean(axis=2, keepdims=True)], axis=2)  # + the mean over environments
+        mean, std = f1.mean(0), (f1.std(0, ddof=1) if len(recs) > 1 else np.zeros(f1.shape[1:]))
+
+        def cell(i: int, j: int) -> str:
+            return f'{mean[i, j]:.1f}' + (f' ± {std[i, j]:.1f}' if len(recs) > 1 else '')
+        same = np.allclose(f1, f1[:, -1:, :])
+        labels = ['every step'] if same else [f'{i} ({e})' for i, e in enumerate(envs)]
+        rows = [[label, *(cell(len(envs) - 1 if same else i, j) for j in range(len(envs) + 1))]
+                for i, label in enumerate(labels)]
+        r1 = 100 * np.array([r['recall_at_1'][-1] for r in recs]).mean(0)
+        rows.append(['R@1, last step', *(f'{v:.1f}' for v in r1), f'{r1.mean():.1f}'])
+        ci = f1_ci95(recs[0])
+        if len(recs) == 1 and ci is not None:
+            rows.append(['95 % interval, last step', *(f'{100 * lo:.1f}-{100 * hi:.1f}' for lo, hi in ci[-1]), ''])
+        seeds = f'{len(recs)} seed' + ('s' if len(recs) > 1 else '')
+        memory = '' if recs[0]['method'] in REFERENCES else f', M = {recs[0]["memory_size"]}'
+        header = ['after step', *envs, 'mean']
+        out.append('\n'.join([f'**{name}** ({recs[0]["method"]}{memory}, {seeds}): max F1 (%)',
+                               '', '| ' + ' | '.join(header) + ' |', '|---|' + '---:|' * (len(header) - 1)]
+                              + ['| ' + ' | '.join(r) + ' |' for r in rows]) + '\n')
+    return '\n'.join(out)
+
+
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('roots', nargs='+', type=Path, help='folders searched recursively for finished runs, '
@@ -277,6 +318,8 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help='memory size M of the Table III runs (default: 500, the paper setting)')
     p.add_argument('--mechanisms', action='store_true',
                    help='print what each mechanism did per run (results.json "mechanisms") instead of the tables')
+    p.add_argument('--steps', action='store_true',
+                   help='print F1 on each environment after each step per setting, instead of the tables')
     p.add_argument('--out', type=Path, help='also write the tables to this file (atomically: a failed run '
                                             'leaves an older file as it was)')
     return p
@@ -290,9 +333,9 @@ def main(argv: list[str] | None = None) -> int:
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
-    if args.mechanisms:
-        text = mechanisms(records)
-        if not text:
+    if args.mechanisms or args.steps:
+        text = mechanisms(records) if args.mechanisms else steps(records)
+        if not text:  # only --mechanisms can find nothing to print
             raise RecordError('none of the finished runs records its mechanisms (runs before the counters)')
         if args.out:
             atomic_write_text(args.out, text)

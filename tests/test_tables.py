@@ -151,3 +151,36 @@ def test_cells_within_two_standard_errors_of_the_best_are_marked():
     assert marks[er][:2] == [True, False]
     ocl = [labels[0] for labels, _ in table.rows].index('OCLPlace')
     assert marks[ocl][:2] == [False, False]  # the best itself is never marked
+
+
+def _steps_table(text: str, name: str) -> dict[str, list[str]]:
+    """The rows of one setting's --steps table: label -> cells."""
+    block = text.split(f'**{name}**')[1].split('\n\n**')[0]
+    rows = [line.strip('| ').split(' | ') for line in block.splitlines() if line.startswith('| ')]
+    return {r[0]: r[1:] for r in rows[1:]}
+
+
+def test_steps_prints_each_settings_matrix_mean_and_std_over_seeds(capsys):
+    assert tables.main([str(RUNS / 'table2'), '--steps']) == 0
+    text = capsys.readouterr().out
+    er = _steps_table(text, 'er_m100')
+    # ER, M = 100, last rows [.80 .70 .90] and [.84 .72 .90]: mean 82 / 71 / 90, sample std 2.8 / 1.4 / 0
+    assert er['2 (city)'] == ['82.0 ± 2.8', '71.0 ± 1.4', '90.0 ± 0.0', '81.0 ± 1.4']
+    assert '(er, M = 100, 2 seeds)' in text
+    assert list(_steps_table(text, 'source_only'))[0] == 'every step'  # its model never changes
+
+
+def test_steps_of_one_seed_shows_the_bootstrap_interval_and_collect_keeps_it(tmp_path, capsys):
+    import collect
+    run = tmp_path / 'sweep' / 'oclplace_m500' / 's0'
+    shutil.copytree(RUNS / 'table2' / 'er_m100' / 's0', run)
+    rec = json.loads((run / 'results.json').read_text())
+    evals = [[{'env': e, 'max_f1_ci95': [0.1 * i, 0.1 * i + 0.05]} for e in range(3)] for i in range(3)]
+    (run / 'results.json').write_text(json.dumps({**rec, 'method': 'oclplace', 'evaluations': evals}))
+    collect.main([str(tmp_path / 'sweep'), '--out', str(tmp_path / 'record.json')])
+    for source in (tmp_path / 'sweep', tmp_path / 'record.json'):  # run folders and the committed record
+        capsys.readouterr()
+        assert tables.main([str(source), '--steps']) == 0
+        rows = _steps_table(capsys.readouterr().out, 'oclplace_m500')
+        assert rows['95 % interval, last step'][:3] == ['20.0-25.0'] * 3
+        assert rows['R@1, last step'] == ['85.0', '75.0', '95.0', '85.0']

@@ -76,6 +76,20 @@ def load_record_file(path: Path) -> list[dict]:
     return [{**rec, '_dir': f'{path}:{rec["run"]}'} for rec in records]
 
 
+def f1_ci95(rec: dict) -> list | None:
+    """The bootstrap 95 % interval of every F1 of the matrix, (T, T, 2) nested lists, from a run's per-step
+    'evaluations' (or a record file's 'f1_ci95'); None for runs without them."""
+    if 'f1_ci95' in rec:
+        return rec['f1_ci95']
+    steps = rec.get('evaluations')
+    if not steps or any('max_f1_ci95' not in row for step in steps for row in step):
+        return None
+    return [[row['max_f1_ci95'] for row in step] for step in steps]
+
+
 def slim(rec: dict, root: Path) -> dict:
-    """The part of a loaded record that collect.py commits, with its run folder relative to the sweep."""
-    return {'run': str(Path(rec['_dir']).relative_to(root)), **{k: rec[k] for k in RECORD_KEYS if k in rec}}
+    """The part of a loaded record that collect.py commits, with its run folder relative to the sweep (the
+    per-sequence 'evaluations' shrink to the per-environment intervals 'f1_ci95')."""
+    ci = f1_ci95(rec)
+    return {'run': str(Path(rec['_dir']).relative_to(root)), **{k: rec[k] for k in RECORD_KEYS if k in rec},
+            **({'f1_ci95': ci} if ci is not None else {})}
