@@ -127,6 +127,8 @@ class LoopDetector:
         self.query_model = build_model(cfg['model'])
         self.query_model.load_state_dict(weights)
         self.query_model.to(self.device).eval()
+        if cfg['channels_last']:  # NHWC weights beside the NHWC inputs, as run_ocl.py (the copies below inherit it)
+            self.query_model.to(memory_format=torch.channels_last)
         size = 2 * round(bev['range_m'] / bev['pixel_m']) + 1
         self.db = Database(self.query_model.descriptor_dim, size)
         self.closures: list[Closure] = []

@@ -73,8 +73,12 @@ def test_save_and_load_continue_with_the_same_closures(ckpt, scans, tmp_path):
     feed(first, scans, range(20))
     first.save(tmp_path / 'det.pth')
     rest = feed(LoopDetector.load(tmp_path / 'det.pth'), scans, range(20, n))
-    key = lambda per: [(c.query_id, c.match_id, round(c.distance, 5), c.verified) for c in per]  # noqa: E731
+    key = lambda per: [(c.query_id, c.match_id, c.verified) for c in per]  # noqa: E731
     assert [key(p) for p in whole[20:]] == [key(p) for p in rest] and any(rest)
+    # Distances agree to float32 rounding, not bitwise: the database search is a BLAS product over a buffer
+    # that the loaded detector allocates anew, and the kernel's summation order follows its alignment.
+    dist = lambda outs: [c.distance for per in outs for c in per]  # noqa: E731
+    assert dist(rest) == pytest.approx(dist(whole[20:]), abs=1e-5)
     assert first.lag()['publishes'] >= 1  # the round trip covers refreshed query weights too
 
 
