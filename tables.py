@@ -9,6 +9,12 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/table2 runs/table3           # Markdown
     python tables.py runs/table2 --table 2 --latex     # booktabs LaTeX
     python tables.py runs/quick --paper                # the paper's numbers beside ours
+    python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
+
+A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
+replaces what is between them by the output of `tables.py ARGS` (roots relative to the document's folder), so
+the docs' numbers come from committed records, never typed in. `--check` changes nothing and fails, naming the
+file and line, where a block differs from what its records print now.
 
 Table II takes every Table II method at every M, OCLPlace only with its three components on, and the reference
 rows Scan Context (training-free) and source-only (the offline model, no memory), repeated under every M and
@@ -18,6 +24,8 @@ OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one 
 from __future__ import annotations
 
 import argparse
+import re
+import shlex
 import sys
 from collections import Counter
 from dataclasses import dataclass
@@ -309,8 +317,9 @@ def steps(records: list[dict]) -> str:
 
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('roots', nargs='+', type=Path, help='folders searched recursively for finished runs, '
-                                                       'e.g. runs/table2 runs/table3 (or just runs)')
+    p.add_argument('roots', nargs='*', type=Path, help='folders searched recursively for finished runs, '
+                                                       'e.g. runs/table2 runs/table3 (or just runs), or '
+                                                       'collect.py record files')
     p.add_argument('--table', choices=('2', '3', 'all'), default='all', help='which table(s) (default: all)')
     p.add_argument('--latex', action='store_true', help='booktabs LaTeX instead of Markdown')
     p.add_argument('--paper', action='store_true', help="add the paper's numbers beside ours")
@@ -322,11 +331,16 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help='print F1 on each environment after each step per setting, instead of the tables')
     p.add_argument('--out', type=Path, help='also write the tables to this file (atomically: a failed run '
                                             'leaves an older file as it was)')
+    p.add_argument('--docs', nargs='+', type=Path, metavar='FILE',
+                   help='regenerate the marked tables of these Markdown files instead (module docstring)')
+    p.add_argument('--check', action='store_true', help='with --docs: only report blocks that are out of date')
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = get_args_parser().parse_args(argv)
+def render(args: argparse.Namespace) -> str:
+    """The text that `tables.py` prints for parsed arguments (every mode but --docs)."""
+    if not args.roots:
+        raise RecordError('give run folders or record files (or --docs FILE ...)')
     missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
@@ -337,10 +351,7 @@ def main(argv: list[str] | None = None) -> int:
         text = mechanisms(records) if args.mechanisms else steps(records)
         if not text:  # only --mechanisms can find nothing to print
             raise RecordError('none of the finished runs records its mechanisms (runs before the counters)')
-        if args.out:
-            atomic_write_text(args.out, text)
-        print(text, end='')
-        return 0
+        return text
     tables = []
     for protocol in sorted({r['protocol'] for r in records}):
         recs = [r for r in records if r['protocol'] == protocol]
@@ -352,12 +363,58 @@ def main(argv: list[str] | None = None) -> int:
     if not tables:
         which = {'2': 'Table II', '3': 'Table III', 'all': 'Table II or III'}[args.table]
         raise RecordError(f'none of the {len(records)} finished runs belongs to {which}')
-    text = '\n'.join((latex if args.latex else markdown)(t) for t in tables)
+    return '\n'.join((latex if args.latex else markdown)(t) for t in tables)
+
+
+# A generated block: its opening line names the arguments, the body runs up to the closing line.
+DOC_BLOCK = re.compile(r'^<!-- tables\.py (?P<args>.+?) -->\n(?P<body>.*?)^<!-- end tables\.py -->$', re.M | re.S)
+
+
+def refresh_docs(paths: list[Path], check: bool) -> list[str]:
+    """Regenerate (or with check, compare) every marked block of each file; returns 'file:line' of each block
+    that was out of date. A file is rewritten atomically, and only when a block changed."""
+    stale = []
+    for path in paths:
+        text = path.read_text()
+
+        def regenerate(m: re.Match) -> str:
+            line = text.count('\n', 0, m.start()) + 1
+            try:
+                args = get_args_parser().parse_args(shlex.split(m['args']))
+            except SystemExit:  # argparse has printed why
+                raise RecordError(f'{path}:{line}: bad tables.py arguments {m["args"]!r}') from None
+            if args.docs or args.out:
+                raise RecordError(f'{path}:{line}: a docs block cannot use --docs or --out')
+            args.roots = [path.parent / r for r in args.roots]
+            try:
+                body = render(args)
+            except RecordError as e:
+                raise RecordError(f'{path}:{line}: {e}') from None
+            body = body.rstrip('\n') + '\n\n'  # a blank line ends the last table before the closing line
+            if body != m['body']:
+                stale.append(f'{path}:{line}')
+            return m[0][:m.start('body') - m.start()] + body + '<!-- end tables.py -->'
+
+        new = DOC_BLOCK.sub(regenerate, text)
+        if not check and new != text:
+            atomic_write_text(path, new)
+    return stale
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = get_args_parser().parse_args(argv)
+    if args.check and not args.docs:
+        raise RecordError('--check compares docs blocks: give --docs FILE ...')
+    if args.docs:
+        stale = refresh_docs(args.docs, args.check)
+        verb = 'out of date' if args.check else 'regenerated'
+        print('\n'.join(f'{where}: {verb}' for where in stale) or 'every docs block is up to date')
+        return 1 if args.check and stale else 0
+    text = render(args)
     if args.out:
         atomic_write_text(args.out, text)
     print(text, end='')
     return 0
-
 
 if __name__ == '__main__':
     try:

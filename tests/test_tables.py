@@ -184,3 +184,39 @@ def test_steps_of_one_seed_shows_the_bootstrap_interval_and_collect_keeps_it(tmp
         rows = _steps_table(capsys.readouterr().out, 'oclplace_m500')
         assert rows['95 % interval, last step'][:3] == ['20.0-25.0'] * 3
         assert rows['R@1, last step'] == ['85.0', '75.0', '95.0', '85.0']
+
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_docs_tables_are_what_their_committed_records_print():
+    # README's and REPRODUCE's numbers of ours come from results/ through tables.py (--docs), never typed in.
+    docs = [REPO / 'README.md', REPO / 'REPRODUCE.md']
+    assert all(tables.DOC_BLOCK.search(d.read_text()) for d in docs)
+    assert tables.refresh_docs(docs, check=True) == []
+
+
+def test_docs_block_out_of_date_is_named_then_regenerated(tmp_path, capsys):
+    shutil.copytree(RUNS / 'table2', tmp_path / 'runs')
+    good = tables.render(tables.get_args_parser().parse_args([str(tmp_path / 'runs'), '--table', '2']))
+    doc = tmp_path / 'doc.md'
+    typed = good.replace('81.00', '81.50')  # a number typed in by hand
+    assert typed != good
+    doc.write_text(f'# Results\n\ntext\n<!-- tables.py runs --table 2 -->\n{typed}\n<!-- end tables.py -->\nafter\n')
+    before = doc.read_text()
+    assert tables.main(['--docs', str(doc), '--check']) == 1
+    assert f'{doc}:4: out of date' in capsys.readouterr().out
+    assert doc.read_text() == before  # --check writes nothing
+    assert tables.main(['--docs', str(doc)]) == 0
+    text = doc.read_text()
+    assert text.startswith('# Results\n\ntext\n<!-- tables.py runs --table 2 -->\n') and text.endswith('after\n')
+    assert good in text and '81.50' not in text
+    assert tables.refresh_docs([doc], check=True) == []
+
+
+def test_docs_block_with_a_missing_record_names_the_line(tmp_path):
+    doc = tmp_path / 'doc.md'
+    doc.write_text('a\n\n<!-- tables.py results/gone.json --steps -->\nold\n<!-- end tables.py -->\n')
+    with pytest.raises(tables.RecordError, match=r'doc.md:3: run folder not found'):
+        tables.refresh_docs([doc], check=False)
+    assert doc.read_text().endswith('old\n<!-- end tables.py -->\n')
