@@ -126,7 +126,9 @@ def write_results(run_dir: Path, cfg: dict, progress: dict, t_start: float) -> N
     names = [r['env'] for r in progress['rows'][0]]
     results = {'method': cfg['method']['name'], 'seed': cfg['seed'], 'protocol': cfg['protocol'],
                'memory_size': cfg['memory']['size'], 'envs': names, 'f1': f1.tolist(), 'recall_at_1': progress['r1'],
-               'mf1': metrics.mean_f1(f1), 'forgetting': metrics.forgetting(f1), 'git': git_revision(),
+               'mf1': metrics.mean_f1(f1), 'forgetting': metrics.forgetting(f1),
+               # the code that started the run (a resumed run keeps it; log.txt names every process's)
+               'git': progress.get('git') or git_revision(),
                'time_s': time.time() - t_start, 'mechanisms': progress['mechanisms'],
                'evaluations': progress['rows'], 'config': cfg}
     atomic_write_json(run_dir / 'results.json', results)
@@ -139,11 +141,11 @@ def run_reference(cfg: dict) -> None:
     """A training-free reference row (Scan Context): every environment's test sequences are evaluated once,
     and that row stands for each step of the matrix (it scores the same after every step; forgetting 0)."""
     run_dir = start_run(cfg, 'run_ocl.py')
-    t_start = time.time()
+    t_start, revision = time.time(), git_revision()
     rows = metrics.evaluate_scan_context(load_scan_contexts(cfg), cfg['methods']['scan_context']['num_candidates'])
     print(f'{cfg["method"]["name"]}: F1 ' + ' '.join(f'{r["env"]}={r["max_f1"]:.3f}' for r in rows))
     progress = {'f1': [[r['max_f1'] for r in rows]] * len(rows), 'r1': [[r['recall_at_1'] for r in rows]] * len(rows),
-                'rows': [rows] * len(rows), 'mechanisms': []}
+                'rows': [rows] * len(rows), 'mechanisms': [], 'git': revision}
     write_results(run_dir, cfg, progress, t_start)
 
 
@@ -182,7 +184,8 @@ def main(argv=None) -> None:
 
     # ==== resume ====
     ckpt_dir = run_dir / 'checkpoints'
-    progress = {'env': 1, 'pos': 0, 'f1': [], 'r1': [], 'rows': [], 'mechanisms': [], 'elapsed_s': 0.0}
+    progress = {'env': 1, 'pos': 0, 'f1': [], 'r1': [], 'rows': [], 'mechanisms': [], 'elapsed_s': 0.0,
+                'git': git_revision()}
     if state is not None:
         method.load_state_dict(state['method'])
         set_rng_state(rng, state['rng'])

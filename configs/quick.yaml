@@ -1,5 +1,5 @@
 # Quick mode (python sweep.py --quick): the CPU preset with one optimiser step per 4 scans instead of 2, which
-# halves the training time so Table II at M = 200 x 2 seeds fits in under an hour on 2 cores (REPRODUCE.md).
+# halves the online training time (REPRODUCE.md, Quick mode, has what make quick runs and its cost).
 _base_: cpu.yaml
 ocl:
   stream_batch: 4

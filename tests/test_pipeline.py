@@ -197,6 +197,21 @@ def test_concurrent_runs_train_the_shared_offline_model_once(tmp_path, monkeypat
     assert len(trainings) == 1 and paths[0] == paths[1]
 
 
+
+def test_results_name_the_code_that_started_the_run(tmp_path, monkeypatch):
+    # A run that outlives a commit (a long sweep, a resumed run) is stamped with the revision it started on.
+    import run_ocl
+    from utils.config import load_config
+    cfg = load_config(['configs/debug.yaml'], [])
+    monkeypatch.setattr(run_ocl, 'git_revision', lambda: 'later')
+    progress = {'f1': [[0.5, 0.4], [0.6, 0.5]], 'r1': [[0.5, 0.4], [0.6, 0.5]], 'rows': [[{'env': 'roads'},
+                {'env': 'city'}]] * 2, 'mechanisms': [], 'git': 'started'}
+    run_ocl.write_results(tmp_path, cfg, progress, time.time())
+    assert json.loads((tmp_path / 'results.json').read_text())['git'] == 'started'
+    del progress['git']  # a checkpoint of an older run_ocl.py: the revision at the end
+    run_ocl.write_results(tmp_path, cfg, progress, time.time())
+    assert json.loads((tmp_path / 'results.json').read_text())['git'] == 'later'
+
 # ==== bad input: one line naming the key or the file, before any work ====
 
 @pytest.fixture
