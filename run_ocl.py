@@ -74,11 +74,15 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     block = cfg[cfg['protocol']]
     names = environment_names(cfg)
     trained = names if cfg['pretrain']['environments'] == 'all' else names[:1]
-    # the run seed is not part of the key: every seed of a setting starts from one offline model (pretrain.seed)
+    # The run seed is not part of the key: every seed of a setting starts from one offline model (pretrain.seed).
+    # What changes the model's numbers is: the thread count, the memory layout, the precision and the device.
+    threads = cfg['pretrain']['num_threads'] or cfg['num_threads'] or torch.get_num_threads()
     key = config_hash({'protocol': cfg['protocol'], 'envs': trained,
                        'env_cfg': {n: block['environments'][n] for n in trained},
                        'data': block.get('world', block.get('data_root')), 'bev': cfg['bev'], 'model': cfg['model'],
-                       'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir')}})
+                       'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir')},
+                       'numerics': {'threads': threads, 'channels_last': cfg['channels_last'],
+                                    'precision': cfg['precision'], 'device': resolve_device(cfg).type}})
     out = Path(cfg['cache_dir']) / 'pretrained' / key
 
     def train() -> None:

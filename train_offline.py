@@ -143,7 +143,8 @@ def main(argv=None) -> None:
         ck = load_checkpoint(ckpt_path, ('model', 'optimizer', 'rng', 'torch_gen', 'epoch', 'history'))
     device = resolve_device(cfg)
 
-    # ==== run folder, seed (pretrain.seed: the online seeds of one setting share this model) ====
+    # ==== run folder, threads, seed (pretrain.seed: the online seeds of one setting share this model) ====
+    cfg['num_threads'] = pc['num_threads'] or cfg['num_threads']
     run_dir = start_run(cfg, 'train_offline.py', pc['run_dir'])
     rng = seed_everything(pc['seed'])
     gen = torch.Generator().manual_seed(pc['seed'])

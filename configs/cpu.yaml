@@ -12,6 +12,8 @@ pretrain:
   lr: 1.0e-3                 # Context: 0.88); 5e-4 reaches 0.75 after 4 epochs, 2e-3 0.78 after 6. The small
                              # network starts from random weights (no ImageNet trunk)
   eval_every: 0
+  num_threads: 2             # the one offline model of every run with this preset, whatever its own threads (the
+                             # F1s above are 1-thread; with 2 threads 8 epochs give 0.855: another sum order)
 channels_last: true          # NHWC convolutions: oneDNN trains this network 1.5x faster on CPU than NCHW
 ocl:
   stream_batch: 2            # one optimiser step per 2 scans (the paper network steps every scan)

@@ -212,6 +212,42 @@ def test_results_name_the_code_that_started_the_run(tmp_path, monkeypatch):
     run_ocl.write_results(tmp_path, cfg, progress, time.time())
     assert json.loads((tmp_path / 'results.json').read_text())['git'] == 'later'
 
+
+def test_offline_model_key_follows_what_changes_its_numbers(tmp_path, monkeypatch):
+    # Thread count and memory layout change the model (sum order), so they key the cache; a sweep worker's own
+    # thread count does not when pretrain.num_threads fixes the offline training's.
+    import run_ocl
+    from utils.config import load_config
+    started = []
+
+    def fake_train_offline(cmd, **kw):
+        started.append(cmd)
+        out = Path(next(a for a in cmd if a.startswith('pretrain.run_dir=')).split('=', 1)[1])
+        out.mkdir(parents=True)
+        (out / 'done').write_text('ok\n')
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(run_ocl.subprocess, 'run', fake_train_offline)
+
+    def key(*overrides: str) -> str:
+        cfg = load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path}', *overrides])
+        return run_ocl.pretrained_checkpoint(cfg, ['configs/debug.yaml'], list(overrides)).parent.name
+
+    fixed = key('pretrain.num_threads=2', 'num_threads=2')
+    assert key('pretrain.num_threads=2', 'num_threads=1') == fixed and len(started) == 1
+    assert key('pretrain.num_threads=1', 'num_threads=2') != fixed
+    assert key('pretrain.num_threads=0', 'num_threads=1') != key('pretrain.num_threads=0', 'num_threads=2')  # 0: the run's
+    assert key('pretrain.num_threads=2', 'num_threads=2', 'channels_last=false') != fixed
+    assert len(started) == 5
+
+
+def test_offline_training_uses_pretrain_num_threads(tmp_path):
+    run('train_offline.py', 'configs/debug.yaml', f'cache_dir={tmp_path / "cache"}', 'synthetic.order=[roads]',
+        f'pretrain.run_dir={tmp_path / "pre"}', 'pretrain.epochs=0', 'pretrain.kmeans_init=false',
+        'pretrain.num_threads=1', 'num_threads=2')
+    assert ' threads=1 ' in (tmp_path / 'pre' / 'log.txt').read_text()
+
+
 # ==== bad input: one line naming the key or the file, before any work ====
 
 @pytest.fixture

@@ -143,6 +143,7 @@ RANGES = {
     'pretrain.epochs': '>= 0', 'pretrain.lr': '> 0', 'pretrain.batch_tuples': '>= 1', 'pretrain.negatives': '>= 1',
     'pretrain.pos_radius_m': '> 0', 'pretrain.neg_radius_m': '> 0', 'pretrain.margin': '>= 0',
     'pretrain.max_queries': '>= 0', 'pretrain.eval_every': '>= 0', 'pretrain.seed': '>= 0',
+    'pretrain.num_threads': '>= 0',
     'ocl.stream_batch': '>= 1', 'ocl.steps_per_batch': '>= 1', 'ocl.batch_size': '>= 1', 'ocl.lr': '> 0',
     'ocl.ckpt_every': '>= 0', 'ocl.eval_batch': '>= 1',
     'memory.size': '>= 2 and even', 'memory.tau_min_m': '>= 0', 'memory.tau_pos_m': '> 0', 'memory.tau_neg_m': '>= 0',
