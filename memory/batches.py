@@ -37,7 +37,8 @@ def mine_triplets(pool: Items, anchors: np.ndarray, tau_pos_m: float, tau_neg_m:
                   gamma_s: float, loop_aware: bool, source: str, loop_gate: LoopGate | None = None
                   ) -> TripletBatch | None:
     """Mine (positive, K negatives) for pool rows `anchors`; anchors without a positive are dropped.
-    loop_gate: see memory.mining.select_positives (None: loops by position, the protocol's ground truth)."""
+    loop_gate: see memory.mining.select_positives and mine_negatives (None: loops by position, the protocol's
+    ground truth)."""
     anchors = np.asarray(anchors, dtype=np.int64)
     if len(anchors) == 0:
         return None
@@ -46,7 +47,7 @@ def mine_triplets(pool: Items, anchors: np.ndarray, tau_pos_m: float, tau_neg_m:
     anchors, pos, branch = anchors[keep], pos[keep], branch[keep]
     if len(anchors) == 0:
         return None
-    neg, valid = mine_negatives(anchors, pos, pool, tau_neg_m, k)
+    neg, valid = mine_negatives(anchors, pos, pool, tau_neg_m, k, loop_gate)
     neg = np.where(valid, neg, anchors[:, None])  # padding points at the anchor; the loss masks it out
     used, inverse = np.unique(np.concatenate([anchors, pos, neg.ravel()]), return_inverse=True)
     b = len(anchors)

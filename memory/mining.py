@@ -78,7 +78,7 @@ def select_positives(anchor_idx: np.ndarray, pool: Items, tau_pos_m: float, gamm
 
 
 def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, pool: Items, tau_neg_m: float,
-                   k: int) -> tuple[np.ndarray, np.ndarray]:
+                   k: int, loop_gate: LoopGate | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The k hardest valid negatives per anchor, k distinct frames: returns neg int64 (B, k), valid bool (B, k).
 
     Valid negatives of anchor i: rows of other frames than i and its positive pos_idx[i] (-1: none) that are
@@ -86,6 +86,10 @@ def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, pool: Items, tau
     the squared L2 distance of its closest copy's cached descriptor (pool.desc (n, D)), closest first, and
     that copy's row is returned. Rows with fewer than k valid frames are padded with neg = -1,
     valid = False; mask the loss with `valid`.
+
+    loop_gate (see select_positives): a frame that a verified loop joins to the anchor is never its negative,
+    however far apart odometry puts the two (drift would otherwise teach the network to tell a place from
+    itself).
     """
     anchor_idx = np.asarray(anchor_idx, dtype=np.int64)
     pos_idx = np.asarray(pos_idx, dtype=np.int64)
@@ -112,6 +116,8 @@ def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, pool: Items, tau
     excluded[has_pos] |= np.equal.outer(fid[pos_idx[has_pos]], fid)  # copies of the positive
     excluded |= position_sq_dists(pool.positions[anchor_idx], pool.env[anchor_idx], pool.positions,
                                   pool.env) <= tau_neg_m ** 2
+    if loop_gate is not None:
+        excluded |= loop_gate(fid[anchor_idx], fid)
     d_feat[excluded] = np.inf
 
     # One column per frame: the distance of its closest copy and that copy's row.

@@ -10,7 +10,7 @@ import pytest
 from datasets.synthetic import sensor_scan, session_trajectory
 from loop_closure import LoopDetector
 from memory.items import Items
-from memory.mining import BRANCH_LOOP, BRANCH_NEAREST, select_positives
+from memory.mining import BRANCH_LOOP, BRANCH_NEAREST, mine_negatives, select_positives
 from metrics import detection_scores
 from slam.icp import downsample, icp, yaw_pose
 from slam.odometry import kiss_icp_available
@@ -116,6 +116,19 @@ def test_loop_gate_decides_revisits_whatever_the_positions_say():
     pos, branch = select_positives(np.array([0]), items, 5.0, 10.0, loop_gate=lambda a, b: np.zeros((1, 3), bool))
     assert pos[0] == 1 and branch[0] == BRANCH_NEAREST
     assert select_positives(np.array([0]), items, 5.0, 10.0)[1][0] == BRANCH_LOOP  # without a gate: positions
+
+
+def test_loop_gate_keeps_a_verified_loop_out_of_the_negatives():
+    """Frame 2 is the anchor's place seen again, 30 m off by drift: hardest by descriptor, yet never a negative."""
+    items = Items.empty(4, (4, 4), 2)
+    items.positions[:] = [[0, 0, 0], [1, 0, 0], [30, 0, 0], [60, 0, 0]]
+    items.times[:] = [0.0, 1.0, 100.0, 200.0]
+    items.frame_id[:] = [0, 1, 2, 3]
+    items.desc[:] = [[0, 0], [0.1, 0], [0.2, 0], [1.0, 0]]
+    assert mine_negatives(np.array([0]), np.array([1]), items, 10.0, 1)[0][0, 0] == 2  # by odometry alone
+    neg, valid = mine_negatives(np.array([0]), np.array([1]), items, 10.0, 2,
+                                loop_gate=lambda a, b: np.isin(b, [2])[None])
+    assert neg[0].tolist() == [3, -1] and valid[0].tolist() == [True, False]
 
 
 def test_background_learning_reports_its_lag(ckpt, scans):
