@@ -76,11 +76,12 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     trained = names if cfg['pretrain']['environments'] == 'all' else names[:1]
     # The run seed is not part of the key: every seed of a setting starts from one offline model (pretrain.seed).
     # What changes the model's numbers is: the thread count, the memory layout, the precision and the device.
-    threads = cfg['pretrain']['num_threads'] or cfg['num_threads'] or torch.get_num_threads()
+    threads = cfg['pretrain']['num_threads'] or os.cpu_count() or 1  # not the run's: sweep workers share it
     key = config_hash({'protocol': cfg['protocol'], 'envs': trained,
                        'env_cfg': {n: block['environments'][n] for n in trained},
                        'data': block.get('world', block.get('data_root')), 'bev': cfg['bev'], 'model': cfg['model'],
-                       'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir')},
+                       'pretrain': {k: v for k, v in cfg['pretrain'].items()
+                                    if k not in ('checkpoint', 'run_dir', 'num_threads')},  # threads: below
                        'numerics': {'threads': threads, 'channels_last': cfg['channels_last'],
                                     'precision': cfg['precision'], 'device': resolve_device(cfg).type}})
     out = Path(cfg['cache_dir']) / 'pretrained' / key
@@ -88,7 +89,7 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     def train() -> None:
         print(f'no offline model for these settings yet: running train_offline.py into {out}')
         cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), *files, *overrides,
-               f'pretrain.run_dir={out}', f'progress={str(cfg["progress"]).lower()}']
+               f'pretrain.run_dir={out}', f'progress={str(cfg["progress"]).lower()}', f'num_threads={threads}']
         if subprocess.run(cmd, preexec_fn=die_with_parent(os.getpid())).returncode != 0:
             raise SystemExit(f'error: offline training failed (log: {out / "log.txt"})')
 

@@ -43,9 +43,9 @@ pretrain:                    # train_offline.py: BEVPlace++ recipe on the first 
   kmeans_init: true          # bool; NetVLAD centroids from k-means on local features before training
   max_queries: 0             # int >= 0; cap on queries per epoch (0 = all)
   eval_every: 1              # int >= 0; epochs between test-set evaluations in the log (0 = last epoch only)
-  num_threads: 0             # int >= 0; torch CPU threads of offline training, 0 = num_threads. The count sets the
-                             # order of the gradient sums, so the model: the offline-model cache key holds it, and
-                             # a preset fixes it so that sweep workers with fewer threads share one model
+  num_threads: 0             # int >= 0; torch CPU threads of offline training (0: train_offline.py takes num_threads,
+                             # run_ocl.py's shared model every core). The count sets the order of the gradient sums,
+                             # so the model: the cache key holds it, never the run's own num_threads
 
 ocl:                         # run_ocl.py: the online protocol (Sec. V-D)
   stream_batch: 1            # int >= 1; frames delivered per observe() call

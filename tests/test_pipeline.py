@@ -235,10 +235,12 @@ def test_offline_model_key_follows_what_changes_its_numbers(tmp_path, monkeypatc
 
     fixed = key('pretrain.num_threads=2', 'num_threads=2')
     assert key('pretrain.num_threads=2', 'num_threads=1') == fixed and len(started) == 1
+    assert started[0][-1] == 'num_threads=2'  # the offline training's count, after the run's overrides
     assert key('pretrain.num_threads=1', 'num_threads=2') != fixed
-    assert key('pretrain.num_threads=0', 'num_threads=1') != key('pretrain.num_threads=0', 'num_threads=2')  # 0: the run's
-    assert key('pretrain.num_threads=2', 'num_threads=2', 'channels_last=false') != fixed
-    assert len(started) == 5
+    nchw = key('pretrain.num_threads=0', 'num_threads=1', 'channels_last=false')
+    assert nchw != fixed and started[-1][-1] == f'num_threads={os.cpu_count()}'  # 0: every core, not the worker's
+    assert key('pretrain.num_threads=0', 'num_threads=2', 'channels_last=false') == nchw
+    assert key(f'pretrain.num_threads={os.cpu_count()}', 'channels_last=false') == nchw
 
 
 def test_offline_training_uses_pretrain_num_threads(tmp_path):
