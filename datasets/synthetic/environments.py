@@ -193,25 +193,29 @@ def _roads(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: i
 def _campus(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
             rng: np.random.Generator) -> None:
     quad, halls, parking = ('quad',), ('halls',), ('parking',)
-    # Large teaching buildings set back from the walkways, of three designs (a campus repeats its halls).
-    xy, yaw = lay.along(static, 40.0, (20.0, 21.0), quad + halls, jitter=0.05)
-    keep = lay.claim(xy, 14.0, static)
+    # A planned campus repeats itself along its straight walkways: teaching halls of one design, an avenue
+    # of one tree species, a second tree row on the lawns, lamps and low walls, each at an exact period that
+    # divides the 600 m loop (30, 10, 10, 15 and 15 m), so the walkway looks the same every 30 m (perceptual
+    # aliasing, as along NCLT's long paths between near-identical buildings). What tells places apart is
+    # the corners, the parking rows and the construction sites.
+    xy, yaw = lay.along(static, 30.0, (20.0, 21.0), quad + halls, jitter=0.0)
+    keep = lay.claim(xy, 12.0, static)
     _prototypes(b, static, xy[keep], yaw[keep], 1, lambda bb, p, y, r: objects.buildings(
-        bb, p, y, r, (25, 35), (14, 20), (8, 18), roof_prob=0.5))
-    # An avenue of one tree species along the walkways (bare in the February train session), lamps and low
-    # walls at regular spacing; free-standing trees on the lawns.
-    xy, _ = lay.along(static, 8.0, (3.5, 4.5), quad + halls, jitter=0.05)
+        bb, p, y, r, (20, 26), (14, 20), (8, 18), roof_prob=0.5))
+    # The avenue is bare in the February train session (foliage).
+    xy, _ = lay.along(static, 10.0, (3.5, 4.5), quad + halls, jitter=0.0)
     xy = xy[lay.claim(xy, 1.5, static)]
     _prototypes(b, static, xy, np.zeros(len(xy)), 1, lambda bb, p, y, r: objects.trees(
         bb, p, r, (8, 12), (2, 3.5), (0.15, 0.3), (0.3, 0.45), 1.0, foliage))
-    xy = lay.scatter(static, 0.0015, (5.0, 70.0), quad + parking)
-    objects.trees(b, xy[lay.claim(xy, 2.0, static)], static, (8, 18), (2.5, 5), (0.2, 0.45), (0.3, 0.5), 1.0,
-                  foliage)
-    xy, _ = lay.along(static, 22.0, (2.5, 2.8), jitter=0.0)
+    xy, _ = lay.along(static, 10.0, (10.0, 10.5), quad + parking, jitter=0.0)
+    xy = xy[lay.claim(xy, 2.0, static)]
+    _prototypes(b, static, xy, np.zeros(len(xy)), 1, lambda bb, p, y, r: objects.trees(
+        bb, p, r, (8, 18), (2.5, 5), (0.2, 0.45), (0.3, 0.5), 1.0, foliage))
+    xy, _ = lay.along(static, 15.0, (2.5, 2.8), jitter=0.0)
     objects.poles(b, xy[lay.claim(xy, 0.3, static)], static, (4, 5), 0.08)
-    xy, yaw = lay.along(static, 25.0, (3.0, 4.0), halls, jitter=0.05)
+    xy, yaw = lay.along(static, 15.0, (3.0, 4.0), halls, jitter=0.0)
     keep = lay.claim(xy, 1.0, static)
-    _prototypes(b, static, xy[keep], yaw[keep], 2, lambda bb, p, y, r: objects.walls(bb, p, y, r, (3, 8), (0.5, 1.0),
+    _prototypes(b, static, xy[keep], yaw[keep], 1, lambda bb, p, y, r: objects.walls(bb, p, y, r, (3, 8), (0.5, 1.0),
                                                                                        0.3))
     # Parking lots: two rows of perpendicular slots.
     for offset in (7.5, 13.0):
@@ -231,8 +235,8 @@ def _city(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: in
     for district, height in (('downtown', (18, 45)), ('residential', (8, 16)), ('commercial', (6, 12))):
         xy, yaw = lay.along(static, 11.0, (17.0, 18.0), (district,), jitter=0.05)
         keep = lay.claim(xy, 5.0, static)
-        _prototypes(b, static, xy[keep], yaw[keep], 3, lambda bb, p, y, r, h=height: objects.buildings(
-            bb, p, y, r, (11, 14), (12, 18), h, roof_prob=0.4))  # a district repeats a few block designs
+        _prototypes(b, static, xy[keep], yaw[keep], 1, lambda bb, p, y, r, h=height: objects.buildings(
+            bb, p, y, r, (11, 14), (12, 18), h, roof_prob=0.4))  # a district repeats one block design
     # Kerbside parking, street trees, lamp posts.
     _cars_in_slots(lay, b, static, rng, 6.0, (7.0, 7.2), None, 0.7)
     xy, _ = lay.along(static, 10.0, (9.0, 9.5), ('residential', 'commercial'))
@@ -375,7 +379,7 @@ ENV_SPECS: dict[str, EnvSpec] = {
         sections=('village', 'country', 'village', 'highway'), section_m=85.0, margin_m=60.0, populate=_roads,
         traffic=TrafficSpec(cars_per_km=8.0, car_speed_mps=(6.0, 14.0), people_per_km=2.0, people_offset_m=(-6.0, -4.5))),
     'campus': EnvSpec(
-        'campus', HDL32E, RouteShape(600.0, 1.3, 4.0, 0.08),
+        'campus', HDL32E, RouteShape(600.0, 1.3, 10.0, 0.0),
         Terrain(1.0, 120.0, 0.02, 2.0, corridor_half_m=2.0, corridor_refl=0.35, ground_refl=0.4),
         Motion(1.5, 0.15, 1.1, True, False, (0.5, 1.5, 1.0), 0.02, 6.0),
         sessions=_plans(600.0, 2150.0, (-1.5, -0.5, 0.5, -1.0, 1.5), ((0.3, 50.0, 30.0, 4), (0.7, 50.0, 30.0, 4))), foliage=(0.35, 1.0, 0.6),  # February, September, November
