@@ -338,13 +338,14 @@ class LoopDetector:
                      'db': self.db.state_dict(), 'last_pose': self.last_pose,
                      'session': [self.session, self.first_id], 'rng': self.rng.bit_generator.state,
                      'torch_rng': torch.get_rng_state(),
+                     'odometry': self._odometry.state_dict() if self._odometry is not None else {},
                      'method': self.method.state_dict() if self.method is not None else {},
                      'learner': self.learner.state_dict() if self.learner is not None else {}}
         atomic_torch_save(Path(path), state)
 
     @classmethod
     def load(cls, path: str | Path) -> 'LoopDetector':
-        """A detector saved by `save`, continuing where it stopped (KISS-ICP restarts from the last pose)."""
+        """A detector saved by `save`, continuing where it stopped (KISS-ICP included: slam/odometry.py)."""
         sd = torch_load(path)
         if not isinstance(sd, dict) or sd.get('format') != FORMAT:
             raise CheckpointError(f'{path}: not a saved LoopDetector (format {FORMAT})')
@@ -352,8 +353,9 @@ class LoopDetector:
         detector.db.load_state_dict(numpy_tree(sd['db']))
         detector.last_pose = np.asarray(sd['last_pose'], dtype=np.float64)
         detector.session, detector.first_id = (int(v) for v in sd['session'])
-        if detector._odometry is not None:
+        if sd.get('odometry'):  # KISS-ICP's pose, map and threshold: the same trajectory goes on
             detector._odometry = detector._make_odometry(detector.last_pose)
+            detector._odometry.load_state_dict(numpy_tree(sd['odometry']))
         detector.rng.bit_generator.state = sd['rng']
         torch.set_rng_state(sd['torch_rng'])
         if detector.method is not None and sd['method']:

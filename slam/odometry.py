@@ -2,8 +2,10 @@
 extra: `pip install kiss-icp`) run on the raw scans, no ground truth.
 
 Scans are taken as they come (no deskewing: a scan's per-point times are not part of the detector's input).
-After `LoopDetector.load` the odometry starts again from the saved last pose: KISS-ICP's local map is not
-saved, so the first scans after a reload register against a fresh map.
+`state_dict` holds everything KISS-ICP carries from scan to scan, so `LoopDetector.load` continues the same
+trajectory: the last pose and motion, the local map's points and the adaptive threshold's history. The
+threshold's running sums live in C++ with no getter, so the model deviations that fed them are kept (one 4x4
+per scan) and replayed into a fresh estimator.
 """
 from __future__ import annotations
 
@@ -16,6 +18,21 @@ def kiss_icp_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+class _RecordedThreshold:
+    """KISS-ICP's threshold estimator, also keeping every model deviation it was given (for state_dict)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.deviations: list[np.ndarray] = []
+
+    def get_threshold(self) -> float:
+        return self.inner.get_threshold()
+
+    def update_model_deviation(self, model_deviation: np.ndarray) -> None:
+        self.deviations.append(np.array(model_deviation, dtype=np.float64))
+        self.inner.update_model_deviation(model_deviation)
 
 
 class KissOdometry:
@@ -32,9 +49,29 @@ class KissOdometry:
         cfg = KISSConfig()
         cfg.data.max_range, cfg.data.deskew, cfg.mapping.voxel_size = max_range_m, False, voxel_m
         self._kiss = KissICP(cfg)
+        self._threshold = self._kiss.adaptive_threshold = _RecordedThreshold(self._kiss.adaptive_threshold)
         self.origin = np.eye(4) if origin is None else np.asarray(origin, dtype=np.float64)
 
     def update(self, points: np.ndarray, stamp: float) -> np.ndarray:
         pts = np.asarray(points, dtype=np.float64)[:, :3]
         self._kiss.register_frame(pts, np.zeros(len(pts)))
         return self.origin @ self._kiss.last_pose
+
+    def state_dict(self) -> dict:
+        """origin, last pose and motion (4, 4), local map (P, 3) in KISS-ICP's frame, deviations (S, 4, 4)."""
+        k = self._kiss
+        deviations = np.stack(self._threshold.deviations) if self._threshold.deviations else np.zeros((0, 4, 4))
+        return {'origin': self.origin.copy(), 'last_pose': np.array(k.last_pose), 'last_delta': np.array(k.last_delta),
+                'map': np.asarray(k.local_map.point_cloud(), dtype=np.float64).reshape(-1, 3),
+                'deviations': deviations}
+
+    def load_state_dict(self, sd: dict) -> None:
+        """Continue from `state_dict` (on an odometry built with the same range and voxel size)."""
+        k = self._kiss
+        self.origin = np.asarray(sd['origin'], dtype=np.float64)
+        k.last_pose, k.last_delta = (np.asarray(sd[key], dtype=np.float64) for key in ('last_pose', 'last_delta'))
+        k.local_map.clear()
+        if len(sd['map']):
+            k.local_map.add_points(np.asarray(sd['map'], dtype=np.float64))
+        for deviation in np.asarray(sd['deviations'], dtype=np.float64):
+            self._threshold.update_model_deviation(deviation)

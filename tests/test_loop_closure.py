@@ -220,3 +220,26 @@ def test_kiss_icp_odometry_follows_a_known_motion(ckpt):
         det.add(scan, 0.1 * k)
     assert np.allclose(det.db.poses[:8, 0, 3], np.arange(8), atol=0.2)
     assert np.allclose(det.db.poses[:8, 1:3, 3], 0.0, atol=0.2)
+
+
+@pytest.mark.skipif(not kiss_icp_available(), reason='kiss-icp not installed (optional extra)')
+def test_save_and_load_keep_kiss_icp_map_motion_and_threshold(ckpt, tmp_path):
+    """A detector saved mid-stream and loaded continues KISS-ICP's trajectory exactly as the one that never
+    stopped (a fresh local map after the reload would place the next scan at the constant-velocity guess of
+    an identity motion, 1 m short)."""
+    points = sensor_scan('campus', WORLD, 0, 0, azimuth_scale=0.25)[0].copy()
+    scans = [points - np.array([1.0 * k, 0.0, 0.0, 0.0], dtype=points.dtype) for k in range(10)]
+    args = ('loop_closure.learning=frozen', 'loop_closure.odometry=kiss_icp')
+    whole = LoopDetector.from_checkpoint(ckpt, *args)
+    for k, scan in enumerate(scans):
+        whole.add(scan, 0.1 * k)
+    first = LoopDetector.from_checkpoint(ckpt, *args)
+    for k, scan in enumerate(scans[:5]):
+        first.add(scan, 0.1 * k)
+    first.save(tmp_path / 'detector.pt')
+    resumed = LoopDetector.load(tmp_path / 'detector.pt')
+    for k, scan in enumerate(scans[5:], start=5):
+        resumed.add(scan, 0.1 * k)
+    assert np.allclose(resumed.db.poses[:10], whole.db.poses[:10], atol=1e-6)
+    state = resumed._odometry.state_dict()
+    assert len(state['map']) > 0 and state['deviations'].shape == (10, 4, 4)
