@@ -68,6 +68,7 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
     if cfg['protocol'] == 'synthetic':
         from datasets.kitti import KittiSequence
         from datasets.synthetic import generate_world
+        from datasets.synthetic.world import GENERATOR_VERSION
         world = {k: v for k, v in block['world'].items() if k != 'workers'}
         layout = generate_world(Path(cfg['cache_dir']) / 'synthetic' / config_hash(world), world,
                                 envs=tuple(names), progress=cfg['progress'], workers=block['world']['workers'])
@@ -75,7 +76,9 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
             root = layout[n]['root']
             out[n] = (KittiSequence(root, layout[n]['train']),
                       [KittiSequence(root, s) for s in layout[n]['test']] if tests else [],
-                      {'loader': 'synthetic', 'world': world, 'env': n})
+                      # the generator version: a new generator rewrites the world in place (same settings)
+                      # and must not meet the BEV and Scan Context caches of the old scans
+                      {'loader': 'synthetic', 'world': world, 'generator': GENERATOR_VERSION, 'env': n})
         return out
     if not block['data_root']:
         raise DatasetError('real.data_root is empty: set it to the folder holding the datasets '

@@ -15,6 +15,7 @@ from datasets.base import aggregate
 from datasets.kitti import KittiSequence
 from datasets.synthetic import (DEFAULT_SETTINGS, ENVIRONMENTS, build_scene, generate_world, sensor_scan,
                                 session_trajectory, validate_settings)
+from datasets.synthetic import world
 
 TINY = {'seed': 3, 'length_scale': 0.035, 'azimuth_scale': 0.05, 'frame_spacing_m': 2.0}
 TESTS_PER_ENV = {'roads': 2, 'campus': 2, 'city': 1, 'garden': 2, 'forest': 2, 'aerial': 1}  # Table I
@@ -257,3 +258,19 @@ def test_roads_sensor_and_scene_resemble_real_kitti_scans():
     ratio = synthetic.mean(0) / real.mean(0)
     off = {name: round(float(q), 3) for name, q in zip(REALISM_STATS, ratio) if abs(q - 1) > 0.15}
     assert not off, f'synthetic / real mean outside 1 +- 0.15: {off}'
+
+
+def test_a_new_generator_never_meets_the_caches_of_the_old_scans(tmp_path, monkeypatch):
+    """GENERATOR_VERSION rewrites the world in place (same settings folder); the BEV entries and the offline
+    model's key must change with it, or the old scans' images would be read beside the new poses."""
+    from datasets.protocol import load_environments
+    from utils.config import load_config
+    cfg = load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path}', 'progress=false'])
+    load_environments(cfg, ['roads'], tests=False)
+    before = sorted(p.name for p in (tmp_path / 'bev').iterdir())
+    monkeypatch.setattr(world, 'GENERATOR_VERSION', world.GENERATOR_VERSION + 1)
+    load_environments(cfg, ['roads'], tests=False)
+    after = sorted(p.name for p in (tmp_path / 'bev').iterdir())
+    assert before and set(before) < set(after)
+    marker = json.loads((next((tmp_path / 'synthetic').iterdir()) / 'roads' / 'world.json').read_text())
+    assert marker['version'] == world.GENERATOR_VERSION  # regenerated, not reused
