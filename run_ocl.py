@@ -43,7 +43,7 @@ from models.bevplace import build_model, load_weights, set_precision
 from utils.config import ConfigError, config_hash, load_config, split_args
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
-from utils.runtime import resolve_device, script_main, start_run, stream_blas_limits
+from utils.runtime import machine, resolve_device, script_main, start_run, stream_blas_limits
 from utils.seed import rng_state, seed_everything, set_rng_state
 
 
@@ -136,8 +136,9 @@ def write_results(run_dir: Path, cfg: dict, progress: dict, t_start: float) -> N
     results = {'method': cfg['method']['name'], 'seed': cfg['seed'], 'protocol': cfg['protocol'],
                'memory_size': cfg['memory']['size'], 'envs': names, 'f1': f1.tolist(), 'recall_at_1': progress['r1'],
                'mf1': metrics.mean_f1(f1), 'forgetting': metrics.forgetting(f1),
-               # the code that started the run (a resumed run keeps it; log.txt names every process's)
-               'git': progress.get('git') or git_revision(),
+               # the code and the machine that started the run (a resumed run keeps them; log.txt names every
+               # process's revision)
+               'git': progress.get('git') or git_revision(), 'machine': progress.get('machine') or machine(),
                'time_s': time.time() - t_start, 'mechanisms': progress['mechanisms'],
                'evaluations': progress['rows'], 'config': cfg}
     atomic_write_json(run_dir / 'results.json', results)
@@ -154,7 +155,7 @@ def run_reference(cfg: dict) -> None:
     rows = metrics.evaluate_scan_context(load_scan_contexts(cfg), cfg['methods']['scan_context']['num_candidates'])
     print(f'{cfg["method"]["name"]}: F1 ' + ' '.join(f'{r["env"]}={r["max_f1"]:.3f}' for r in rows))
     progress = {'f1': [[r['max_f1'] for r in rows]] * len(rows), 'r1': [[r['recall_at_1'] for r in rows]] * len(rows),
-                'rows': [rows] * len(rows), 'mechanisms': [], 'git': revision}
+                'rows': [rows] * len(rows), 'mechanisms': [], 'git': revision, 'machine': machine()}
     write_results(run_dir, cfg, progress, t_start)
 
 
@@ -194,7 +195,7 @@ def main(argv=None) -> None:
     # ==== resume ====
     ckpt_dir = run_dir / 'checkpoints'
     progress = {'env': 1, 'pos': 0, 'f1': [], 'r1': [], 'rows': [], 'mechanisms': [], 'elapsed_s': 0.0,
-                'git': git_revision()}
+                'git': git_revision(), 'machine': machine()}
     if state is not None:
         method.load_state_dict(state['method'])
         set_rng_state(rng, state['rng'])

@@ -213,6 +213,26 @@ def test_results_name_the_code_that_started_the_run(tmp_path, monkeypatch):
     assert json.loads((tmp_path / 'results.json').read_text())['git'] == 'later'
 
 
+def test_results_name_the_machine_that_started_the_run(tmp_path):
+    # AVX-512 and AVX2 kernels give other last bits, so a record says where it was made.
+    import run_ocl
+    from utils.config import load_config
+    from utils.runtime import machine
+    here = machine()
+    assert here['cores'] >= 1 and here['cpu'] and here['torch_cpu'] in ('DEFAULT', 'AVX2', 'AVX512', 'ZVECTOR',
+                                                                        'VSX', 'SVE256', 'SVE')
+    assert all(isinstance(f, str) for f in here['numpy_simd'])
+    cfg = load_config(['configs/debug.yaml'], [])
+    progress = {'f1': [[0.5, 0.4], [0.6, 0.5]], 'r1': [[0.5, 0.4], [0.6, 0.5]],
+                'rows': [[{'env': 'roads'}, {'env': 'city'}]] * 2, 'mechanisms': [], 'git': 'g',
+                'machine': {'cpu': 'where it started'}}
+    run_ocl.write_results(tmp_path, cfg, progress, time.time())
+    assert json.loads((tmp_path / 'results.json').read_text())['machine'] == {'cpu': 'where it started'}
+    del progress['machine']  # a checkpoint of an older run_ocl.py: this machine
+    run_ocl.write_results(tmp_path, cfg, progress, time.time())
+    assert json.loads((tmp_path / 'results.json').read_text())['machine'] == here
+
+
 def test_offline_model_key_follows_what_changes_its_numbers(tmp_path, monkeypatch):
     # Thread count and memory layout change the model (sum order), so they key the cache; a sweep worker's own
     # thread count does not when pretrain.num_threads fixes the offline training's.

@@ -21,7 +21,7 @@ class RecordError(ValueError):
 # Keys a committed record keeps of results.json: what tables and figures read (the per-sequence
 # 'evaluations' are left out: they are most of the bytes).
 RECORD_KEYS = ('method', 'seed', 'protocol', 'memory_size', 'envs', 'f1', 'recall_at_1', 'mf1', 'forgetting',
-               'git', 'time_s', 'mechanisms', 'config')
+               'git', 'machine', 'time_s', 'mechanisms', 'config')
 
 
 def load_records(roots: list[Path]) -> list[dict]:

@@ -71,10 +71,31 @@ def start_run(cfg: dict, script: str, run_dir: str | Path | None = None) -> Path
     save_config(cfg, run_dir / 'config.yaml')
     set_threads(cfg['num_threads'])
     print(f'[{time.strftime("%Y-%m-%d %H:%M:%S")}] {script} git={git_revision()} python={platform.python_version()}'
-          f' torch={torch.__version__} numpy={np.__version__} threads={torch.get_num_threads()} run_dir={run_dir}')
+          f' torch={torch.__version__} numpy={np.__version__} simd={torch.backends.cpu.get_cpu_capability()}'
+          f' threads={torch.get_num_threads()} run_dir={run_dir}')
     if stale:
         print(f'removed {len(stale)} temporary file(s) of a killed run: {", ".join(p.name for p in stale)}')
     return run_dir
+
+
+def machine() -> dict:
+    """What the numbers depend on beyond the code and the config: the CPU, its cores and the SIMD kernels that
+    numpy and torch chose on it (AVX-512 and AVX2 kernels differ in the last bits, and training grows such
+    differences: DESIGN.md, Errors, determinism, files), and the GPU when there is one."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open('/proc/cpuinfo') as f:
+            cpu = next(line.split(':', 1)[1].strip() for line in f if line.startswith('model name'))
+    except (OSError, StopIteration):
+        pass
+    try:  # numpy's own record of its run-time dispatch (what np.show_runtime prints)
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+        numpy_simd = [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
+    except ImportError:
+        numpy_simd = []
+    return {'cpu': cpu, 'cores': os.cpu_count(), 'numpy_simd': numpy_simd,
+            'torch_cpu': torch.backends.cpu.get_cpu_capability(),
+            'gpu': torch.cuda.get_device_name() if torch.cuda.is_available() else None}
 
 
 def resolve_device(cfg: dict) -> torch.device:
