@@ -5,7 +5,8 @@ sequence = a session's scene (layout + that session's changes), its trajectory (
 scan per frame (raycast.py, sensors.py), written by datasets.kitti.write_sequence into
 `out_dir/<env>/{sequences/NN, poses/NN.txt}`. Poses share one world frame per environment (not re-based to
 the first scan), so sessions are comparable. All randomness derives from settings['seed'], the environment
-name and the session / frame number, so a world is reproducible byte for byte, whatever the worker count.
+name and the session / frame number, so a world is reproducible byte for byte, whatever the worker count, on
+one CPU type (numpy picks SIMD kernels for the CPU, AVX-512 or AVX2, whose trigonometry differs in the last bit).
 
 Idempotence: a finished environment holds `world.json` with a hash of the settings (and of the generator
 version). A matching environment is skipped; a missing, partial or mismatching one is regenerated into a
