@@ -40,7 +40,7 @@ from utils.io import atomic_write_json
 from utils.runtime import script_main, set_threads
 
 PRESET = 'configs/cpu.yaml'
-MAP_TRAVEL_M = 40.0  # MapClosures: a new local map after this much travel (the BEV's half width)
+MAP_TRAVEL_M = 40.0  # MapClosures: a new local map this far from the last one's origin (the BEV's half width)
 SC_THRESHOLD = 0.4   # Scan Context distance accepted as a candidate (its usual operating point, 0.3-0.5)
 
 
@@ -101,28 +101,34 @@ def scan_context_run(seq, cfg: dict, sc) -> np.ndarray:
 
 
 def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> dict:
-    """MapClosures on local maps of MAP_TRAVEL_M of odometry travel, scored per local map."""
+    """MapClosures on local maps, scored per local map. The maps are built as in the authors' pipeline
+    (map_closures/pipeline.py, version 2.2): a map is closed once the odometry is MAP_TRAVEL_M from its origin,
+    and the next one starts with the points of the closed map that lie within MAP_TRAVEL_M of its new origin
+    (overlapping maps). The pipeline uses KISS-ICP's max range (100 m) as that distance; the synthetic test
+    sessions turn back within 100 m, so they would hold one or two maps."""
     from map_closures.config import MapClosuresConfig
     from map_closures.map_closures import MapClosures
     closer, cfg = MapClosures(MapClosuresConfig()), MapClosuresConfig()
-    maps, start, points = [], 0, []  # maps: scan index ranges [start, end)
+    maps, start, points = [], 0, np.zeros((0, 3))  # maps: scan index ranges [start, end)
     found = []  # (query map, match map, (4, 4) pose)
     for i in range(len(seq)):
         rel = np.linalg.inv(odom[start]) @ odom[i]  # local map frame <- scan i
         p = seq.points(i)[:, :3].astype(np.float64)
-        points.append(p @ rel[:3, :3].T + rel[:3, 3])
+        points = np.vstack([points, p @ rel[:3, :3].T + rel[:3, 3]])
         if np.linalg.norm(rel[:3, 3]) > MAP_TRAVEL_M or i == len(seq) - 1:
-            for c in closer.get_closures(len(maps), np.concatenate(points)):
+            for c in closer.get_closures(len(maps), points):
                 if c.number_of_inliers > cfg.inliers_threshold:
                     found.append((max(c.source_id, c.target_id), min(c.source_id, c.target_id), np.asarray(c.pose)))
             maps.append((start, i + 1))
-            start, points = i, []
+            near = np.linalg.norm(points - rel[:3, 3], axis=1) <= MAP_TRAVEL_M
+            to_new = np.linalg.inv(rel)  # the next map's frame (scan i) <- this map's frame
+            start, points = i, points[near] @ to_new[:3, :3].T + to_new[:3, 3]
     radius, exclusion = env_eval['revisit_radius_m'], env_eval['exclusion_s']
-    t = seq.times
+    t, pos = seq.times, gt[:, :3, 3]
     revisit = np.zeros(len(maps), bool)  # some scan of map a lies within the radius of an older map's scan
     for a, (s0, s1) in enumerate(maps):
         for b, (r0, r1) in enumerate(maps[:a]):
-            d = np.linalg.norm(gt[s0:s1, None] - gt[None, r0:r1], axis=2)
+            d = np.linalg.norm(pos[s0:s1, None] - pos[None, r0:r1], axis=2)  # (n, m) m
             gap = t[s0:s1, None] - t[None, r0:r1] > exclusion
             revisit[a] |= bool((d[gap] <= radius).any())
     tp = fp = 0
