@@ -142,7 +142,7 @@ def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> d
     fn = int(np.count_nonzero(revisit)) - len(closed & set(np.flatnonzero(revisit).tolist()))
     return {'tp': tp, 'fp': fp, 'fn': fn, 'precision': tp / (tp + fp) if tp + fp else 0.0,
             'recall': tp / (tp + fn) if tp + fn else 0.0, 'f1': 2 * tp / (2 * tp + fp + fn) if tp else 0.0,
-            'maps': len(maps)}
+            'maps': len(maps), 'map_scans': [list(m) for m in maps]}  # [start, end) scan indices per map
 
 
 def paced_lag(ckpt: Path, config: list[str], seq, poses: np.ndarray, hz: float = 10.0) -> dict:

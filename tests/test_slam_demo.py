@@ -1,0 +1,83 @@
+"""slam_demo.map_closures_run's bookkeeping, with a stand-in for the optional map-closures package: which local
+maps are revisits, how the maps overlap, and which closures count as true."""
+import sys
+import types
+
+import numpy as np
+import pytest
+
+import slam_demo
+
+EVAL = {'revisit_radius_m': 5.0, 'exclusion_s': 30.0}
+
+
+class Sequence:
+    """Scans (a few points ahead of the sensor) along given positions, one per second."""
+
+    def __init__(self, xy: np.ndarray):
+        self.poses = np.tile(np.eye(4), (len(xy), 1, 1))
+        self.poses[:, :2, 3] = xy
+        self.times = np.arange(len(xy), dtype=np.float64)
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    def points(self, i: int) -> np.ndarray:
+        return np.array([[1.0, 0.0, 0.0, 0.5], [2.0, 1.0, 0.0, 0.5]], dtype=np.float32)
+
+
+@pytest.fixture
+def closer(monkeypatch):
+    """A MapClosures stand-in: records the maps it is given and answers with the closures in `answers`."""
+    seen, answers = [], {}
+
+    class MapClosures:
+        def __init__(self, config=None):
+            pass
+
+        def get_closures(self, query_id, local_map):
+            seen.append(np.asarray(local_map))
+            return answers.get(query_id, [])
+
+    class Config:
+        inliers_threshold = 5
+
+    pkg = types.ModuleType('map_closures')
+    monkeypatch.setitem(sys.modules, 'map_closures', pkg)
+    monkeypatch.setitem(sys.modules, 'map_closures.config', types.SimpleNamespace(MapClosuresConfig=Config))
+    monkeypatch.setitem(sys.modules, 'map_closures.map_closures', types.SimpleNamespace(MapClosures=MapClosures))
+    return seen, answers
+
+
+def closure(source, target, pose):
+    return types.SimpleNamespace(source_id=source, target_id=target, number_of_inliers=20, pose=pose)
+
+
+def test_a_route_that_never_returns_has_no_revisited_map(closer):
+    """Every map of a straight 400 m drive is older than the exclusion window to the later ones, yet none is a
+    revisit: revisits come from positions (the old code compared 4x4 poses column by column)."""
+    seen, _ = closer
+    seq = Sequence(np.stack([np.arange(0.0, 400.0, 2.0), np.zeros(200)], 1))
+    r = slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)
+    assert r['maps'] >= 9 and (r['tp'], r['fp'], r['fn']) == (0, 0, 0)
+    assert len(seen[1]) > 2 * 21  # the second map starts with the first one's points near its origin
+
+
+def test_a_return_is_a_revisit_and_its_closure_is_true_only_with_the_true_pose(closer):
+    """Out 98 m and back 2 m to the side: the maps of the way back are revisits; a closure of the last map to
+    the first is true with their true relative pose and false 20 m off."""
+    _, answers = closer
+    out = np.arange(0.0, 100.0, 2.0)
+    seq = Sequence(np.stack([np.r_[out, out[::-1]], np.r_[np.zeros(50), np.full(50, 2.0)]], 1))
+    first = slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)
+    assert first['fn'] >= 1 and first['tp'] == first['fp'] == 0
+    q = first['maps'] - 1
+    start_q, start_0 = first['map_scans'][q][0], first['map_scans'][0][0]
+    true = np.linalg.inv(seq.poses[start_0]) @ seq.poses[start_q]  # map 0 <- map q
+    answers[q] = [closure(q, 0, true)]
+    right = slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)
+    assert (right['tp'], right['fp'], right['fn']) == (1, 0, first['fn'] - 1)
+    wrong = true.copy()
+    wrong[0, 3] += 20.0
+    answers[q] = [closure(q, 0, wrong)]
+    assert slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)['fp'] == 1
