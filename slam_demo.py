@@ -180,6 +180,15 @@ def plot(out: Path, panels: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, 
     plt.close(fig)
 
 
+def odometry_error(odom: np.ndarray, gt: np.ndarray) -> dict:
+    """Position error (m) of odometry poses (N, 4, 4), which start at the identity, against the ground truth
+    (N, 4, 4) aligned at scan 0: the largest and the last. KISS-ICP loses track where the heading flips between
+    two saved scans (the synthetic sessions' U-turns), and this says so."""
+    aligned = gt[0] @ odom  # world <- sensor, if the odometry were exact
+    err = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1)
+    return {'max_m': float(err.max()), 'final_m': float(err[-1])}
+
+
 def mean_row(rows: list[dict]) -> dict:
     return {k: float(np.mean([r[k] for r in rows])) for k in ('precision', 'recall', 'f1')}
 
@@ -210,7 +219,7 @@ def main(argv=None) -> None:
         print('MapClosures: not installed (pip install map-closures): its column is left out')
 
     rows = {'OCLPlace online': {}, 'frozen offline': {}, 'Scan Context': {}, 'MapClosures (per local map)': {}}
-    latency, panels, lag = [], [], None
+    latency, panels, lag, drift = [], [], None, {}
     t_start = time.time()
     for env in envs:
         ev = block['environments'][env]['eval']
@@ -228,6 +237,8 @@ def main(argv=None) -> None:
             gt = seq.poses[:, :3, 3]
             match = stream(online, seq, None if kiss else seq.poses)
             odom = online.db.poses[:len(seq)].copy()  # the detector's odometry, reused by the other rows
+            drift[f'{env}/{seq.name}'] = odometry_error(odom, seq.poses)
+            print(f'{seq.name}: odometry error {drift[f"{env}/{seq.name}"]["max_m"]:.1f} m at most', flush=True)
             score = lambda m: metrics.detection_scores(m, gt, seq.times, ev['revisit_radius_m'],  # noqa: E731
                                                        ev['exclusion_s'], ev['fp_radius_m'])
             per['OCLPlace online'].append(score(match))
@@ -271,7 +282,7 @@ def main(argv=None) -> None:
         'checkpoint': str(ckpt), 'envs': envs, 'odometry': 'kiss_icp' if kiss else 'ground truth',
         'scores': rows, 'latency_ms': {s: {'p50': float(np.percentile(v, 50)), 'p95': float(np.percentile(v, 95))}
                                        for s, v in per_stage.items()},
-        'lag': lag, 'time_s': time.time() - t_start})
+        'lag': lag, 'odometry_error_m': drift, 'time_s': time.time() - t_start})
     print(f'\nwrote {out / "results.json"} and {out / "trajectories.png"} ({(time.time() - t_start) / 60:.1f} min)')
 
 

@@ -81,3 +81,11 @@ def test_a_return_is_a_revisit_and_its_closure_is_true_only_with_the_true_pose(c
     wrong[0, 3] += 20.0
     answers[q] = [closure(q, 0, wrong)]
     assert slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)['fp'] == 1
+
+
+def test_odometry_error_is_measured_from_the_first_scan():
+    seq = Sequence(np.stack([np.arange(0.0, 20.0, 2.0) + 5.0, np.full(10, 3.0)], 1))
+    odom = np.linalg.inv(seq.poses[0]) @ seq.poses  # exact odometry, starting at the identity
+    assert slam_demo.odometry_error(odom, seq.poses) == {'max_m': 0.0, 'final_m': 0.0}
+    odom[5:, 1, 3] += 4.0  # lost 4 m sideways from scan 5 on
+    assert slam_demo.odometry_error(odom, seq.poses) == {'max_m': 4.0, 'final_m': 4.0}
