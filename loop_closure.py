@@ -353,9 +353,11 @@ class LoopDetector:
         detector.db.load_state_dict(numpy_tree(sd['db']))
         detector.last_pose = np.asarray(sd['last_pose'], dtype=np.float64)
         detector.session, detector.first_id = (int(v) for v in sd['session'])
-        if sd.get('odometry'):  # KISS-ICP's pose, map and threshold: the same trajectory goes on
+        odometry = sd.get('odometry')
+        if odometry or detector._odometry is not None:  # a file without KISS-ICP's state restarts at the last pose
             detector._odometry = detector._make_odometry(detector.last_pose)
-            detector._odometry.load_state_dict(numpy_tree(sd['odometry']))
+        if odometry:  # KISS-ICP's pose, map and threshold: the same trajectory goes on
+            detector._odometry.load_state_dict(numpy_tree(odometry))
         detector.rng.bit_generator.state = sd['rng']
         torch.set_rng_state(sd['torch_rng'])
         if detector.method is not None and sd['method']:

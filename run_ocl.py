@@ -35,9 +35,8 @@ import torch
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import environment_names, load_environments, load_scan_contexts
+from datasets.protocol import environment_names, load_environments, load_scan_contexts, synthetic_source
 from datasets.stream import Stream
-from datasets.synthetic.world import GENERATOR_VERSION
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, load_weights, set_precision
 from utils.config import ConfigError, config_hash, load_config, split_args
@@ -81,9 +80,8 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     threads = cfg['pretrain']['num_threads'] or os.cpu_count() or 1  # not the run's: sweep workers share it
     key = config_hash({'protocol': cfg['protocol'], 'envs': trained,
                        'env_cfg': {n: block['environments'][n] for n in trained},
-                       'data': block.get('world', block.get('data_root')), 'bev': cfg['bev'], 'model': cfg['model'],
-                       # a new generator makes new scans for the same world settings (synthetic protocol only)
-                       'generator': GENERATOR_VERSION if cfg['protocol'] == 'synthetic' else None,
+                       'data': synthetic_source(cfg) if cfg['protocol'] == 'synthetic' else block['data_root'],
+                       'bev': cfg['bev'], 'model': cfg['model'],
                        'pretrain': {k: v for k, v in cfg['pretrain'].items()
                                     if k not in ('checkpoint', 'run_dir', 'num_threads')},  # threads: below
                        'numerics': {'threads': threads, 'channels_last': cfg['channels_last'],

@@ -109,20 +109,21 @@ def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> d
     from map_closures.config import MapClosuresConfig
     from map_closures.map_closures import MapClosures
     closer, cfg = MapClosures(MapClosuresConfig()), MapClosuresConfig()
-    maps, start, points = [], 0, np.zeros((0, 3))  # maps: scan index ranges [start, end)
+    maps, start, parts = [], 0, []  # maps: scan index ranges [start, end); parts: the open map's points
     found = []  # (query map, match map, (4, 4) pose)
     for i in range(len(seq)):
         rel = np.linalg.inv(odom[start]) @ odom[i]  # local map frame <- scan i
         p = seq.points(i)[:, :3].astype(np.float64)
-        points = np.vstack([points, p @ rel[:3, :3].T + rel[:3, 3]])
+        parts.append(p @ rel[:3, :3].T + rel[:3, 3])
         if np.linalg.norm(rel[:3, 3]) > MAP_TRAVEL_M or i == len(seq) - 1:
+            points = np.concatenate(parts)
             for c in closer.get_closures(len(maps), points):
                 if c.number_of_inliers > cfg.inliers_threshold:
                     found.append((max(c.source_id, c.target_id), min(c.source_id, c.target_id), np.asarray(c.pose)))
             maps.append((start, i + 1))
             near = np.linalg.norm(points - rel[:3, 3], axis=1) <= MAP_TRAVEL_M
             to_new = np.linalg.inv(rel)  # the next map's frame (scan i) <- this map's frame
-            start, points = i, points[near] @ to_new[:3, :3].T + to_new[:3, 3]
+            start, parts = i, [points[near] @ to_new[:3, :3].T + to_new[:3, 3]]
     radius, exclusion = env_eval['revisit_radius_m'], env_eval['exclusion_s']
     t, pos = seq.times, gt[:, :3, 3]
     revisit = np.zeros(len(maps), bool)  # some scan of map a lies within the radius of an older map's scan
@@ -180,12 +181,17 @@ def plot(out: Path, panels: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, 
     plt.close(fig)
 
 
+def aligned_positions(odom: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """(N, 3) world positions of odometry poses (N, 4, 4), which start at the identity, placed at the ground
+    truth's (N, 4, 4) first pose."""
+    return (gt[0] @ odom)[:, :3, 3]
+
+
 def odometry_error(odom: np.ndarray, gt: np.ndarray) -> dict:
-    """Position error (m) of odometry poses (N, 4, 4), which start at the identity, against the ground truth
-    (N, 4, 4) aligned at scan 0: the largest and the last. KISS-ICP loses track where the heading flips between
-    two saved scans (the synthetic sessions' U-turns), and this says so."""
-    aligned = gt[0] @ odom  # world <- sensor, if the odometry were exact
-    err = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1)
+    """Position error (m) of the odometry against the ground truth, aligned at scan 0: the largest and the last.
+    KISS-ICP loses track where the heading flips between two saved scans (the synthetic sessions' U-turns),
+    and this says so."""
+    err = np.linalg.norm(aligned_positions(odom, gt) - gt[:, :3, 3], axis=1)
     return {'max_m': float(err.max()), 'final_m': float(err[-1])}
 
 
@@ -237,8 +243,8 @@ def main(argv=None) -> None:
             gt = seq.poses[:, :3, 3]
             match = stream(online, seq, None if kiss else seq.poses)
             odom = online.db.poses[:len(seq)].copy()  # the detector's odometry, reused by the other rows
-            drift[f'{env}/{seq.name}'] = odometry_error(odom, seq.poses)
-            print(f'{seq.name}: odometry error {drift[f"{env}/{seq.name}"]["max_m"]:.1f} m at most', flush=True)
+            drift[f'{env}/{seq.name}'] = error = odometry_error(odom, seq.poses)
+            print(f'{seq.name}: odometry error {error["max_m"]:.1f} m at most', flush=True)
             score = lambda m: metrics.detection_scores(m, gt, seq.times, ev['revisit_radius_m'],  # noqa: E731
                                                        ev['exclusion_s'], ev['fp_radius_m'])
             per['OCLPlace online'].append(score(match))
@@ -248,8 +254,7 @@ def main(argv=None) -> None:
             if mapc:
                 per['MapClosures (per local map)'].append(map_closures_run(seq, odom, seq.poses, ev))
             if s == 0:
-                aligned = odom[:, :3, 3] @ seq.poses[0][:3, :3].T + gt[0]  # odometry starts at the origin
-                panels.append((env, gt, aligned, match, ev['revisit_radius_m']))
+                panels.append((env, gt, aligned_positions(odom, seq.poses), match, ev['revisit_radius_m']))
                 if lag is None:
                     print(f'replaying {seq.name} at 10 Hz with background learning ...', flush=True)
                     lag = paced_lag(ckpt, config, seq, odom)

@@ -59,6 +59,15 @@ def environment_names(cfg: dict) -> list[str]:
     return list(cfg[cfg['protocol']]['order'])
 
 
+def synthetic_source(cfg: dict) -> dict:
+    """What identifies the synthetic world's raw scans in cache keys (BEV and Scan Context entries, the offline
+    model): its settings and the generator version, since a new generator rewrites the world in place under
+    the same settings folder."""
+    from datasets.synthetic.world import GENERATOR_VERSION
+    world = {k: v for k, v in cfg['synthetic']['world'].items() if k != 'workers'}
+    return {'loader': 'synthetic', 'world': world, 'generator': GENERATOR_VERSION}
+
+
 def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str, tuple]:
     """Raw sequences of environments `names`: name -> (train LidarSequence, [test LidarSequence], source).
 
@@ -68,17 +77,15 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
     if cfg['protocol'] == 'synthetic':
         from datasets.kitti import KittiSequence
         from datasets.synthetic import generate_world
-        from datasets.synthetic.world import GENERATOR_VERSION
-        world = {k: v for k, v in block['world'].items() if k != 'workers'}
+        source = synthetic_source(cfg)
+        world = source['world']
         layout = generate_world(Path(cfg['cache_dir']) / 'synthetic' / config_hash(world), world,
                                 envs=tuple(names), progress=cfg['progress'], workers=block['world']['workers'])
         for n in names:
             root = layout[n]['root']
             out[n] = (KittiSequence(root, layout[n]['train']),
                       [KittiSequence(root, s) for s in layout[n]['test']] if tests else [],
-                      # the generator version: a new generator rewrites the world in place (same settings)
-                      # and must not meet the BEV and Scan Context caches of the old scans
-                      {'loader': 'synthetic', 'world': world, 'generator': GENERATOR_VERSION, 'env': n})
+                      {**source, 'env': n})
         return out
     if not block['data_root']:
         raise DatasetError('real.data_root is empty: set it to the folder holding the datasets '

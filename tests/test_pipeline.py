@@ -261,7 +261,8 @@ def test_offline_model_key_follows_what_changes_its_numbers(tmp_path, monkeypatc
     assert nchw != fixed and started[-1][-1] == f'num_threads={os.cpu_count()}'  # 0: every core, not the worker's
     assert key('pretrain.num_threads=0', 'num_threads=2', 'channels_last=false') == nchw
     assert key(f'pretrain.num_threads={os.cpu_count()}', 'channels_last=false') == nchw
-    monkeypatch.setattr(run_ocl, 'GENERATOR_VERSION', run_ocl.GENERATOR_VERSION + 1)  # a new world generator
+    from datasets.synthetic import world
+    monkeypatch.setattr(world, 'GENERATOR_VERSION', world.GENERATOR_VERSION + 1)  # a new world generator
     assert key('pretrain.num_threads=2', 'num_threads=2') != fixed
 
 

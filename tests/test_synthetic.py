@@ -261,8 +261,8 @@ def test_roads_sensor_and_scene_resemble_real_kitti_scans():
 
 
 def test_a_new_generator_never_meets_the_caches_of_the_old_scans(tmp_path, monkeypatch):
-    """GENERATOR_VERSION rewrites the world in place (same settings folder); the BEV entries and the offline
-    model's key must change with it, or the old scans' images would be read beside the new poses."""
+    """GENERATOR_VERSION rewrites the world in place (same settings folder); the BEV entries must change with
+    it, or the old scans' images would be read beside the new poses (the offline model's key: test_pipeline)."""
     from datasets.protocol import load_environments
     from utils.config import load_config
     cfg = load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path}', 'progress=false'])
