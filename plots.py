@@ -121,7 +121,7 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     mats, envs = matrices([r for rs in groups.values() for r in rs])
     if not 0 <= env < len(envs):
         raise PlotError(f'--env {env} is not in [0, {len(envs) - 1}] ({", ".join(envs)})')
-    fig = Figure(figsize=(7.0, 6.5), layout='constrained')
+    fig = Figure(figsize=(8.5, 6.5), layout='constrained')
     top, bottom = fig.subplots(2, 1)
     steps = np.arange(len(envs))
     width = 0.8 / len(groups)
@@ -142,9 +142,10 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
             title=f'F1 on {envs[env]} after each training step (M = {memory_size}; {seeds})')
     bottom.set(xticks=steps, xticklabels=envs, xlabel='evaluated on', ylabel='max F1 (%)',
                title=f'F1 on each environment after the final step ({seeds})')
-    bottom.set_ylim(0, 118)  # headroom for the legend above the bars
-    top.legend()
-    bottom.legend(ncols=min(len(groups), 4), loc='upper center')
+    bottom.set_ylim(0, 105)
+    # one legend for both panels, right of them: with the nine rows of make quick a legend inside the top
+    # panel covered its curves
+    fig.legend(*top.get_legend_handles_labels(), loc='outside right upper')
     for ax in (top, bottom):
         ax.grid(alpha=0.3)
     return fig

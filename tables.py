@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from utils.io import atomic_write_text
-from utils.records import TABLE3_ROWS, RecordError, f1_ci95, load_records, one_per_seed, switches
+from utils.records import (TABLE3_ROWS, RecordError, beyond_paper, f1_ci95, load_records, one_per_seed,
+                           switches)
 
 TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'joint': 'Joint (upper bound)',
                   'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
@@ -108,7 +109,7 @@ def paper(pair: tuple | None) -> tuple[Stat | None, Stat | None]:
 # ==== the two tables ====
 
 def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None:
-    full = [r for r in records if r['method'] in TABLE2_METHODS and
+    full = [r for r in records if r['method'] in TABLE2_METHODS and not beyond_paper(r) and
             (r['method'] != 'oclplace' or all(switches(r)))]
     sizes = sorted({r['memory_size'] for r in full if r['method'] not in REFERENCES}) or \
         sorted({r['memory_size'] for r in full})
@@ -133,7 +134,8 @@ def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None
 
 
 def table3(records: list[dict], protocol: str, with_paper: bool, memory_size: int) -> Table | None:
-    runs = [r for r in records if r['method'] == 'oclplace' and r['memory_size'] == memory_size]
+    runs = [r for r in records if r['method'] == 'oclplace' and r['memory_size'] == memory_size and
+            not beyond_paper(r)]
     columns = [Column('mF1 (%) ↑', '', 'max')] + [Column('paper', '', 'max')] * with_paper
     columns += [Column('F (%) ↓', '', 'min')] + [Column('paper', '', 'min')] * with_paper
     rows = []

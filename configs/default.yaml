@@ -99,6 +99,8 @@ methods:                     # one block per method; a method reads only its own
     gamma_s: 30.0            # float >= 0, s; minimum time gap of a loop-closure positive (Eq. 15)
     ltm_share: 0.5           # float in [0, 1]; share of each training batch drawn from the LTM
     ltm_budget: 0            # int >= 0; global LTM budget in triplets after each environment (0 = memory.size)
+    current_share: 0.0       # float in [0, 1], ltm_share + current_share <= 1; not in the paper (0 = the paper):
+                             # share of each batch's anchors taken from the newest stream pairs, as in ER
     loop_aware_mining: true  # bool; off: the positive is always the stored partner (plain pair replay)
     memory_forgetting: true  # bool; off: the STM is a pure reservoir (no hardness pruning)
     hardness_consolidation: true  # bool; off: the LTM is filled with uniformly drawn STM triplets and the

@@ -10,7 +10,8 @@ environment; then ocl.steps_per_batch optimiser steps on a batch of ocl.batch_si
 methods.oclplace.ltm_share of them from the LTM, positives and K negatives mined over STM and LTM together
 (Eq. 14-16; over the STM alone while the batch has no LTM anchor), K distinct negative frames per anchor. After each environment the LTM is consolidated: every triplet is re-scored with the current
 network and the hardest are kept within the global budget (methods.oclplace.ltm_budget, 0 = memory.size),
-balanced across environments.
+balanced across environments. methods.oclplace.current_share (default 0, the paper) is an extension: that share
+of each batch's anchors are the newest stream pairs (ER's current batch), the rest STM and LTM as above.
 
 Ablation switches (Table III) and what each falls back to:
 - loop_aware_mining=false: the positive is always the stored partner (plain pair replay, no loop positives).
@@ -35,6 +36,7 @@ from memory.hardness import forgetting_step, triplet_hardness
 from memory.items import Items
 from memory.long_term import ANCHOR, NEGATIVE, POSITIVE, LongTermMemory, budget_keep
 from methods.base import Method, numpy_tree
+from utils.config import ConfigError
 
 
 class OCLPlace(Method):
@@ -43,6 +45,13 @@ class OCLPlace(Method):
     def __init__(self, model, cfg, image_shape, device, rng):
         super().__init__(model, cfg, image_shape, device, rng)
         self.ltm = LongTermMemory(self.mem['size'], image_shape, self.dim, rng)
+
+    @staticmethod
+    def check_config(cfg: dict) -> None:
+        hp = cfg['methods']['oclplace']
+        if hp['ltm_share'] + hp['current_share'] > 1:
+            raise ConfigError(f"keys methods.oclplace.ltm_share ({hp['ltm_share']}) and current_share "
+                              f"({hp['current_share']}): their sum is a share of one batch and must be <= 1")
 
     # ---- Algorithm 1: memory forgetting and hardness-aware consolidation ----
     def maintain(self, before: int, after: int) -> None:
@@ -95,12 +104,20 @@ class OCLPlace(Method):
         if stm is None:
             return None
         b = self.ocl['batch_size']
+        # current_share > 0 (not in the paper): the newest stream pairs as anchors, as in ER's current batch
+        current = self.recent.items() if self.hp['current_share'] > 0 else None
+        n_cur = 0 if current is None else min(len(self.recent), int(round(self.hp['current_share'] * b)))
         n_ltm = min(len(self.ltm), int(round(self.hp['ltm_share'] * b)))
-        pool = Items.concat([stm, self.ltm.items]) if n_ltm else stm
-        stm_anchors = self.rng.choice(len(stm), size=min(b - n_ltm, len(stm)), replace=False)
-        ltm_anchors = len(stm) + 3 * self.ltm.sample(n_ltm, self.rng) + ANCHOR
+        parts = [p for p in (current, stm, self.ltm.items if n_ltm else None) if p is not None]
+        pool = Items.concat(parts) if len(parts) > 1 else stm  # mining knows repeated frames by frame id
+        at = 0 if current is None else len(current)  # pool rows: [current | STM | LTM]
+        # RecentPairs lays pair p out as items (2p: newer frame, 2p + 1: its partner), newest pair last.
+        cur_anchors = 2 * np.arange(len(self.recent) - n_cur, len(self.recent))
+        stm_anchors = at + self.rng.choice(len(stm), size=min(b - n_ltm - n_cur, len(stm)), replace=False)
+        ltm_anchors = at + len(stm) + 3 * self.ltm.sample(n_ltm, self.rng) + ANCHOR
         loop = self.hp['loop_aware_mining']
-        return merge_batches([self.mine(pool, stm_anchors, 'stm', loop_aware=loop),
+        return merge_batches([self.mine(pool, cur_anchors, 'current', loop_aware=loop),
+                              self.mine(pool, stm_anchors, 'stm', loop_aware=loop),
                               self.mine(pool, ltm_anchors, 'ltm', loop_aware=loop)])
 
     def extra_state(self) -> dict:

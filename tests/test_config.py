@@ -1,7 +1,10 @@
 """Strict config loading: deltas, bases, overrides, types, choices and one-line errors."""
+from pathlib import Path
+
 import pytest
 import yaml
 
+from methods import REFERENCE_ROWS, get_method
 from utils.config import RANGES, ConfigError, _find, _in_range, load_config, save_config, split_args
 
 
@@ -96,3 +99,14 @@ def test_split_args_and_saved_config_round_trip(tmp_path):
     assert yaml.safe_load((tmp_path / 'config.yaml').read_text()) == cfg
     # A saved resolved config is itself a valid delta file and reproduces the same config.
     assert load_config([tmp_path / 'config.yaml']) == cfg
+
+
+CONFIGS = Path(__file__).resolve().parent.parent / 'configs'
+
+
+@pytest.mark.parametrize('path', sorted(str(p) for p in CONFIGS.rglob('*.yaml') if p.name != 'default.yaml'),
+                         ids=lambda p: Path(p).relative_to(CONFIGS).as_posix())
+def test_every_shipped_config_resolves_and_its_method_accepts_it(path):
+    cfg = load_config([path], [])
+    if cfg['method']['name'] not in REFERENCE_ROWS:  # a reference row has no method class
+        get_method(cfg['method']['name']).check_config(cfg)

@@ -10,7 +10,7 @@ from memory.long_term import ANCHOR, NEGATIVE, POSITIVE
 from methods.oclplace import OCLPlace
 from models.bevplace import BEVPlace
 from tests.items_helpers import frame, pair
-from utils.config import load_config
+from utils.config import ConfigError, load_config
 
 
 def _method(overrides=(), pairs=20):
@@ -89,3 +89,32 @@ def test_replay_batches_over_stm_and_ltm_have_distinct_negative_frames():
             assert fid[p] != fid[a] and fid[a] not in fid[negs] and fid[p] not in fid[negs]
         m.count_batch(batch)
     assert m.counters['negatives'] == 3 * m.counters['anchors'] == m.counters['anchors_with_k_negatives'] * 3
+
+
+def test_current_share_anchors_the_newest_stream_pairs():
+    # current_share (an extension, 0 in the paper): that share of the anchors are the newer frames of the
+    # newest pairs of the stream, the rest still STM and LTM; the batch keeps ocl.batch_size anchors.
+    m = _method(['ocl.batch_size=16', 'methods.oclplace.memory_forgetting=false',
+                 'methods.oclplace.current_share=0.25'])
+    items = m.stm.items
+    for p in range(len(items) // 2):  # every STM pair, oldest first, was once the stream's newest pair
+        m.recent.append(items.take([2 * p, 2 * p + 1]))
+    m.forget_and_consolidate()
+    batch = m.make_batch()
+    current = batch.source == 'current'
+    assert current.sum() == 4 and (batch.source == 'ltm').sum() == 8 and len(batch) == 16
+    newest = m.recent.items().frame_id[0::2][-4:]  # the newer frame of each of the 4 newest pairs
+    assert sorted(batch.items.frame_id[batch.anchor[current]].tolist()) == sorted(newest.tolist())
+
+
+def test_current_share_off_is_the_paper_batch():
+    m = _method(['ocl.batch_size=16'])  # default 0: the newest pairs are known but never anchors
+    m.recent.append(m.stm.items.take([0, 1]))
+    m.forget_and_consolidate()
+    assert set(m.make_batch().source) == {'stm', 'ltm'}
+
+
+def test_shares_above_one_batch_are_a_config_error():
+    cfg = load_config(None, ['methods.oclplace.ltm_share=0.6', 'methods.oclplace.current_share=0.5'])
+    with pytest.raises(ConfigError, match='current_share'):
+        OCLPlace.check_config(cfg)

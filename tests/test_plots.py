@@ -15,7 +15,7 @@ def test_fig3_has_one_line_band_and_bar_group_per_method():
     top, bottom = fig.axes
     methods = ['Source-only', 'Fine-tuning', 'ER', 'OCLPlace']  # every method found, in the paper's order
     assert [line.get_label() for line in top.get_lines()] == methods
-    assert [t.get_text() for t in top.get_legend().get_texts()] == methods
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == methods and top.get_legend() is None
     # Fine-tuning on env 0: seeds [.80 .60 .50] and [.82 .66 .56] -> mean per step, in %.
     np.testing.assert_allclose(top.get_lines()[1].get_ydata(), [81.0, 63.0, 53.0])
     assert len(top.collections) == 4  # the mean ± std bands

@@ -220,3 +220,20 @@ def test_docs_block_with_a_missing_record_names_the_line(tmp_path):
     with pytest.raises(tables.RecordError, match=r'doc.md:3: run folder not found'):
         tables.refresh_docs([doc], check=False)
     assert doc.read_text().endswith('old\n<!-- end tables.py -->\n')
+
+
+def test_runs_beyond_the_paper_stay_out_of_tables_2_and_3(tmp_path):
+    # An OCLPlace run with current_share > 0 (not in the paper) beside the table's runs changes no cell.
+    shutil.copytree(RUNS / 'table2', tmp_path / 'table2')
+    extra = tmp_path / 'table2' / 'oclplace_current_m100' / 's0'
+    shutil.copytree(RUNS / 'table2' / 'oclplace_m100' / 's0', extra)
+    rec = json.loads((extra / 'results.json').read_text())
+    rec['config']['methods']['oclplace']['current_share'] = 0.5
+    rec['f1'] = [[0.0] * len(rec['f1'])] * len(rec['f1'])
+    rec['mf1'], rec['seed'] = 0.0, 7  # a new seed: one_per_seed would otherwise hide it
+    (extra / 'results.json').write_text(json.dumps(rec))
+    records = tables.load_records([tmp_path / 'table2'])
+    assert len(records) == len(tables.load_records([RUNS / 'table2'])) + 1
+    assert tables.markdown(tables.table2(records, 'synthetic', with_paper=False)) == \
+        tables.markdown(tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=False))
+    assert 'oclplace_current_m100' in tables.steps(records)

@@ -153,6 +153,7 @@ RANGES = {
     'methods.agem.ref_batch': '>= 0', 'methods.incloud.margin': '>= 0',
     'methods.oclplace.pca_dim': '>= 1', 'methods.oclplace.forget_every': '>= 1', 'methods.oclplace.gamma_s': '>= 0',
     'methods.oclplace.ltm_share': 'in [0, 1]', 'methods.oclplace.ltm_budget': '>= 0',
+    'methods.oclplace.current_share': 'in [0, 1]',
     'methods.scan_context.rings': '>= 1', 'methods.scan_context.sectors': '>= 1',
     'methods.scan_context.max_range_m': '> 0', 'methods.scan_context.voxel_m': '>= 0',
     'methods.scan_context.num_candidates': '>= 1',

@@ -1,6 +1,7 @@
 """Atomic file writes (temporary file + rename) and run bookkeeping, so a crash never leaves half a file."""
 from __future__ import annotations
 
+import functools
 import json
 import os
 import pickle
@@ -125,6 +126,7 @@ def load_checkpoint(path: Path, keys: tuple[str, ...]) -> dict:
     return ckpt
 
 
+@functools.cache  # once per process: the code that runs was read at its start, later edits do not change it
 def git_revision() -> str:
     """Commit of the code that runs, with '-dirty' when the work tree has changes; 'unknown' outside git."""
     try:

@@ -52,6 +52,13 @@ def switches(rec: dict) -> tuple[bool, ...]:
     return tuple(bool(block.get(s, True)) for s in SWITCHES)
 
 
+def beyond_paper(rec: dict) -> bool:
+    """An OCLPlace run with a setting the paper does not have (methods.oclplace.current_share > 0): Tables II
+    and III leave it out; `tables.py --steps` shows it under its run folder's name."""
+    block = rec.get('config', {}).get('methods', {}).get('oclplace', {})
+    return rec['method'] == 'oclplace' and block.get('current_share', 0) > 0
+
+
 def one_per_seed(records: list[dict]) -> list[dict]:
     """Keep the first run of each seed (by path); the same seed twice would count one run twice."""
     kept: dict[int, dict] = {}
