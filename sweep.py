@@ -122,10 +122,15 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
 
 
 def run_local(jobs: list[Job], workers: int) -> list[Job]:
-    """Run the jobs wave by wave, `workers` at a time, torch threads split evenly; return the failed jobs."""
+    """Run the jobs wave by wave, `workers` at a time; return the failed jobs.
+
+    Every run gets cores // workers torch threads, in whichever wave it runs: the thread count changes a
+    run's numbers (the reduction order), so a run repeated alone or relaunched later gives the numbers it
+    gave in the full sweep. The first wave's one run leaves the other cores idle; its offline pre-training
+    has its own thread count (pretrain.num_threads)."""
     failed = []
+    threads = max(1, (os.cpu_count() or 1) // workers)
     for wave in waves(jobs):
-        threads = max(1, (os.cpu_count() or 1) // min(workers, len(wave)))
         with ThreadPoolExecutor(max_workers=workers) as pool:
             codes = list(pool.map(lambda j: launch(j, threads), wave))
         for job, code in zip(wave, codes):

@@ -151,3 +151,10 @@ def test_slurm_path_through_submitits_local_executor(tmp_path, capsys):
     out = capsys.readouterr().out
     assert '2 runs, 1 finished (skipped), 1 to run' in out and out.count('submitted 1 runs') == 1
     assert 'debug/s0' not in out.split('to run')[1]
+
+
+def test_every_wave_runs_with_the_same_thread_count(tmp_path, fake_launch, monkeypatch):
+    # The count changes a run's numbers: the first wave's lone run must not get every core.
+    monkeypatch.setattr(sweep.os, 'cpu_count', lambda: 4)
+    assert sweep.main([*CELLS, '--seeds', '2', '--workers', '2', '--root', str(tmp_path)]) == 0
+    assert len(fake_launch) == 4 and {threads for _, threads in fake_launch} == {2}
