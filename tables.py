@@ -24,6 +24,7 @@ OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one 
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import re
 import shlex
 import sys
@@ -331,6 +332,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help='print what each mechanism did per run (results.json "mechanisms") instead of the tables')
     p.add_argument('--steps', action='store_true',
                    help='print F1 on each environment after each step per setting, instead of the tables')
+    p.add_argument('--only', nargs='+', metavar='SETTING',
+                   help='with --steps or --mechanisms: only these settings (run folder names above the seed '
+                        "folders; shell-style patterns, e.g. 'oclplace*' er_m500)")
     p.add_argument('--out', type=Path, help='also write the tables to this file (atomically: a failed run '
                                             'leaves an older file as it was)')
     p.add_argument('--docs', nargs='+', type=Path, metavar='FILE',
@@ -349,7 +353,13 @@ def render(args: argparse.Namespace) -> str:
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
+    if args.only and not (args.mechanisms or args.steps):
+        raise RecordError('--only works with --steps or --mechanisms')
     if args.mechanisms or args.steps:
+        if args.only:
+            records = [r for r in records if any(fnmatch.fnmatchcase(_run_group(r), p) for p in args.only)]
+            if not records:
+                raise RecordError(f'--only {" ".join(args.only)}: no finished run of these settings')
         text = mechanisms(records) if args.mechanisms else steps(records)
         if not text:  # only --mechanisms can find nothing to print
             raise RecordError('none of the finished runs records its mechanisms (runs before the counters)')

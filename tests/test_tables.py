@@ -237,3 +237,13 @@ def test_runs_beyond_the_paper_stay_out_of_tables_2_and_3(tmp_path):
     assert tables.markdown(tables.table2(records, 'synthetic', with_paper=False)) == \
         tables.markdown(tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=False))
     assert 'oclplace_current_m100' in tables.steps(records)
+
+
+def test_only_keeps_the_named_settings_of_steps(capsys):
+    assert tables.main([str(RUNS / 'table2'), '--steps', '--only', 'er_*', 'source_only']) == 0
+    out = capsys.readouterr().out
+    assert 'er_m100' in out and 'er_m200' in out and 'source_only' in out and 'oclplace' not in out
+    with pytest.raises(tables.RecordError, match='no finished run of these settings'):
+        tables.main([str(RUNS / 'table2'), '--steps', '--only', 'nothing*'])
+    with pytest.raises(tables.RecordError, match='--only works with'):  # the tables have no --only
+        tables.main([str(RUNS / 'table2'), '--only', 'er_*'])
