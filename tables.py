@@ -9,6 +9,7 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/table2 runs/table3           # Markdown
     python tables.py runs/table2 --table 2 --latex     # booktabs LaTeX
     python tables.py runs/quick --paper                # the paper's numbers beside ours
+    python tables.py runs/quick --steps --only 'er*'   # F1 after each step of some settings (--mechanisms too)
     python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
 
 A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
