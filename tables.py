@@ -289,11 +289,11 @@ def steps(records: list[dict]) -> str:
     last step's R@1 and, for one seed, its bootstrap 95 % interval. A method that never changes its model
     (Scan Context, source-only) gets one row for every step."""
     groups: dict[str, list[dict]] = {}
-    for rec in sorted(records, key=lambda r: r['_dir']):
+    for rec in records:  # in the order given, so that a seed found twice keeps the same run as Table II
         groups.setdefault(_run_group(rec), []).append(rec)
     out = []
-    for name, recs in groups.items():
-        recs = one_per_seed(recs)
+    for name in sorted(groups):
+        recs = one_per_seed(groups[name])
         envs = recs[0]['envs']
         f1 = 100 * np.array([r['f1'] for r in recs])                      # (S, T, T)
         f1 = np.concatenate([f1, f1.mean(axis=2, keepdims=True)], axis=2)  # + the mean over environments

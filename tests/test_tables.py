@@ -247,3 +247,20 @@ def test_only_keeps_the_named_settings_of_steps(capsys):
         tables.main([str(RUNS / 'table2'), '--steps', '--only', 'nothing*'])
     with pytest.raises(tables.RecordError, match='--only works with'):  # the tables have no --only
         tables.main([str(RUNS / 'table2'), '--only', 'er_*'])
+
+
+def test_a_seed_in_two_records_keeps_the_same_run_in_table_2_and_steps(tmp_path, capsys):
+    # Record b.json repeats ER M = 100 seed 0 with other numbers; given after a.json, it loses in both outputs
+    # (steps once sorted by run path, and 'b.json:...' would have sorted first).
+    import collect
+    again = tmp_path / 'again' / 'er_m100' / 's0'
+    shutil.copytree(RUNS / 'table2' / 'er_m100' / 's0', again)
+    rec = json.loads((again / 'results.json').read_text())
+    rec['f1'] = [[0.5] * len(rec['f1'])] * len(rec['f1'])
+    rec['mf1'] = 0.5
+    (again / 'results.json').write_text(json.dumps(rec))
+    collect.main([str(RUNS / 'table2'), '--out', str(tmp_path / 'zz' / 'a.json')])
+    collect.main([str(tmp_path / 'again'), '--out', str(tmp_path / 'b.json')])
+    records = tables.load_records([tmp_path / 'zz' / 'a.json', tmp_path / 'b.json'])
+    assert tables.table2(records, 'synthetic', with_paper=False).rows[2][1][0].mean == pytest.approx(81.0)
+    assert _steps_table(tables.steps(records), 'er_m100')['2 (city)'][-1] == '81.0 ± 1.4'
