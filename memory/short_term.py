@@ -184,6 +184,10 @@ class RecentPairs:
     def clear(self) -> None:
         self._pairs.clear()
 
+    def newest_anchors(self, n: int) -> np.ndarray:
+        """(min(n, len),) rows of `items` holding the newer frame of each of the n newest pairs."""
+        return 2 * np.arange(max(0, len(self) - n), len(self))
+
     def items(self) -> Items | None:
         """A copy of the window as 2 * len(self) items with partners 2p <-> 2p + 1; None when empty."""
         if not self._pairs:

@@ -16,8 +16,6 @@ triplet loss (Eq. 17) is taken over the whole batch.
 """
 from __future__ import annotations
 
-import numpy as np
-
 from memory.batches import TripletBatch, merge_batches
 from memory.items import Items
 from methods.base import Method
@@ -39,9 +37,7 @@ class ER(Method):
         pool = Items.concat(pools)  # the newest pairs are often in the STM too: mining knows them by frame id
         parts = []
         if current is not None:
-            n = min(n_current, len(self.recent))
-            # RecentPairs lays pair p out as items (2p: newer frame, 2p + 1: its partner), newest pair last.
-            parts.append(self.mine(pool, 2 * np.arange(len(self.recent) - n, len(self.recent)), 'current'))
+            parts.append(self.mine(pool, self.recent.newest_anchors(n_current), 'current'))
         if memory is not None:
             offset = 0 if current is None else len(current)
             n = min(n_replay, len(memory))

@@ -106,14 +106,13 @@ class OCLPlace(Method):
         b = self.ocl['batch_size']
         # current_share > 0 (not in the paper): the newest stream pairs as anchors, as in ER's current batch
         current = self.recent.items() if self.hp['current_share'] > 0 else None
-        n_cur = 0 if current is None else min(len(self.recent), int(round(self.hp['current_share'] * b)))
+        cur_anchors = self.recent.newest_anchors(0 if current is None else int(round(self.hp['current_share'] * b)))
         n_ltm = min(len(self.ltm), int(round(self.hp['ltm_share'] * b)))
         parts = [p for p in (current, stm, self.ltm.items if n_ltm else None) if p is not None]
         pool = Items.concat(parts) if len(parts) > 1 else stm  # mining knows repeated frames by frame id
         at = 0 if current is None else len(current)  # pool rows: [current | STM | LTM]
-        # RecentPairs lays pair p out as items (2p: newer frame, 2p + 1: its partner), newest pair last.
-        cur_anchors = 2 * np.arange(len(self.recent) - n_cur, len(self.recent))
-        stm_anchors = at + self.rng.choice(len(stm), size=min(b - n_ltm - n_cur, len(stm)), replace=False)
+        n_stm = min(b - n_ltm - len(cur_anchors), len(stm))
+        stm_anchors = at + self.rng.choice(len(stm), size=n_stm, replace=False)
         ltm_anchors = at + len(stm) + 3 * self.ltm.sample(n_ltm, self.rng) + ANCHOR
         loop = self.hp['loop_aware_mining']
         return merge_batches([self.mine(pool, cur_anchors, 'current', loop_aware=loop),
