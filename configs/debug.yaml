@@ -10,6 +10,7 @@ ocl: {batch_size: 4, ckpt_every: 6, eval_batch: 64}
 memory: {size: 24, refresh_every: 10, negatives: 2}
 methods:
   oclplace: {forget_every: 5, pca_dim: 8, gamma_s: 5.0}
+  joint: {epochs: 1}
 synthetic:
   order: [roads, city, aerial]
   world: {length_scale: 0.025, azimuth_scale: 0.1, workers: 1}

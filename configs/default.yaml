@@ -31,7 +31,7 @@ pretrain:                    # train_offline.py: BEVPlace++ recipe on the first 
   seed: 0                    # int >= 0; seeds offline training only: the seeds (`seed`) of one setting share one
                              # offline model, as every run of the paper starts from one KITTI 00 model
   environments: first        # first | all; train on the first environment (the paper) or on every environment's
-                             # train sequence together (the `joint` upper bound, configs/table2/joint.yaml)
+                             # train sequence together (train_offline.py; the `joint` row does it after `first`)
   epochs: 8                  # int >= 0; passes over all queries, negatives re-mined from fresh descriptors each epoch
   lr: 1.0e-4                 # float > 0; Adam learning rate, no decay, no schedule
   batch_tuples: 4            # int >= 1; (query, positive, negatives) tuples per optimiser step
@@ -70,7 +70,9 @@ method:
 
 methods:                     # one block per method; a method reads only its own block
   source_only: {}            # no online learning: the offline model is evaluated after every step
-  joint: {}                  # the upper bound: offline on every environment (pretrain.environments=all), no online learning
+  joint:                     # the upper bound: the offline model trained on every environment's training sequence
+                             # at once with the online methods' step (methods/joint.py), no online learning
+    epochs: 3                # int >= 1; passes over every pair of every environment as anchors
   finetune: {}               # Sec. V-C; STM cleared at each boundary, ocl.batch_size STM anchors, no extra keys
   lwf:                       # Sec. V-C [26]; KL(softmax(f_old/T) || softmax(f_new/T)) over descriptor dims
     weight: 100.0            # float >= 0; lambda of the KL term (InCloud config/default.yaml incremental.weight)

@@ -73,6 +73,10 @@ class Method:
     def end_env(self, env: int) -> None:
         pass
 
+    def fit(self, sequences: list) -> None:
+        """Before the first evaluation, with every environment's training sequence: the joint upper bound
+        trains on them here; the online methods see them only as streams."""
+
     # ---- the online step ----
     def observe(self, frames: list) -> dict:
         """One stream batch: `frames` are stream frames (image (S, S) uint8, position (3,) m, time s, env)."""

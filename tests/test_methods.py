@@ -139,6 +139,43 @@ def test_a_restored_checkpoint_makes_the_same_next_step(name, tmp_path):
     assert torch.allclose(flat_params(a.model), flat_params(b.model), atol=1e-6)
 
 
+# ---- joint: trains once, on every environment ----
+
+def test_joint_fit_visits_every_pair_of_every_environment_each_epoch(monkeypatch):
+    from datasets.cache import BevSequence
+    m = make_method('joint', 'methods.joint.epochs=2')
+    seqs = []
+    for env in range(3):
+        f = loop_frames(env, 9, seed=env)
+        seqs.append(BevSequence(f'e{env}', np.stack([x.image for x in f]), np.stack([x.position for x in f]),
+                                np.array([x.time for x in f])))
+    pairs = m._pairs(Items(images=np.concatenate([s.images for s in seqs]),
+                           positions=np.concatenate([s.positions for s in seqs]),
+                           times=np.concatenate([s.times for s in seqs]),
+                           env=np.repeat(np.arange(3), 9), desc=np.zeros((27, m.dim), np.float32),
+                           frame_id=np.arange(27), partner=np.full(27, -1)))
+    # the stream's pairs: each frame with the one before it (1 m apart), never across environments
+    assert pairs.tolist() == [[i, i - 1] for e in range(3) for i in range(9 * e + 1, 9 * e + 9)]
+    anchors, seen_envs = [], set()
+
+    def step(batch):
+        a = batch.items.frame_id[batch.anchor]
+        anchors.extend(a.tolist())
+        seen_envs.update(batch.items.env[batch.anchor].tolist())
+        assert (np.abs(batch.items.frame_id[batch.positive] - a) == 1).all()  # the pair's other frame
+        return {}
+
+    before = flat_params(m.model)
+    m.fit(seqs)
+    assert not torch.equal(before, flat_params(m.model)) and m.steps == 2 * 12  # 2 epochs of 48 anchors / 4
+    monkeypatch.setattr(m, 'train_step', step)
+    m.fit(seqs)
+    ends = [9 * e + k for e in range(3) for k in (0, 8)]  # in one pair only
+    counts = np.bincount(anchors, minlength=27)
+    assert seen_envs == {0, 1, 2} and all(counts[i] == (2 if i in ends else 4) for i in range(27))
+    assert not m.observe(loop_frames(1, 2, seed=0))  # nothing is learned from the stream
+
+
 # ---- finetune and ER: what a batch is made of ----
 
 def test_finetune_trains_on_the_current_environment_only():

@@ -66,8 +66,8 @@ def test_same_seed_same_results_and_clear_errors(cache, tmp_path):
 
 
 def test_seeds_share_one_offline_model_and_joint_trains_on_every_environment(cache, tmp_path):
-    """pretrain.seed, not the run seed, keys the offline model; the joint upper bound trains its own on all
-    environments' training sequences and refuses to run on the first one alone."""
+    """pretrain.seed, not the run seed, keys the offline model; the joint upper bound starts from it, trains on
+    all environments' training sequences before the first evaluation, and refuses a first model trained on all."""
     def offline_model(res) -> Path:
         line = next(x for x in res.stdout.splitlines() if x.startswith('offline model '))
         return Path(line[len('offline model '):].split(':')[0])
@@ -79,10 +79,9 @@ def test_seeds_share_one_offline_model_and_joint_trains_on_every_environment(cac
     assert f1[0] == f1[1]  # source-only: the same model, evaluated the same way
     other = offline_model(ocl(cache, tmp_path / 's2', 'method.name=source_only', 'pretrain.seed=1'))
     assert other != seeds[0]
-    bad = ocl(cache, tmp_path / 'j0', 'method.name=joint', check=False)
+    bad = ocl(cache, tmp_path / 'j0', 'method.name=joint', 'pretrain.environments=all', check=False)
     assert bad.returncode != 0 and 'pretrain.environments' in bad.stderr
-    joint = offline_model(ocl(cache, tmp_path / 'j1', 'configs/table2/joint.yaml'))
-    assert json.loads((joint.parent / 'results.json').read_text())['envs'] == ['roads', 'city', 'aerial']
+    assert offline_model(ocl(cache, tmp_path / 'j1', 'configs/table2/joint.yaml')) == seeds[0]
     res = json.loads((tmp_path / 'j1' / 'results.json').read_text())
     assert res['method'] == 'joint' and res['f1'][0] == res['f1'][-1] and res['f1'][0] != f1[0][0]
 

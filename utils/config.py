@@ -150,7 +150,7 @@ RANGES = {
     'memory.negatives': '>= 1', 'memory.margin': '>= 0', 'memory.refresh_every': '>= 1',
     'methods.*.weight': '>= 0', 'methods.*.replay_ratio': 'in [0, 1]',
     'methods.lwf.temperature': '> 0', 'methods.ewcpp.alpha': 'in (0, 1]', 'methods.ewcpp.update_every': '>= 1',
-    'methods.agem.ref_batch': '>= 0', 'methods.incloud.margin': '>= 0',
+    'methods.agem.ref_batch': '>= 0', 'methods.joint.epochs': '>= 1', 'methods.incloud.margin': '>= 0',
     'methods.oclplace.pca_dim': '>= 1', 'methods.oclplace.forget_every': '>= 1', 'methods.oclplace.gamma_s': '>= 0',
     'methods.oclplace.ltm_share': 'in [0, 1]', 'methods.oclplace.ltm_budget': '>= 0',
     'methods.oclplace.current_share': 'in [0, 1]',

@@ -1,5 +1,5 @@
-# The joint upper bound (not in the paper's Table II; the usual continual-learning reference row): one
-# offline model trained on every environment's training sequence together, evaluated unchanged after every
-# step. No online learning, so the memory size does not matter.
+# The joint upper bound (not in the paper's Table II; the usual continual-learning reference row): from the
+# offline model every method starts from, the online methods' training step on every environment's training
+# sequence at once (methods/joint.py; methods.joint.epochs), then evaluated unchanged after every step. No
+# online learning; memory.size sets only how many frames each batch mines its negatives from.
 method: {name: joint}
-pretrain: {environments: all}
