@@ -112,7 +112,7 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
 
     Wave 1: the first job alone (it generates the synthetic world and the BEV caches, shared by every run, and
     the offline model, shared by every seed: pretrain.seed). Wave 2: the first seed of every other cell (each
-    builds what only its cell uses: the joint upper bound's offline model, Scan Context's descriptors). Wave 3:
+    builds what only its cell uses, such as Scan Context's descriptors). Wave 3:
     the other seeds. Assumes the cells share data and offline settings, as the table configs do.
     """
     cells = list(dict.fromkeys(j.run_dir.parent for j in jobs))

@@ -43,9 +43,9 @@ TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 
                   'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
                   'incloud': 'InCloud', 'oclplace': 'OCLPlace'}
 
-# Reference rows: they store nothing, so their runs stand under every M, above the methods, never bold. Scan
-# Context (training-free, methods.REFERENCE_ROWS), source-only (the offline model, no online learning) and
-# joint (one offline model trained on every environment: the upper bound).
+# Reference rows: they learn nothing online, so their runs stand under every M, above the methods, never bold.
+# Scan Context (training-free, methods.REFERENCE_ROWS), source-only (the offline model, no online learning) and
+# joint (trained on every environment at once before the first evaluation: the upper bound).
 REFERENCES = ('scan_context', 'source_only', 'joint')
 
 # The paper's numbers, typed in from its Table II and Table III: (mF1 mean, std), (F mean, std), in %.
