@@ -164,6 +164,9 @@ def main(argv=None) -> None:
     if (Path(cfg['run_dir']) / 'done').is_file():  # checked first: a finished run's files stay untouched
         print(f'{cfg["run_dir"]} is finished already (delete its done file to run again)')
         return
+    if len(environment_names(cfg)) < 2:  # mF1 and F need two steps: fail now, not after the training
+        raise ConfigError(f'key {cfg["protocol"]}.order: the protocol needs two or more environments (the first '
+                          f'for the offline model, then the streams), got {environment_names(cfg)}')
     if cfg['method']['name'] in REFERENCE_ROWS:
         run_reference(cfg)
         return

@@ -60,6 +60,8 @@ def test_same_seed_same_results_and_clear_errors(cache, tmp_path):
     assert (tmp_path / 'r1' / 'done').is_file() and (tmp_path / 'r1' / 'config.yaml').is_file()
     bad = ocl(cache, tmp_path / 'r3', 'method.name=nope', check=False)
     assert bad.returncode != 0 and 'valid' in bad.stderr and 'oclplace' in bad.stderr
+    bad = ocl(cache, tmp_path / 'r3', 'synthetic.order=[roads]', check=False)
+    assert bad.returncode != 0 and 'synthetic.order' in bad.stderr and not (tmp_path / 'r3').exists()
     bad = ocl(cache, tmp_path / 'r3', 'memory.sise=3', check=False)
     assert bad.returncode != 0 and "unknown key 'memory.sise'" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1  # one line, no traceback
