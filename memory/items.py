@@ -63,6 +63,17 @@ class Items:
                    desc=np.asarray(desc, dtype=np.float32), frame_id=first_id + np.arange(n, dtype=np.int64),
                    partner=np.full(n, -1, dtype=np.int64))
 
+    @classmethod
+    def of_sequence(cls, seq, env: int, desc: np.ndarray, first_id: int) -> 'Items':
+        """A whole sequence (images (n, S, S) uint8, positions (n, 3) m, times (n,) s: datasets.cache.BevSequence)
+        of environment `env` and its descriptors (n, D) as n items, frame ids from first_id, no partners. The
+        images are the sequence's own array, not a copy."""
+        n = len(seq)
+        return cls(images=np.asarray(seq.images), positions=np.asarray(seq.positions, dtype=np.float64),
+                   times=np.asarray(seq.times, dtype=np.float64), env=np.full(n, env, dtype=np.int64),
+                   desc=np.asarray(desc, dtype=np.float32), frame_id=first_id + np.arange(n, dtype=np.int64),
+                   partner=np.full(n, -1, dtype=np.int64))
+
     def view(self, n: int, partner: np.ndarray) -> 'Items':
         """Read-only views of the first n rows with the given partner array (a memory's live items)."""
         return Items(**{k: read_only(getattr(self, k)[:n]) for k in DATA_FIELDS}, partner=read_only(partner))

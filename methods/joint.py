@@ -10,20 +10,19 @@ every pair's two frames once as anchors, positive = the other frame; negatives a
 memory.size frames drawn uniformly from all environments (a memory of the online methods' size). Descriptors
 for mining are refreshed every memory.refresh_every steps, as the memories refresh theirs.
 
-Why not train_offline.py's recipe with pretrain.environments=all (the first joint row): on generator version
-4 with the quick preset it reached a mean max F1 of 0.60 from random weights in 8 epochs, and from the first
-model 0.66 after one epoch at lr 1e-4 (0.64 after two) or 0.68 after one at 1e-3 (0.53 after two), below
-the online methods it should bound (ER: 0.74 after the last step).
+Not train_offline.py's recipe with pretrain.environments=all (the first joint row): on this protocol it
+stayed below the online methods it should bound (REPRODUCE.md, Quick mode, has the measurements).
 
 A run killed during `fit` starts it again (same seed, same model); its checkpoint comes after it.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from tqdm import tqdm
 
 from memory.items import Items
-from memory.rows import RowStack
 from memory.short_term import PairFormer
 from methods.base import Method
 from utils.config import ConfigError
@@ -41,37 +40,36 @@ class Joint(Method):
                               'pretrain.environments=first')
 
     def fit(self, sequences: list) -> None:
-        """Train on every environment's training sequence (BevSequence: images (N, S, S) uint8, positions
-        (N, 3) m, times (N,) s); environment k's frames get env id k."""
-        n = sum(map(len, sequences))
-        frames = Items(images=RowStack([np.asarray(s.images) for s in sequences]),  # no copy of the images
-                       positions=np.concatenate([s.positions for s in sequences]),
-                       times=np.concatenate([s.times for s in sequences]),
-                       env=np.concatenate([np.full(len(s), k, dtype=np.int64) for k, s in enumerate(sequences)]),
-                       desc=np.zeros((n, self.dim), dtype=np.float32), frame_id=np.arange(n, dtype=np.int64),
-                       partner=np.full(n, -1, dtype=np.int64))
-        pairs = self._pairs(frames)                                    # (P, 2) frame rows (query, positive)
+        """Train on every environment's training sequence (datasets.cache.BevSequence); environment k's frames
+        get env id k."""
+        first = np.cumsum([0] + [len(q) for q in sequences])  # frame id of each sequence's first frame
+        parts = [Items.of_sequence(q, k, self.embed(q.images), int(first[k])) for k, q in enumerate(sequences)]
+        pairs = np.concatenate([self._pairs(p) for p in parts])       # (P, 2) frame ids (query, positive)
         sides = np.concatenate([pairs, pairs[:, ::-1]])                # (2P, 2): each frame of a pair as anchor
-        b, m = self.ocl['batch_size'], min(self.mem['size'], n)
-        bar = tqdm(total=self.hp['epochs'] * -(-len(sides) // b), desc='joint', unit='step',
+        frames = Items.concat(parts)                                   # row = frame id; images not copied
+        b, m = self.ocl['batch_size'], min(self.mem['size'], len(frames))
+        steps_per_epoch = math.ceil(len(sides) / b)
+        bar = tqdm(total=self.hp['epochs'] * steps_per_epoch, desc='joint', unit='step',
                    disable=not self.cfg['progress'])
-        for _ in range(self.hp['epochs']):
-            order = self.rng.permutation(len(sides))
-            for s in range(0, len(order), b):
-                bar.update()
-                if self.steps % self.mem['refresh_every'] == 0:
-                    frames.desc[:] = np.concatenate([self.embed(q.images) for q in sequences])
-                anchor, positive = sides[order[s:s + b]].T
-                k = len(anchor)
-                pool = frames.take(np.concatenate([anchor, positive, self.rng.choice(n, size=m, replace=False)]))
-                pool.partner[:2 * k] = np.concatenate([np.arange(k, 2 * k), np.arange(k)])
-                batch = self.mine(pool, np.arange(k), 'stm')
-                if batch is not None:
-                    self.train_step(batch)
+        for t in range(self.hp['epochs'] * steps_per_epoch):
+            if t % steps_per_epoch == 0:
+                order = self.rng.permutation(len(sides))
+            if t and t % self.mem['refresh_every'] == 0:  # as the memories refresh theirs
+                for p in parts:
+                    p.desc = self.embed(p.images)
+                frames = Items.concat(parts)
+            anchor, positive = sides[order[(t % steps_per_epoch) * b:][:b]].T
+            k = len(anchor)
+            pool = frames.take(np.concatenate([anchor, positive, self.rng.choice(len(frames), size=m, replace=False)]))
+            pool.partner[:2 * k] = np.concatenate([np.arange(k, 2 * k), np.arange(k)])
+            batch = self.mine(pool, np.arange(k), 'stm')
+            if batch is not None:
+                self.train_step(batch)
+            bar.update()
         bar.close()
 
     def _pairs(self, frames: Items) -> np.ndarray:
-        """(P, 2) rows (query, positive) of the pairs that the stream's PairFormer forms."""
+        """(P, 2) frame ids (query, positive) of the pairs that the stream's PairFormer forms in one sequence."""
         former, pairs = PairFormer(self.mem['tau_min_m'], self.mem['tau_pos_m']), []
         for i in range(len(frames)):
             pair = former.push(frames.take([i]))

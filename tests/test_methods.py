@@ -149,11 +149,8 @@ def test_joint_fit_visits_every_pair_of_every_environment_each_epoch(monkeypatch
         f = loop_frames(env, 9, seed=env)
         seqs.append(BevSequence(f'e{env}', np.stack([x.image for x in f]), np.stack([x.position for x in f]),
                                 np.array([x.time for x in f])))
-    pairs = m._pairs(Items(images=np.concatenate([s.images for s in seqs]),
-                           positions=np.concatenate([s.positions for s in seqs]),
-                           times=np.concatenate([s.times for s in seqs]),
-                           env=np.repeat(np.arange(3), 9), desc=np.zeros((27, m.dim), np.float32),
-                           frame_id=np.arange(27), partner=np.full(27, -1)))
+    pairs = np.concatenate([m._pairs(Items.of_sequence(q, k, np.zeros((9, m.dim)), 9 * k))
+                            for k, q in enumerate(seqs)])
     # the stream's pairs: each frame with the one before it (1 m apart), never across environments
     assert pairs.tolist() == [[i, i - 1] for e in range(3) for i in range(9 * e + 1, 9 * e + 9)]
     anchors, seen_envs = [], set()
