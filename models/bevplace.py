@@ -11,6 +11,7 @@ width 64), so the official checkpoint loads strictly.
 
 Differences from the official forward, none of which changes eval-mode outputs beyond float rounding:
   * all rotations go through the trunk as one batch (rotation-major) instead of a Python loop;
+  * warps by multiples of 90 deg of square maps are torch.rot90 (`_rotate`: the same values, bit for bit);
   * NetVLAD residuals are aggregated with one matmul instead of a loop over clusters;
   * the dense `out2` is computed only with `forward(x, dense=True)`;
   * in train mode one batched pass updates the BatchNorm running statistics once, where the official R
@@ -93,6 +94,26 @@ def _resample(x: torch.Tensor, theta: torch.Tensor, size: tuple[int, int]) -> to
     return F.grid_sample(x, grid, mode='bicubic', padding_mode='zeros', align_corners=True)
 
 
+def _rotate(x: torch.Tensor, angles_deg: tuple[float, ...], inverse: bool) -> torch.Tensor:
+    """The official warp of each rotation-major block of x (R*B, C, h, w) by its angle -> (R*B, C, h, w).
+
+    With align_corners=True a square map rotated by a multiple of 90 deg samples exactly at pixel centres,
+    where the bicubic weights are exactly (0, 1, 0, 0): the warp is then a permutation of pixels, which
+    torch.rot90 does without the 16-tap sampling (a quarter of the CPU preset's training step). Other angles
+    (the paper's 45 deg steps) keep grid_sample.
+    """
+    r, (h, w) = len(angles_deg), x.shape[-2:]
+    blocks = x.chunk(r)
+    out = []
+    for deg, block in zip(angles_deg, blocks):
+        quarter = (deg if inverse else -deg) / 90.0  # the warp's angle a in quarter turns
+        if h == w and quarter == round(quarter):
+            out.append(torch.rot90(block, -int(round(quarter)) % 4, dims=(-2, -1)))
+        else:
+            out.append(_resample(block, _rotations((deg,), block.shape[0], inverse, x), (h, w)))
+    return torch.cat(out)
+
+
 class REM(nn.Module):
     """Rotation-equivariant module: (B, 3, H, W) -> out1 (B, 2*width, H//4, W//4) [, out2 (B, 2*width, H, W)]."""
 
@@ -115,9 +136,9 @@ class REM(nn.Module):
         channels_last = x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
         fmt = torch.channels_last if channels_last else torch.contiguous_format  # kept through the trunk
         stacked = x.unsqueeze(0).expand(r, *x.shape).reshape(r * b, *x.shape[1:])        # (R*B, 3, H, W)
-        warped = _resample(stacked, _rotations(self.angles_deg, b, False, x), (h, w)).contiguous(memory_format=fmt)
+        warped = _rotate(stacked, self.angles_deg, inverse=False).contiguous(memory_format=fmt)
         feats = self.encoder(warped)                                                    # (R*B, C, h', w')
-        feats = _resample(feats, _rotations(self.angles_deg, b, True, x), tuple(feats.shape[-2:]))
+        feats = _rotate(feats, self.angles_deg, inverse=True)
         feats = feats.view(r, b, *feats.shape[1:]).max(dim=0).values                    # (B, C, h', w')
         identity = torch.eye(2, 3, device=x.device, dtype=x.dtype).expand(b, 2, 3)
         out1 = F.normalize(_resample(feats, identity, (h // 4, w // 4)), dim=1)

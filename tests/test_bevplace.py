@@ -6,7 +6,7 @@ import torch
 
 from models.bev import density_image, to_network_input
 from models.bevplace import (PRESETS, BEVPlace, CheckpointError, build_model, embed_images, init_netvlad_kmeans,
-                             load_torchvision_resnet34, load_weights)
+                             _resample, _rotate, _rotations, load_torchvision_resnet34, load_weights)
 from tests.reference_bevplace import official_forward
 from tests.scans import hdl64_like_scan
 
@@ -85,6 +85,16 @@ def test_fast_forward_matches_official_forward():
     torch.testing.assert_close(fast.norm(dim=1), torch.ones(2))
     with torch.no_grad():  # affine matrices follow the input dtype
         torch.testing.assert_close(model.double()(x[:1].double()).float(), fast[:1], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize('rotations', [4, 8])
+@pytest.mark.parametrize('inverse', [False, True])
+def test_quarter_turn_warps_are_the_grid_sample_warps_bit_for_bit(rotations, inverse):
+    # REM warps multiples of 90 deg with torch.rot90; grid_sample at those angles samples pixel centres only
+    x = torch.rand(rotations * 2, 3, 9, 9, generator=gen(4))
+    angles = tuple(-i * 360.0 / rotations for i in range(rotations))
+    ref = _resample(x, _rotations(angles, 2, inverse, x), (9, 9))
+    assert torch.equal(_rotate(x, angles, inverse), ref)
 
 
 def test_embed_images_batches_in_eval_mode_and_restores_the_mode():
