@@ -64,7 +64,7 @@ def test_written_poses_are_the_session_trajectories(tiny):
         np.testing.assert_allclose(seq.poses, poses, atol=1e-8)
         np.testing.assert_allclose(seq.times, times, atol=1e-6)
         steps = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1)
-        assert np.median(steps) == pytest.approx(TINY['frame_spacing_m'], rel=0.05)
+        assert steps.max() <= 1.05 * TINY['frame_spacing_m']  # closer in U-turns, most of these tiny sessions
 
 
 def test_same_seed_same_bytes_with_any_worker_count_and_other_seed_differs(tiny, tmp_path):
@@ -128,7 +128,7 @@ def test_settings_are_validated():
 def test_protocol_has_statistical_power(env):
     """Full-scale trajectories (no ray casting), scored with the evaluation's own revisit rule: the test
     sequences hold >= 300 revisit queries in >= 4 separate segments, in both directions, at lateral offsets
-    up to ~4 m, nearly all with >= 3 database frames in the radius (the first and last query of a segment see
+    up to 4 m and more in U-turns, nearly all with >= 3 database frames in the radius (the first and last query of a segment see
     the old pass come into or leave the radius); the training stream forms >= 1000 pairs, so M = 1000 fills
     twice; every test frame lies near a train frame."""
     from datasets.revisits import environment_stats
@@ -142,7 +142,9 @@ def test_protocol_has_statistical_power(env):
     assert stats['stream_pairs'] >= 1000, stats
     assert stats['revisit_queries'] >= 300 and stats['segments'] >= 4, stats
     assert min(stats['same_direction'], stats['opposite_direction']) >= 50, stats
-    assert stats['lateral_offset_m'][0] < 0.5 and 2.0 <= stats['lateral_offset_m'][1] <= 4.5, stats
+    # up to the revisit radius: a U-turn's arc passes between and beyond the lanes
+    radius = cfg['synthetic']['environments'][env]['eval']['revisit_radius_m']
+    assert stats['lateral_offset_m'][0] < 0.5 and 2.0 <= stats['lateral_offset_m'][1] <= radius, stats
     assert stats['support_below_3'] <= 0.07 * stats['revisit_queries'], stats
     train = cKDTree(trajectories[0][0][:, :2, 3])
     for poses, _ in trajectories[1:]:
@@ -274,3 +276,20 @@ def test_a_new_generator_never_meets_the_caches_of_the_old_scans(tmp_path, monke
     assert before and set(before) < set(after)
     marker = json.loads((next((tmp_path / 'synthetic').iterdir()) / 'roads' / 'world.json').read_text())
     assert marker['version'] == world.GENERATOR_VERSION  # regenerated, not reused
+
+
+def test_u_turns_are_arcs_that_odometry_can_follow():
+    """A U-turn turns the heading by pi in steps of at most 10 degrees per frame towards the new lane, with
+    frames no further apart than the spacing; before, the heading flipped between two frames."""
+    from datasets.synthetic.route import Leg, Loop, SessionPlan, driven_path, frames_along
+    theta = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+    loop = Loop(100.0 * np.stack([np.cos(theta), np.sin(theta)], 1))  # a circle of 628 m
+    plan = SessionPlan(0.0, (Leg(0.1, 1, -1.5), Leg(0.1, -1, -1.5)))
+    pos, heading, _ = frames_along(*driven_path(loop, plan, np.random.default_rng(0)), 2.0)
+    steps = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    assert np.degrees(np.abs(np.diff(heading))).max() <= 10.0 + 1e-6 and steps.max() <= 2.0 + 1e-6
+    turn = np.flatnonzero(np.abs(np.diff(heading)) > np.radians(3.0))  # the circle turns 1.15 deg per frame
+    assert 17 <= len(turn) <= 20  # 180 degrees in 10 degree steps
+    assert heading[-1] - heading[0] == pytest.approx(np.pi, abs=0.1)  # back along the loop, facing back
+    radius = np.linalg.norm(pos, axis=1)
+    assert radius[0] == pytest.approx(101.5, abs=0.01) and radius[-1] == pytest.approx(98.5, abs=0.01)

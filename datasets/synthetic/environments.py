@@ -253,17 +253,19 @@ def _city(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: in
 def _garden(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: int, foliage: float,
             rng: np.random.Generator) -> None:
     shrubs, lawn, grove = ('shrubs',), ('lawn',), ('grove',)
+    # The main avenue is 5 m wide (corridor_half_m 2.5) and the robot keeps lanes up to 2 m off its centre, so
+    # revisits come at 0-4 m lateral offsets; plantings start beyond the path's edge.
     # Planted shrubs of two designs at regular spacing and clipped hedges of one design lining the paths
     # (a garden repeats its plantings: places along one path look alike).
-    xy, yaw = lay.along(static, 3.0, (2.8, 3.2), shrubs + grove, jitter=0.05)
+    xy, yaw = lay.along(static, 3.0, (4.0, 4.4), shrubs + grove, jitter=0.05)
     keep = lay.claim(xy, 0.8, static)
     _prototypes(b, static, xy[keep], yaw[keep], 2, lambda bb, p, y, r: objects.bushes(
         bb, p, r, (0.6, 1.4), (0.8, 2.2), 2.5, foliage, yaw=y))
-    xy, yaw = lay.along(static, 7.0, (2.2, 2.4), shrubs, jitter=0.05)
+    xy, yaw = lay.along(static, 7.0, (3.4, 3.6), shrubs, jitter=0.05)
     keep = lay.claim(xy, 0.5, static)
     _prototypes(b, static, xy[keep], yaw[keep], 1, lambda bb, p, y, r: objects.bushes(
         bb, p, r, (0.4, 0.6), (1.2, 1.8), 4.0, foliage, (5.5, 6.5), y))
-    xy = lay.scatter(static, 0.01, (3.0, 30.0), shrubs)
+    xy = lay.scatter(static, 0.01, (4.0, 30.0), shrubs)
     objects.bushes(b, xy[lay.claim(xy, 1.0, static)], static, (0.7, 2.0), (1.0, 3.0), 2.0, foliage)
     # Groves of broad crowns and conifers; specimen trees and flower beds on the lawns.
     xy = lay.scatter(static, 0.012, (3.0, 70.0), grove + shrubs)
@@ -272,18 +274,18 @@ def _garden(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: 
     xy = lay.scatter(static, 0.002, (4.0, 70.0), lawn)
     objects.trees(b, xy[lay.claim(xy, 2.5, static)], static, (8, 16), (3, 6), (0.25, 0.5), (0.2, 0.35), 0.8,
                   foliage)
-    xy = lay.scatter(static, 0.01, (2.5, 25.0), lawn)
+    xy = lay.scatter(static, 0.01, (3.8, 25.0), lawn)
     objects.bushes(b, xy[lay.claim(xy, 0.9, static)], static, (0.4, 0.9), (0.3, 0.7), 3.0, foliage)
     # Pavilions and greenhouses, path lamps.
     xy, yaw = lay.along(static, 90.0, (9.0, 16.0), lawn + grove)
     keep = lay.claim(xy, 6.0, static)
     objects.buildings(b, xy[keep], yaw[keep], static, (6, 14), (5, 9), (3, 5), roof_prob=0.7)
-    xy, _ = lay.along(static, 25.0, (1.9, 2.1))
+    xy, _ = lay.along(static, 25.0, (3.1, 3.3))
     objects.poles(b, xy[lay.claim(xy, 0.2, static)], static, (3, 4), 0.06)
     # Session changes (same season): plants trimmed or grown, carts and benches moved, event tents.
-    xy = lay.scatter(rng, 0.01, (2.5, 20.0), shrubs + lawn)
+    xy = lay.scatter(rng, 0.01, (3.8, 20.0), shrubs + lawn)
     objects.bushes(b, xy[lay.claim(xy, 0.8, rng)], rng, (0.4, 1.0), (0.5, 1.5), 2.5, foliage)
-    xy, yaw = lay.along(rng, 30.0, (2.3, 2.8))
+    xy, yaw = lay.along(rng, 30.0, (3.9, 4.4))
     keep = lay.claim(xy, 1.0, rng)
     objects.walls(b, xy[keep], yaw[keep], rng, (1.5, 2.5), (0.6, 1.2), 0.8)
     xy, yaw = lay.along(static, 100.0, (6.0, 10.0))
@@ -395,12 +397,12 @@ ENV_SPECS: dict[str, EnvSpec] = {
                                             people_per_km=30.0, people_offset_m=(-9.0, -8.0))),
     'garden': EnvSpec(
         'garden', VLP16, RouteShape(500.0, 1.2, 2.0, 0.25),
-        Terrain(1.5, 60.0, 0.05, 3.0, corridor_half_m=1.5, corridor_refl=0.3, ground_refl=0.45,
+        Terrain(1.5, 60.0, 0.05, 3.0, corridor_half_m=2.5, corridor_refl=0.3, ground_refl=0.45,
                 water=(5.0, 25.0, 0.15, 0.4)),
         Motion(1.0, 0.15, 1.0, True, False, (1.0, 1.0, 0.5), 0.02, 5.0),
-        sessions=_plans(500.0, 2150.0, (-1.2, 1.0, -0.4, 1.5, 0.2), ((0.3, 45.0, 30.0, 4), (0.7, 45.0, 30.0, 4))), foliage=(1.0, 0.9, 1.05),
+        sessions=_plans(500.0, 2150.0, (-2.0, -2.0, -1.0, -1.0, 0.0), ((0.3, 45.0, 30.0, 4), (0.7, 45.0, 30.0, 4))), foliage=(1.0, 0.9, 1.05),
         sections=('shrubs', 'lawn', 'grove', 'shrubs'), section_m=60.0, margin_m=50.0, populate=_garden,
-        traffic=TrafficSpec(people_per_km=60.0, people_offset_m=(-1.5, 1.5))),
+        traffic=TrafficSpec(people_per_km=60.0, people_offset_m=(-2.5, 2.5))),
     'forest': EnvSpec(
         'forest', VLP16, RouteShape(500.0, 1.1, 2.0, 0.35),
         Terrain(3.0, 80.0, 0.08, 3.0, corridor_half_m=0.9, corridor_refl=0.25, ground_refl=0.3),

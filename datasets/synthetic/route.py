@@ -4,10 +4,13 @@ Every environment has one closed centreline (roads, walkways, trails, a flight c
 (= one sequence) starts somewhere on it and follows legs: a number of laps in either direction at a lateral
 offset (a lane, a side of a path, a flight line). Legs are chained with a U-turn, so one sequence revisits
 its own places (same direction after a lap, opposite direction after a U-turn) and every session revisits
-the others' places, which is what loop-closure mining and evaluation need (paper Sec. IV-B, V-E).
+the others' places, which is what loop-closure mining and evaluation need (paper Sec. IV-B, V-E). A U-turn
+is an arc towards the new lane that turns the heading by pi.
 
-Frames are taken at a fixed travel spacing along the driven path; times follow the platform's speed and are
-whole sensor periods (a saved frame is one of the sensor's 10 Hz scans). Poses: world <- sensor,
+Frames are taken at a fixed spacing of progress along the driven path: travel, or TURN_M_PER_RAD per
+radian of heading where that is more (U-turns, tight corners), so LiDAR odometry can follow the turn. Times
+follow the platform's speed over that progress and are whole sensor periods (a saved frame is one of the
+sensor's 10 Hz scans). Poses: world <- sensor,
 R = Rz(yaw) Ry(pitch) Rx(roll), x forward, y left, z up.
 """
 from __future__ import annotations
@@ -113,9 +116,33 @@ def smooth_noise(s: np.ndarray, std: float, wavelength_m: float, rng: np.random.
     return amp * np.sin(2 * np.pi * np.asarray(s)[:, None] / lam + phase).sum(1)
 
 
+# Progress per radian of heading in a U-turn: 10 degrees count as the default 2 m frame spacing (18 frames per
+# U-turn). Frames taken by travel alone flipped the heading between two scans, and KISS-ICP lost track at
+# every U-turn; measured on campus test session 1, it loses track with 15 degree steps and follows 10 (0.37 m
+# error after 700 m).
+TURN_M_PER_RAD = 2.0 / np.radians(10.0)
+
+
+def _turn(p0: np.ndarray, h0: float, p1: np.ndarray, step_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """A U-turn from (p0, heading h0) to p1, facing back: (K + 2, 2) positions and headings, ends included."""
+    fwd = np.array([np.cos(h0), np.sin(h0)])
+    d = p1 - p0
+    side = 1.0 if fwd[0] * d[1] - fwd[1] * d[0] >= 0 else -1.0  # turn towards the new lane
+    u = np.linspace(0.0, 1.0, int(np.ceil(np.pi / step_rad)) + 1)
+    bulge = max(np.linalg.norm(d) / 2, 1.0)
+    xy = p0 + d * ((1 - np.cos(np.pi * u)) / 2)[:, None] + fwd * (bulge * np.sin(np.pi * u))[:, None]
+    return xy, h0 + side * np.pi * u
+
+
+def _progress(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """(K - 1,) progress per step (m): travel, or TURN_M_PER_RAD per radian of heading where that is more."""
+    return np.maximum(np.linalg.norm(np.diff(xy, axis=0), axis=1), np.abs(np.diff(heading)) * TURN_M_PER_RAD)
+
+
 def driven_path(loop: Loop, plan: SessionPlan, rng: np.random.Generator,
-                step_m: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
-    """Dense (K, 2) positions and (K,) headings of a session's path, legs chained by U-turns."""
+                step_m: float = 0.2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dense (K, 2) positions, (K,) headings and (K,) progress (m) of a session's path, legs chained by
+    U-turns."""
     xy_parts, heading_parts = [], []
     s0, done = plan.start * loop.perimeter, 0.0
     for leg in plan.legs:
@@ -126,18 +153,26 @@ def driven_path(loop: Loop, plan: SessionPlan, rng: np.random.Generator,
         offset = leg.direction * (leg.offset_m + smooth_noise(along, plan.wander_m, 15.0, rng))
         angle = loop.heading(s)
         normal = np.stack([-np.sin(angle), np.cos(angle)], 1)
-        xy_parts.append(loop.point(s) + offset[:, None] * normal)
-        heading_parts.append(angle + (np.pi if leg.direction < 0 else 0.0))
+        xy = loop.point(s) + offset[:, None] * normal
+        heading = angle + (np.pi if leg.direction < 0 else 0.0)
+        if xy_parts:
+            txy, th = _turn(xy_parts[-1][-1], heading_parts[-1][-1], xy[0], np.radians(3.0))
+            heading = heading - 2 * np.pi * np.round((heading[0] - th[-1]) / (2 * np.pi))
+            xy_parts.append(txy[1:-1])
+            heading_parts.append(th[1:-1])
+        xy_parts.append(xy)
+        heading_parts.append(heading)
         s0 = s[-1]
-    return np.concatenate(xy_parts), np.unwrap(np.concatenate(heading_parts))
+    xy, heading = np.concatenate(xy_parts), np.concatenate(heading_parts)
+    return xy, heading, np.r_[0.0, np.cumsum(_progress(xy, heading))]
 
 
-def frames_along(xy: np.ndarray, heading: np.ndarray, spacing_m: float) -> tuple[np.ndarray, ...]:
-    """Positions (N, 2), headings (N,) and travelled distance (N,) every spacing_m along a dense path."""
-    travelled = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
-    s = np.arange(0.0, travelled[-1] + 1e-9, spacing_m)
-    pos = np.stack([np.interp(s, travelled, xy[:, 0]), np.interp(s, travelled, xy[:, 1])], 1)
-    return pos, np.interp(s, travelled, heading), s
+def frames_along(xy: np.ndarray, heading: np.ndarray, progress: np.ndarray, spacing_m: float
+                 ) -> tuple[np.ndarray, ...]:
+    """Positions (N, 2), headings (N,) and progress (N,) every spacing_m of progress along a dense path."""
+    s = np.arange(0.0, progress[-1] + 1e-9, spacing_m)
+    pos = np.stack([np.interp(s, progress, xy[:, 0]), np.interp(s, progress, xy[:, 1])], 1)
+    return pos, np.interp(s, progress, heading), s
 
 
 def frame_times(travelled: np.ndarray, motion: Motion, rate_hz: float, spacing_m: float,
