@@ -5,6 +5,7 @@
         for c in detector.add(points, stamp):        # pose=None: KISS-ICP odometry (or pass a (4, 4) pose)
             if c.verified:
                 graph.add_edge(c.query_id, c.match_id, c.pose)   # match <- query, from ICP
+    detector.track(points, stamp)                    # a scan between keyframes: KISS-ICP only
     detector.save('detector.pth')                    # database, memories, networks; LoopDetector.load(...)
     print(detector.latency(), detector.lag())
 
@@ -167,20 +168,32 @@ class LoopDetector:
         k = self.lc['kiss_icp']
         return KissOdometry(k['max_range_m'], k['voxel_m'], origin)
 
-    def _pose(self, points: np.ndarray, stamp: float, pose: np.ndarray | None) -> np.ndarray:
+    def _pose(self, points: np.ndarray, stamp: float, pose: np.ndarray | None, caller: str = 'add') -> np.ndarray:
         mode = self.lc['odometry']
+        if self.db.size and stamp < self.db.stamps[self.db.size - 1]:
+            raise ValueError(f'LoopDetector.{caller}: stamp {stamp} s precedes the previous scan\'s '
+                             f'{self.db.stamps[self.db.size - 1]} s')
         if pose is not None and mode != 'kiss_icp':
             return np.asarray(pose, dtype=np.float64)
         if pose is not None:
-            raise ValueError('LoopDetector.add: a pose was given but loop_closure.odometry is kiss_icp')
+            raise ValueError(f'LoopDetector.{caller}: a pose was given but loop_closure.odometry is kiss_icp')
         if mode == 'given':
-            raise ValueError('LoopDetector.add: no pose given and loop_closure.odometry is given')
+            raise ValueError(f'LoopDetector.{caller}: no pose given and loop_closure.odometry is given')
         if self._odometry is None:
             if not kiss_icp_available():
-                raise ValueError('LoopDetector.add: no pose given and kiss-icp is not installed '
+                raise ValueError(f'LoopDetector.{caller}: no pose given and kiss-icp is not installed '
                                  '(pip install kiss-icp, or pass each pose)')
             self._odometry = self._make_odometry(self.last_pose)
         return self._odometry.update(points, stamp)
+
+    def track(self, points: np.ndarray, stamp: float) -> np.ndarray:
+        """An odometry-only scan ((M, >=3) sensor-frame points, stamp s) -> its (4, 4) world <- sensor pose.
+
+        KISS-ICP registers it; nothing is queried, stored or learnt. A front end that keeps one keyframe in
+        several scans passes the others here: scan matching needs the overlap of neighbouring scans, and on
+        keyframes 2 m apart it slips by one spacing along periodic facades. Not timed in latency()."""
+        self.last_pose = self._pose(points, stamp, None, caller='track')
+        return self.last_pose
 
     def new_session(self) -> None:
         """Start another mapping session (another sequence): an empty database, odometry from a new origin;
@@ -201,9 +214,6 @@ class LoopDetector:
         """Add one scan ((M, >=3) sensor-frame points, stamp s, optional (4, 4) world <- sensor pose) and return
         its closures with earlier scans, nearest first: the accepted top-k candidates, each marked verified
         or not."""
-        if self.db.size and stamp < self.db.stamps[self.db.size - 1]:
-            raise ValueError(f'LoopDetector.add: stamp {stamp} s precedes the previous scan\'s '
-                             f'{self.db.stamps[self.db.size - 1]} s')
         t = {}
         t0 = time.perf_counter()
         pose = self.last_pose = self._pose(points, stamp, pose)

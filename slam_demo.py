@@ -2,7 +2,9 @@
 
 For each environment (default: every shifted one, i.e. not the pre-training environment, with single-scan BEV
 images), with KISS-ICP odometry on the raw scans (`pip install kiss-icp`; without it the ground-truth poses
-stand in, and a line says so) and no ground truth in the loop:
+stand in, and a line says so) and no ground truth in the loop. The world saves a scan every 2 m; the
+odometry also sees --odometry-substeps - 1 scans cast in between (datasets.synthetic.odometry_scans), as a
+front end sees every scan of its sensor, while only the saved scans are keyframes of the detector:
   * OCLPlace online: the environment's training sequence streams first as an earlier session (learning only,
     not scored), then each test sequence as a session of its own, learning online (loop_closure.learning=sync
     here, so the numbers are reproducible; a SLAM system runs it in the background, see the lag below);
@@ -31,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 import metrics
-from datasets.protocol import open_sequences
+from datasets.protocol import open_sequences, synthetic_source
+from datasets.synthetic import odometry_scans
 from loop_closure import STAGES, LoopDetector
 from slam.icp import downsample, icp, yaw_pose
 from slam.odometry import kiss_icp_available
@@ -51,6 +54,9 @@ def parse_args(argv=None):
     p.add_argument('--checkpoint', default='', help='offline model (default: train_offline.py into --out once)')
     p.add_argument('--envs', nargs='*', default=None, help='environments (default: every shifted one)')
     p.add_argument('--out', default='runs/slam_demo', help='folder for results.json and trajectories.png')
+    p.add_argument('--odometry-substeps', type=int, default=4, metavar='K',
+                   help='KISS-ICP sees K scans per saved 2 m frame: K - 1 cast in between (default 4: 0.5 m '
+                        'apart; 1: the saved frames only)')
     return p.parse_intermixed_args(argv)
 
 
@@ -65,11 +71,14 @@ def offline_model(files: list[str], overrides: list[str], out: Path) -> Path:
     return run / 'model.pth'
 
 
-def stream(detector: LoopDetector, seq, poses: np.ndarray | None) -> np.ndarray:
+def stream(detector: LoopDetector, seq, poses: np.ndarray | None, between=None) -> np.ndarray:
     """Every scan of seq through the detector (poses None: its odometry); returns (N,) the database frame each
-    scan was closed with (nearest verified closure, -1: none)."""
+    scan was closed with (nearest verified closure, -1: none). between(i) -> [(points, stamp)]: the sensor's
+    scans between saved scans i - 1 and i, which only the odometry sees (detector.track)."""
     match = np.full(len(seq), -1, dtype=np.int64)
     for i in range(len(seq)):
+        for points, stamp in (between(i) if between is not None else ()):
+            detector.track(points, stamp)
         closures = detector.add(seq.points(i), float(seq.times[i]), None if poses is None else poses[i])
         verified = [c for c in closures if c.verified]
         if verified:
@@ -209,9 +218,18 @@ def main(argv=None) -> None:
     ckpt = Path(args.checkpoint) if args.checkpoint else offline_model(files, overrides, out)
     block = cfg['synthetic']
     envs = args.envs or [e for e in block['order'][1:] if block['environments'][e]['aggregate'] == 1]
+    if args.odometry_substeps < 1:
+        raise SystemExit(f'error: --odometry-substeps must be >= 1, got {args.odometry_substeps}')
     kiss = kiss_icp_available()
-    print('odometry: KISS-ICP on the raw scans' if kiss else
+    print(f'odometry: KISS-ICP on the raw scans, {args.odometry_substeps} per saved frame' if kiss else
           'odometry: kiss-icp is not installed (pip install kiss-icp): the ground-truth poses stand in for it')
+    world = synthetic_source(cfg)['world']
+
+    def between(env: str, seq):
+        """The odometry's scans between saved frames of seq (session = its sequence number), or None."""
+        if not kiss or args.odometry_substeps == 1:
+            return None
+        return lambda i: odometry_scans(env, world, int(seq.seq), i, args.odometry_substeps)
     try:
         import models.scan_context as sc
     except ImportError:
@@ -234,14 +252,14 @@ def main(argv=None) -> None:
         train, tests, _ = open_sequences(cfg, [env])[env]
         online = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=sync')
         frozen = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=frozen')
-        stream(online, train, None if kiss else train.poses)  # an earlier session: learning only
+        stream(online, train, None if kiss else train.poses, between(env, train))  # earlier session: learning only
         per = {k: [] for k in rows}
         for s, seq in enumerate(tests):
             print(f'{env}: {seq.name} ({len(seq)} scans)', flush=True)
             online.new_session()
             frozen.new_session()
             gt = seq.poses[:, :3, 3]
-            match = stream(online, seq, None if kiss else seq.poses)
+            match = stream(online, seq, None if kiss else seq.poses, between(env, seq))
             odom = online.db.poses[:len(seq)].copy()  # the detector's odometry, reused by the other rows
             drift[f'{env}/{seq.name}'] = error = odometry_error(odom, seq.poses)
             print(f'{seq.name}: odometry error {error["max_m"]:.1f} m at most', flush=True)
@@ -285,6 +303,7 @@ def main(argv=None) -> None:
     plot(out / 'trajectories.png', panels)
     atomic_write_json(out / 'results.json', {
         'checkpoint': str(ckpt), 'envs': envs, 'odometry': 'kiss_icp' if kiss else 'ground truth',
+        'odometry_substeps': args.odometry_substeps,
         'scores': rows, 'latency_ms': {s: {'p50': float(np.percentile(v, 50)), 'p95': float(np.percentile(v, 95))}
                                        for s, v in per_stage.items()},
         'lag': lag, 'odometry_error_m': drift, 'time_s': time.time() - t_start})

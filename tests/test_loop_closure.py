@@ -243,3 +243,33 @@ def test_save_and_load_keep_kiss_icp_map_motion_and_threshold(ckpt, tmp_path):
     assert np.allclose(resumed.db.poses[:10], whole.db.poses[:10], atol=1e-6)
     state = resumed._odometry.state_dict()
     assert len(state['map']) > 0 and state['deviations'].shape == (10, 4, 4)
+
+
+class _StepOdometry:
+    """A stand-in for KissOdometry: each update moves the sensor 0.5 m along x."""
+
+    def __init__(self):
+        self.updates = 0
+
+    def update(self, points, stamp):
+        self.updates += 1
+        pose = np.eye(4)
+        pose[0, 3] = 0.5 * self.updates
+        return pose
+
+
+def test_track_moves_the_odometry_and_stores_nothing(ckpt, scans):
+    points = scans[0]
+    det = LoopDetector.from_checkpoint(ckpt, 'loop_closure.learning=frozen')  # odometry=auto: KISS-ICP's slot
+    det._odometry = odo = _StepOdometry()
+    det.add(points[0], 0.0)
+    for k in range(3):  # three scans between the two keyframes: the odometry's only
+        assert det.track(points[0], 0.1 + 0.1 * k)[0, 3] == 0.5 * (k + 2)
+    det.add(points[1], 0.4)
+    assert det.db.size == 2 and odo.updates == 5 and len(det.timings) == 2
+    np.testing.assert_allclose(det.db.poses[:2, 0, 3], [0.5, 2.5])  # the keyframe after the tracked scans
+    with pytest.raises(ValueError, match='LoopDetector.track: stamp 0.2 s precedes'):
+        det.track(points[0], 0.2)
+    given = detector(ckpt, 'loop_closure.learning=frozen')
+    with pytest.raises(ValueError, match='LoopDetector.track: no pose given and loop_closure.odometry is given'):
+        given.track(points[0], 0.0)

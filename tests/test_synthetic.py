@@ -247,15 +247,16 @@ def _scan_stats(points: np.ndarray) -> np.ndarray:
 
 
 def test_roads_sensor_and_scene_resemble_real_kitti_scans():
-    """Ten native-resolution roads scans spread over the train session against the six real KITTI scans:
-    each statistic's mean within 15 % of the real scans' mean."""
+    """Twenty native-resolution roads scans spread over the train session against the six real KITTI scans:
+    each statistic's mean within 15 % of the real scans' mean. (Ten were too few: on world v5 their mean of
+    non-zero BEV pixels is 1.155 times the real one, with one frame at 1.46; twenty and thirty give 1.11.)"""
     files = _real_scans()
     if len(files) < 6:
         pytest.skip('the six real KITTI scans of ../shared/data are not beside the checkout')
     real = np.array([_scan_stats(np.fromfile(f, '<f4').reshape(-1, 4)) for f in files])
     assert real[:, 0].min() > 120000 and 0.45 < real[:, 1].min() < real[:, 1].max() < 0.61  # the READMEs'
     poses, _ = session_trajectory('roads', {'seed': 0}, 0)
-    frames = np.linspace(0, len(poses) - 1, 10).astype(int)
+    frames = np.linspace(0, len(poses) - 1, 20).astype(int)
     synthetic = np.array([_scan_stats(sensor_scan('roads', {'seed': 0}, frame=int(f))[0]) for f in frames])
     ratio = synthetic.mean(0) / real.mean(0)
     off = {name: round(float(q), 3) for name, q in zip(REALISM_STATS, ratio) if abs(q - 1) > 0.15}
@@ -293,3 +294,29 @@ def test_u_turns_are_arcs_that_odometry_can_follow():
     assert heading[-1] - heading[0] == pytest.approx(np.pi, abs=0.1)  # back along the loop, facing back
     radius = np.linalg.norm(pos, axis=1)
     assert radius[0] == pytest.approx(101.5, abs=0.01) and radius[-1] == pytest.approx(98.5, abs=0.01)
+
+
+def test_odometry_scans_lie_between_two_saved_frames():
+    from datasets.synthetic import odometry_scans
+    poses, times = session_trajectory('roads', TINY, 0)
+    assert odometry_scans('roads', TINY, 0, 0, 4) == [] and odometry_scans('roads', TINY, 0, 3, 1) == []
+    between = odometry_scans('roads', TINY, 0, 3, 4)
+    assert len(between) == 3
+    stamps = [t for _, t in between]
+    assert times[2] < stamps[0] < stamps[1] < stamps[2] < times[3]
+    np.testing.assert_allclose(np.diff([times[2], *stamps, times[3]]), (times[3] - times[2]) / 4, rtol=1e-9)
+    assert all(p.dtype == np.float32 and p.shape[1] == 4 and len(p) > 100 for p, _ in between)
+    # the middle scan was cast from halfway between the two frames: placed there, it lies on their geometry
+    mid = poses[2].copy()
+    mid[:3, 3] = poses[2:4, :3, 3].mean(0)
+    world_pts = lambda pts, pose: pts[:, :3] @ pose[:3, :3].T + pose[:3, 3]  # noqa: E731
+    tree = cKDTree(np.concatenate([world_pts(sensor_scan('roads', TINY, 0, f, azimuth_scale=0.2)[0], poses[f])
+                                   for f in (2, 3)]))
+    off = mid.copy()
+    off[:3, 3] += mid[:3, :3] @ np.array([0.0, 1.5, 0.0])  # 1.5 m to the side
+    near, wrong = (np.median(tree.query(world_pts(between[1][0], p))[0]) for p in (mid, off))
+    assert near < 0.5 * wrong, (near, wrong)
+    again = odometry_scans('roads', TINY, 0, 3, 4)
+    assert all(np.array_equal(a, b) for (a, _), (b, _) in zip(between, again))  # seeded per frame and substep
+    with pytest.raises(ValueError, match='substeps must be >= 1'):
+        odometry_scans('roads', TINY, 0, 3, 0)

@@ -9,6 +9,7 @@ DEFAULT_SETTINGS  every generation setting with its default (units and ranges in
 generate_world  writes <out_dir>/<env>/ in the KITTI odometry layout, skipping environments already
                 generated with the same settings
 sensor_scan    one scan of an environment (native resolution by default), for sensor calibration
+odometry_scans  the scans between two saved frames, for LiDAR odometry (never written)
 build_scene, session_trajectory  a session's geometry and poses without writing anything
 
 Modules: sensors (beam patterns, measurement noise), scene (primitives, ground), raycast (vectorised
@@ -16,7 +17,7 @@ casting), route (loops, sessions, poses, times), layout (terrain, placement), ob
 cars, ...), environments (the six recipes), world (generation on disk).
 """
 from datasets.synthetic.world import (DEFAULT_SETTINGS, ENVIRONMENTS, build_scene, generate_world,
-                                      sensor_scan, session_trajectory, validate_settings)
+                                      odometry_scans, sensor_scan, session_trajectory, validate_settings)
 
-__all__ = ['DEFAULT_SETTINGS', 'ENVIRONMENTS', 'build_scene', 'generate_world', 'sensor_scan',
+__all__ = ['DEFAULT_SETTINGS', 'ENVIRONMENTS', 'build_scene', 'generate_world', 'odometry_scans', 'sensor_scan',
            'session_trajectory', 'validate_settings']

@@ -84,7 +84,7 @@ def settings_hash(settings: dict, env: str) -> str:
 
 def _rng(settings: dict, env: str, *stream: int) -> np.random.Generator:
     """The generator of one named stream: 0 layout, 1 session changes, 2 trajectory, 3 scan (+ frame),
-    4 the session's movers."""
+    4 the session's movers, 5 odometry scans between frames (+ frame, substep)."""
     return np.random.default_rng([settings['seed'], zlib.crc32(env.encode()), *stream])
 
 
@@ -173,6 +173,36 @@ def sensor_scan(env: str, settings: dict, session: int = 0, frame: int = 0, pose
     pose = world.poses[frame] if pose is None else np.asarray(pose, np.float64)
     rng = rng if rng is not None else _rng(settings, env, 3, session, frame)
     return _scan(ENV_SPECS[env], world, pose, float(world.times[frame]), settings, azimuth_scale, rng), pose
+
+
+def odometry_scans(env: str, settings: dict, session: int, frame: int, substeps: int
+                   ) -> list[tuple[np.ndarray, float]]:
+    """The substeps - 1 scans a sensor takes between saved frames frame - 1 and frame, for LiDAR odometry
+    (slam_demo.py): [((M, 4) float32 sensor-frame points, time s)], oldest first; none for frame 0.
+
+    Saved frames are frame_spacing_m apart (2 m: 13-20 scans of a 10 Hz sensor skipped), and scan matching
+    slips by one spacing on periodic facades or loses a turn; the scans in between restore the overlap.
+    Poses are interpolated between the two frames (position linearly, rotation along the geodesic), times
+    linearly, so movers stand where they stood then. Nothing is written; rng stream 5 (+ frame, substep).
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+    if substeps < 1:
+        raise ValueError(f'odometry_scans: substeps must be >= 1, got {substeps}')
+    if frame <= 0 or substeps == 1:
+        return []
+    settings = validate_settings(settings)
+    world = _session_world(env, json.dumps(settings, sort_keys=True), session)
+    a, b = world.poses[frame - 1], world.poses[frame]
+    turn = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]])))
+    out = []
+    for j in range(1, substeps):
+        f = j / substeps
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = turn(f).as_matrix(), (1 - f) * a[:3, 3] + f * b[:3, 3]
+        time_s = float((1 - f) * world.times[frame - 1] + f * world.times[frame])
+        out.append((_scan(ENV_SPECS[env], world, pose, time_s, settings, settings['azimuth_scale'],
+                          _rng(settings, env, 5, session, frame, j)), time_s))
+    return out
 
 
 def _render_sequence(env: str, settings: dict, session: int, root: str) -> tuple[str, int, int]:
