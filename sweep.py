@@ -13,6 +13,7 @@ incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI)
 from __future__ import annotations
 
 import argparse
+import functools
 import glob
 import json
 import os
@@ -52,6 +53,11 @@ class Job:
         # num_threads comes before the user's overrides so that --set num_threads=... wins.
         return [sys.executable, str(REPO / 'run_ocl.py'), '--resume', *self.configs, f'seed={self.seed}',
                 f'run_dir={self.run_dir}', 'progress=false', f'num_threads={threads}', *self.sets]
+
+    @functools.cached_property
+    def method(self) -> str:
+        """The method.name this run resolves to."""
+        return load_config(self.configs, [f'seed={self.seed}', *self.sets])['method']['name']
 
     def identity(self) -> dict:
         """What makes this run this run; stored as sweep.json and compared when a finished run is skipped."""
@@ -110,15 +116,18 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
     On one machine the caches are locked (utils.locks), so this only saves workers from waiting on a lock;
     on SLURM, runs on different nodes may share a network file system that ignores the locks.
 
-    Wave 1: the first job alone (it generates the synthetic world and the BEV caches, shared by every run, and
-    the offline model, shared by every seed: pretrain.seed). Wave 2: the first seed of every other cell (each
-    builds what only its cell uses, such as Scan Context's descriptors). Wave 3:
-    the other seeds. Assumes the cells share data and offline settings, as the table configs do.
+    Wave 1: one job alone (it generates the synthetic world and the BEV caches, shared by every run, and the
+    offline model, shared by every seed: pretrain.seed). It is a source-only run where the sweep has one: that
+    builds the same and then only evaluates, so the other cores wait minutes, not a whole online run (on
+    2 cores the first A-GEM run kept one idle for 20 min). Wave 2: the first seed of every other cell (each
+    builds what only its cell uses, such as Scan Context's descriptors). Wave 3: the other seeds. Assumes
+    the cells share data and offline settings, as the table configs do.
     """
     cells = list(dict.fromkeys(j.run_dir.parent for j in jobs))
     firsts = [next(j for j in jobs if j.run_dir.parent == cell) for cell in cells]
+    lead = next((j for j in firsts if j.method == 'source_only'), firsts[0]) if firsts else None
     rest = [j for j in jobs if j not in firsts]
-    return [w for w in (firsts[:1], firsts[1:], rest) if w]
+    return [w for w in ([lead] if lead else [], [j for j in firsts if j is not lead], rest) if w]
 
 
 def run_local(jobs: list[Job], workers: int) -> list[Job]:

@@ -59,6 +59,14 @@ def test_waves_keep_shared_caches_single_writer():
     assert names == [['a_none/s0'], ['d_all/s0'], ['a_none/s1', 'a_none/s2', 'd_all/s1', 'd_all/s2']]
 
 
+def test_a_source_only_run_leads_the_first_wave():
+    cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('er_m500', 'source_only', 'scan_context')]
+    jobs = sweep.plan(cells, 2, Path('runs/t'), [], [])
+    names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
+    assert names == [['source_only/s0'], ['er_m500/s0', 'scan_context/s0'],
+                     ['er_m500/s1', 'source_only/s1', 'scan_context/s1']]
+
+
 def test_command_applies_preset_then_cell_then_overrides(tmp_path):
     preset = REPO / 'configs' / 'cpu.yaml'
     job = sweep.plan([REPO / CELLS[0]], 1, tmp_path, [str(preset)], ['ocl.lr=2e-4'])[0]
