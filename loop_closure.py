@@ -136,6 +136,7 @@ class LoopDetector:
         self.timings: list[dict] = []  # per scan: stage -> wall seconds
         self._lock = threading.Lock()  # query network and database descriptors change together (publish)
         self._odometry = None
+        self._stamp = None  # of the last scan, added or tracked, of this session (after a load: the database's)
         if self.lc['odometry'] == 'kiss_icp':
             self._odometry = self._make_odometry(np.eye(4))
         self.last_pose = np.eye(4)
@@ -170,9 +171,11 @@ class LoopDetector:
 
     def _pose(self, points: np.ndarray, stamp: float, pose: np.ndarray | None, caller: str = 'add') -> np.ndarray:
         mode = self.lc['odometry']
-        if self.db.size and stamp < self.db.stamps[self.db.size - 1]:
-            raise ValueError(f'LoopDetector.{caller}: stamp {stamp} s precedes the previous scan\'s '
-                             f'{self.db.stamps[self.db.size - 1]} s')
+        previous = self._stamp if self._stamp is not None else (
+            self.db.stamps[self.db.size - 1] if self.db.size else None)
+        if previous is not None and stamp < previous:
+            raise ValueError(f'LoopDetector.{caller}: stamp {stamp} s precedes the previous scan\'s {previous} s')
+        self._stamp = float(stamp)
         if pose is not None and mode != 'kiss_icp':
             return np.asarray(pose, dtype=np.float64)
         if pose is not None:
@@ -203,7 +206,7 @@ class LoopDetector:
         with self._lock:
             self.first_id += self.db.size
             self.db = Database(self.db.desc.shape[1], self.db.images.shape[1])
-        self.closures, self.last_pose = [], np.eye(4)
+        self.closures, self.last_pose, self._stamp = [], np.eye(4), None
         self._odometry = self._make_odometry(self.last_pose) if self.lc['odometry'] == 'kiss_icp' else None
         self.session += 1
         if self.method is not None:

@@ -270,6 +270,9 @@ def test_track_moves_the_odometry_and_stores_nothing(ckpt, scans):
     np.testing.assert_allclose(det.db.poses[:2, 0, 3], [0.5, 2.5])  # the keyframe after the tracked scans
     with pytest.raises(ValueError, match='LoopDetector.track: stamp 0.2 s precedes'):
         det.track(points[0], 0.2)
+    det.track(points[0], 0.6)
+    with pytest.raises(ValueError, match='LoopDetector.add: stamp 0.5 s precedes the previous scan.s 0.6 s'):
+        det.add(points[1], 0.5)  # after a tracked scan, not only after the last keyframe
     given = detector(ckpt, 'loop_closure.learning=frozen')
     with pytest.raises(ValueError, match='LoopDetector.track: no pose given and loop_closure.odometry is given'):
         given.track(points[0], 0.0)
