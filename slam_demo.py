@@ -39,8 +39,8 @@ from loop_closure import STAGES, LoopDetector
 from slam.icp import downsample, icp, yaw_pose
 from slam.odometry import kiss_icp_available
 from utils.config import load_config, split_args
-from utils.io import atomic_write_json
-from utils.runtime import script_main, set_threads
+from utils.io import atomic_write_json, git_revision
+from utils.runtime import machine, script_main, set_threads
 
 PRESET = 'configs/cpu.yaml'
 MAP_TRAVEL_M = 40.0  # MapClosures: a new local map this far from the last one's origin (the BEV's half width)
@@ -306,7 +306,8 @@ def main(argv=None) -> None:
         'odometry_substeps': args.odometry_substeps,
         'scores': rows, 'latency_ms': {s: {'p50': float(np.percentile(v, 50)), 'p95': float(np.percentile(v, 95))}
                                        for s, v in per_stage.items()},
-        'lag': lag, 'odometry_error_m': drift, 'time_s': time.time() - t_start})
+        'lag': lag, 'odometry_error_m': drift, 'time_s': time.time() - t_start, 'git': git_revision(),
+        'machine': machine()})
     print(f'\nwrote {out / "results.json"} and {out / "trajectories.png"} ({(time.time() - t_start) / 60:.1f} min)')
 
 
