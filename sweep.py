@@ -24,6 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from methods import REFERENCE_ROWS, get_method
 from utils.config import ConfigError, load_config
 from utils.locks import folder_holder
 
@@ -58,6 +59,11 @@ class Job:
     def method(self) -> str:
         """The method.name this run resolves to."""
         return load_config(self.configs, [f'seed={self.seed}', *self.sets])['method']['name']
+
+    @property
+    def cost(self) -> float:
+        """Relative wall time (Method.relative_cost; a training-free reference row evaluates once)."""
+        return 0.1 if self.method in REFERENCE_ROWS else get_method(self.method).relative_cost
 
     def identity(self) -> dict:
         """What makes this run this run; stored as sweep.json and compared when a finished run is skipped."""
@@ -120,14 +126,17 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
     offline model, shared by every seed: pretrain.seed). It is a source-only run where the sweep has one: that
     builds the same and then only evaluates, so the other cores wait minutes, not a whole online run (on
     2 cores the first A-GEM run kept one idle for 20 min). Wave 2: the first seed of every other cell (each
-    builds what only its cell uses, such as Scan Context's descriptors). Wave 3: the other seeds. Assumes
-    the cells share data and offline settings, as the table configs do.
+    builds what only its cell uses, such as Scan Context's descriptors). Wave 3: the other seeds. Within a
+    wave the runs start longest first (Method.relative_cost: A-GEM and joint before the others, reference
+    rows last). Assumes the cells share data and offline settings, as the table configs do.
     """
     cells = list(dict.fromkeys(j.run_dir.parent for j in jobs))
     firsts = [next(j for j in jobs if j.run_dir.parent == cell) for cell in cells]
     lead = next((j for j in firsts if j.method == 'source_only'), firsts[0]) if firsts else None
     rest = [j for j in jobs if j not in firsts]
-    return [w for w in ([lead] if lead else [], [j for j in firsts if j is not lead], rest) if w]
+    # longest first within a wave, so that the wave does not end on one long run beside idle workers
+    by_cost = lambda wave: sorted(wave, key=lambda j: -j.cost)  # noqa: E731 (stable: config order otherwise)
+    return [w for w in ([lead] if lead else [], by_cost([j for j in firsts if j is not lead]), by_cost(rest)) if w]
 
 
 def run_local(jobs: list[Job], workers: int) -> list[Job]:

@@ -40,6 +40,7 @@ COUNTERS = ('frames', 'pairs_formed', 'stm_written', 'stm_replaced', 'stm_droppe
 class Method:
     name = 'base'
     trains = True  # source_only sets False: no optimiser steps, no memory
+    relative_cost = 1.0  # a run's wall time against fine-tuning's (quick preset): sweep.py starts long runs first
 
     def __init__(self, model: torch.nn.Module, cfg: dict, image_shape: tuple[int, int], device: torch.device,
                  rng: np.random.Generator):

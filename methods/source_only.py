@@ -6,3 +6,4 @@ from methods.base import Method
 class SourceOnly(Method):
     name = 'source_only'
     trains = False
+    relative_cost = 0.1  # six evaluations

@@ -67,6 +67,14 @@ def test_a_source_only_run_leads_the_first_wave():
                      ['er_m500/s1', 'source_only/s1', 'scan_context/s1']]
 
 
+def test_long_runs_start_first_within_a_wave():
+    cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('er_m500', 'scan_context', 'agem_m500', 'joint')]
+    jobs = sweep.plan(cells, 2, Path('runs/t'), [], [])
+    names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
+    assert names == [['er_m500/s0'], ['agem_m500/s0', 'joint/s0', 'scan_context/s0'],
+                     ['agem_m500/s1', 'joint/s1', 'er_m500/s1', 'scan_context/s1']]
+
+
 def test_command_applies_preset_then_cell_then_overrides(tmp_path):
     preset = REPO / 'configs' / 'cpu.yaml'
     job = sweep.plan([REPO / CELLS[0]], 1, tmp_path, [str(preset)], ['ocl.lr=2e-4'])[0]
