@@ -139,6 +139,11 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
     return [w for w in ([lead] if lead else [], by_cost([j for j in firsts if j is not lead]), by_cost(rest)) if w]
 
 
+def local_threads(workers: int) -> int:
+    """Torch threads of every local run: the cores shared by `workers` concurrent runs."""
+    return max(1, (os.cpu_count() or 1) // workers)
+
+
 def run_local(jobs: list[Job], workers: int) -> list[Job]:
     """Run the jobs wave by wave, `workers` at a time; return the failed jobs.
 
@@ -147,7 +152,7 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
     gave in the full sweep. The first wave's one run leaves the other cores idle; its offline pre-training
     has its own thread count (pretrain.num_threads)."""
     failed = []
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = local_threads(workers)
     for wave in waves(jobs):
         with ThreadPoolExecutor(max_workers=workers) as pool:
             codes = list(pool.map(lambda j: launch(j, threads), wave))
@@ -283,8 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     todo = [j for j in jobs if not j.done]
     print(f'sweep {root}: {len(jobs)} runs, {len(finished)} finished (skipped), {len(todo)} to run')
     if args.dry_run or not todo:
+        threads = args.slurm_cpus if args.slurm else local_threads(workers)  # what the runs would get
         for k, wave in enumerate(waves(todo), 1):
-            threads = max(1, (os.cpu_count() or 1) // min(workers, len(wave)))
             print(f'wave {k}:\n' + '\n'.join('  ' + ' '.join(job.command(threads)[1:]) for job in wave))
         return 0
     failed = run_slurm(todo, root / '_slurm', args) if args.slurm else run_local(todo, workers)

@@ -53,6 +53,18 @@ def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch):
     assert [job.run_dir for job, _ in fake_launch[4:]] == [crashed]
 
 
+def test_dry_run_shows_the_thread_count_the_runs_get(tmp_path, fake_launch, capsys, monkeypatch):
+    """Wave 1 holds one run, yet it gets cores // workers threads like every other (the count changes the
+    numbers); the dry run once printed cores // 1 for it."""
+    monkeypatch.setattr(sweep.os, 'cpu_count', lambda: 4)
+    args = [*CELLS, '--seeds', '2', '--workers', '2', '--root', str(tmp_path)]
+    assert sweep.main(args + ['--dry-run']) == 0
+    shown = [line.split('num_threads=')[1] for line in capsys.readouterr().out.splitlines() if 'run_ocl.py' in line]
+    assert len(shown) == 4 and set(shown) == {'2'}
+    assert sweep.main(args) == 0
+    assert {threads for _, threads in fake_launch} == {2}
+
+
 def test_waves_keep_shared_caches_single_writer():
     jobs = sweep.plan([Path(c) for c in CELLS], 3, Path('runs/t'), [], [])
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
