@@ -117,7 +117,7 @@ def launch(job: Job, threads: int) -> int:
 
 
 def waves(jobs: list[Job]) -> list[list[Job]]:
-    """Split the jobs so that no two concurrent runs build the same cache entry.
+    """Split the jobs (the runs still to do) so that no two concurrent runs build the same cache entry.
 
     On one machine the caches are locked (utils.locks), so this only saves workers from waiting on a lock;
     on SLURM, runs on different nodes may share a network file system that ignores the locks.
@@ -126,13 +126,19 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
     offline model, shared by every seed: pretrain.seed). It is a source-only run where the sweep has one: that
     builds the same and then only evaluates, so the other cores wait minutes, not a whole online run (on
     2 cores the first A-GEM run kept one idle for 20 min). Wave 2: the first seed of every other cell (each
-    builds what only its cell uses, such as Scan Context's descriptors). Wave 3: the other seeds. Within a
-    wave the runs start longest first (Method.relative_cost: A-GEM and joint before the others, reference
-    rows last). Assumes the cells share data and offline settings, as the table configs do.
+    builds what only its cell uses, such as Scan Context's descriptors). Wave 3: the other seeds. A finished
+    run (`done`) has built what its run needs: once the sweep folder holds one, no run leads alone, and a cell
+    with one needs no first seed of its own (a relaunch with more seeds runs all at once). Within a wave the
+    runs start longest first (Method.relative_cost: A-GEM and joint before the others, reference rows last).
+    Assumes the cells share data and offline settings, as the table configs do.
     """
     cells = list(dict.fromkeys(j.run_dir.parent for j in jobs))
-    firsts = [next(j for j in jobs if j.run_dir.parent == cell) for cell in cells]
-    lead = next((j for j in firsts if j.method == 'source_only'), firsts[0]) if firsts else None
+    built = {cell for cell in cells if any(cell.glob('*/done'))}
+    shared_built = any(any(sweep_dir.glob('*/*/done')) for sweep_dir in {cell.parent for cell in cells})
+    firsts = [next(j for j in jobs if j.run_dir.parent == cell) for cell in cells if cell not in built]
+    lead = None
+    if firsts and not shared_built:
+        lead = next((j for j in firsts if j.method == 'source_only'), firsts[0])
     rest = [j for j in jobs if j not in firsts]
     # longest first within a wave, so that the wave does not end on one long run beside idle workers
     by_cost = lambda wave: sorted(wave, key=lambda j: -j.cost)  # noqa: E731 (stable: config order otherwise)

@@ -65,26 +65,43 @@ def test_dry_run_shows_the_thread_count_the_runs_get(tmp_path, fake_launch, caps
     assert {threads for _, threads in fake_launch} == {2}
 
 
-def test_waves_keep_shared_caches_single_writer():
-    jobs = sweep.plan([Path(c) for c in CELLS], 3, Path('runs/t'), [], [])
+def test_waves_keep_shared_caches_single_writer(tmp_path):
+    jobs = sweep.plan([Path(c) for c in CELLS], 3, tmp_path, [], [])
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
     assert names == [['a_none/s0'], ['d_all/s0'], ['a_none/s1', 'a_none/s2', 'd_all/s1', 'd_all/s2']]
 
 
-def test_a_source_only_run_leads_the_first_wave():
+def test_a_source_only_run_leads_the_first_wave(tmp_path):
     cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('er_m500', 'source_only', 'scan_context')]
-    jobs = sweep.plan(cells, 2, Path('runs/t'), [], [])
+    jobs = sweep.plan(cells, 2, tmp_path, [], [])
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
     assert names == [['source_only/s0'], ['er_m500/s0', 'scan_context/s0'],
                      ['er_m500/s1', 'source_only/s1', 'scan_context/s1']]
 
 
-def test_long_runs_start_first_within_a_wave():
+def test_long_runs_start_first_within_a_wave(tmp_path):
     cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('er_m500', 'scan_context', 'agem_m500', 'joint')]
-    jobs = sweep.plan(cells, 2, Path('runs/t'), [], [])
+    jobs = sweep.plan(cells, 2, tmp_path, [], [])
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
     assert names == [['er_m500/s0'], ['agem_m500/s0', 'joint/s0', 'scan_context/s0'],
                      ['agem_m500/s1', 'joint/s1', 'er_m500/s1', 'scan_context/s1']]
+
+
+def test_finished_runs_have_built_their_caches_so_a_relaunch_needs_no_lone_wave(tmp_path):
+    cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('er_m500', 'oclplace_m500', 'source_only')]
+    for cell, seed in (('er_m500', 0), ('oclplace_m500', 0), ('oclplace_m500', 1)):  # a 3-seed sweep, part done
+        (tmp_path / cell / f's{seed}').mkdir(parents=True)
+        (tmp_path / cell / f's{seed}' / 'done').write_text('ok\n')
+    (tmp_path / 'source_only' / 's0').mkdir(parents=True)  # started, never finished: builds nothing
+    todo = [j for j in sweep.plan(cells, 4, tmp_path, [], []) if not j.done]
+    names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(todo)]
+    # source_only has no finished run, so its first seed still goes before its others; nothing runs alone
+    assert names == [['source_only/s0'], ['er_m500/s1', 'er_m500/s2', 'er_m500/s3', 'oclplace_m500/s2',
+                                          'oclplace_m500/s3', 'source_only/s1', 'source_only/s2', 'source_only/s3']]
+    # with the source-only row finished too, more seeds of every cell start at once
+    (tmp_path / 'source_only' / 's0' / 'done').write_text('ok\n')
+    todo = [j for j in sweep.plan(cells, 4, tmp_path, [], []) if not j.done]
+    assert [len(w) for w in sweep.waves(todo)] == [len(todo)]
 
 
 def test_command_applies_preset_then_cell_then_overrides(tmp_path):
