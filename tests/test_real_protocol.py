@@ -287,7 +287,8 @@ def test_prepare_stats_count_the_revisits_the_evaluation_scores(data_root, cache
         n_tests = len(SEQUENCES[env]) - 1
         assert s['revisit_queries'] == REVISITS.get(env, SCANS_PER_LAP) * n_tests, env
         assert s['train_frames'] == N_SCANS and s['stream_pairs'] <= N_SCANS - 1
-        assert f'| {env} | {N_SCANS} |' in res.stdout
+        row = next(line for line in res.stdout.splitlines() if line.startswith(f'| {env} | {N_SCANS} |'))
+        assert row.endswith(f"| {s['min_support']} | {s['support_below_3']} |"), row
 
 
 def test_run_ocl_fills_the_six_by_six_matrix(data_root, cache, tmp_path):
