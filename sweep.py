@@ -62,8 +62,9 @@ class Job:
 
     @property
     def cost(self) -> float:
-        """Relative wall time (Method.relative_cost; a training-free reference row evaluates once)."""
-        return 0.1 if self.method in REFERENCE_ROWS else get_method(self.method).relative_cost
+        """Relative wall time (Method.relative_cost; a training-free reference row only evaluates, as source-only)."""
+        return get_method('source_only').relative_cost if self.method in REFERENCE_ROWS \
+            else get_method(self.method).relative_cost
 
     def identity(self) -> dict:
         """What makes this run this run; stored as sweep.json and compared when a finished run is skipped."""

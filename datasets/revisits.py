@@ -111,7 +111,7 @@ def environment_stats(train: tuple[np.ndarray, np.ndarray], tests: list[tuple[np
 def format_stats(stats: dict[str, dict]) -> str:
     """A Markdown table of environment_stats per environment."""
     lines = ['| environment | train frames | stream pairs | test frames | revisit queries | segments | '
-             'same / opposite | lateral offset m | min support | support < 3 |', '|---|---|---|---|---|---|---|---|---|---|']
+             'same / opposite | lateral offset m | min support | support < 3 |', '|---' * 10 + '|']
     for name, s in stats.items():
         lat = '-'.join(f'{v:.1f}' for v in s['lateral_offset_m']) or '-'
         lines.append(f"| {name} | {s['train_frames']} | {s['stream_pairs']} | {s['test_frames']} | "
