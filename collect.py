@@ -5,6 +5,7 @@ Tables and figures in README.md and REPRODUCE.md are generated from such files (
 
     python collect.py runs/quick_m500 --out results/quick_m500.json
     python tables.py results/quick_m500.json --table 3 --paper
+    python collect.py runs/quick --only '*_m100' '*_m200' '*_m1000' --out results/quick_budgets.json
 
 A record keeps what tables and figures read of each results.json (utils.records.RECORD_KEYS: the F1 matrix,
 mF1, F, the mechanism counters, the resolved config and the git revision); the sweep's own commit is the
@@ -17,17 +18,22 @@ import sys
 from pathlib import Path
 
 from utils.io import atomic_write_json
-from utils.records import RecordError, load_records, slim
+from utils.records import RecordError, load_records, only, slim
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('sweep', type=Path, help='folder of finished runs (runs/<sweep>)')
     p.add_argument('--out', type=Path, required=True, help='record file to write (atomically), e.g. results/x.json')
+    p.add_argument('--only', nargs='+', metavar='SETTING',
+                   help="only these settings (run folder names above the seed folders; shell-style patterns, "
+                        "e.g. '*_m100' joint): one sweep folder can then give several records")
     args = p.parse_args(argv)
     records = load_records([args.sweep])
     if not records:
         raise RecordError(f'{args.sweep}: no finished run (a run is finished when its folder has `done`)')
+    if args.only:
+        records = only(records, args.only)
     revisions = sorted({r.get('git', '?') for r in records})
     atomic_write_json(args.out, {'sweep': args.sweep.name, 'git': revisions,
                                  'records': [slim(r, args.sweep) for r in records]})

@@ -25,7 +25,6 @@ OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one 
 from __future__ import annotations
 
 import argparse
-import fnmatch
 import re
 import shlex
 import sys
@@ -36,8 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from utils.io import atomic_write_text
-from utils.records import (TABLE3_ROWS, RecordError, beyond_paper, f1_ci95, load_records, one_per_seed,
-                           switches)
+from utils.records import (TABLE3_ROWS, RecordError, beyond_paper, f1_ci95, load_records, one_per_seed, only,
+                           setting, switches)
 
 TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'joint': 'Joint (upper bound)',
                   'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
@@ -278,11 +277,6 @@ def mechanisms(records: list[dict]) -> str:
                       ['| ' + ' | '.join(r) + ' |' for r in rows]) + '\n'
 
 
-def _run_group(rec: dict) -> str:
-    """A run's setting: the folder above its seed folder (e.g. 'oclplace_m500' of oclplace_m500/s0)."""
-    return (Path(rec['run']) if 'run' in rec else Path(rec['_dir'])).parent.name
-
-
 def steps(records: list[dict]) -> str:
     """Markdown, one table per setting (run folder): F1 (%) on each environment after each step (Fig. 3's
     numbers), mean ± std over seeds, with the mean over environments (the last row's is mF1) and, below, the
@@ -290,7 +284,7 @@ def steps(records: list[dict]) -> str:
     (Scan Context, source-only) gets one row for every step."""
     groups: dict[str, list[dict]] = {}
     for rec in records:  # in the order given, so that a seed found twice keeps the same run as Table II
-        groups.setdefault(_run_group(rec), []).append(rec)
+        groups.setdefault(setting(rec), []).append(rec)
     out = []
     for name in sorted(groups):
         recs = one_per_seed(groups[name])
@@ -358,9 +352,7 @@ def render(args: argparse.Namespace) -> str:
         raise RecordError('--only works with --steps or --mechanisms')
     if args.mechanisms or args.steps:
         if args.only:
-            records = [r for r in records if any(fnmatch.fnmatchcase(_run_group(r), p) for p in args.only)]
-            if not records:
-                raise RecordError(f'--only {" ".join(args.only)}: no finished run of these settings')
+            records = only(records, args.only)
         text = mechanisms(records) if args.mechanisms else steps(records)
         if not text:  # only --mechanisms can find nothing to print
             raise RecordError('none of the finished runs records its mechanisms (runs before the counters)')

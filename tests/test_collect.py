@@ -35,3 +35,15 @@ def test_bad_record_files_and_empty_sweeps_are_one_line_errors(tmp_path):
         load_records([bad])
     with pytest.raises(RecordError, match='no finished run'):
         collect.main([str(tmp_path), '--out', str(tmp_path / 'x.json')])
+
+
+def test_only_keeps_the_matching_settings_and_names_patterns_that_match_nothing(tmp_path):
+    out = tmp_path / 'm100.json'
+    collect.main([str(RUNS / 'table2'), '--only', '*_m100', '--out', str(out)])
+    runs = {r['run'] for r in json.loads(out.read_text())['records']}
+    assert runs and all(r.split('/')[0].endswith('_m100') for r in runs)
+    everything = {str(Path(r['_dir']).relative_to(RUNS / 'table2')) for r in load_records([RUNS / 'table2'])}
+    assert runs == {r for r in everything if r.split('/')[0].endswith('_m100')} != everything
+    with pytest.raises(RecordError, match=r'--only nothing\*: no finished run'):
+        collect.main([str(RUNS / 'table2'), '--only', 'nothing*', '--out', str(tmp_path / 'x.json')])
+    assert not (tmp_path / 'x.json').exists()

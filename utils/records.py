@@ -5,6 +5,7 @@ folder. Nothing here reloads a model.
 """
 from __future__ import annotations
 
+import fnmatch
 import json
 import sys
 from pathlib import Path
@@ -22,6 +23,19 @@ class RecordError(ValueError):
 # 'evaluations' are left out: they are most of the bytes).
 RECORD_KEYS = ('method', 'seed', 'protocol', 'memory_size', 'envs', 'f1', 'recall_at_1', 'mf1', 'forgetting',
                'git', 'machine', 'time_s', 'mechanisms', 'config')
+
+
+def setting(rec: dict) -> str:
+    """A run's setting: the folder above its seed folder (e.g. 'oclplace_m500' of oclplace_m500/s0)."""
+    return (Path(rec['run']) if 'run' in rec else Path(rec['_dir'])).parent.name
+
+
+def only(records: list[dict], patterns: list[str]) -> list[dict]:
+    """The records whose setting matches one of the shell-style patterns (e.g. 'oclplace*', er_m500)."""
+    kept = [r for r in records if any(fnmatch.fnmatchcase(setting(r), p) for p in patterns)]
+    if not kept:
+        raise RecordError(f'--only {" ".join(patterns)}: no finished run of these settings')
+    return kept
 
 
 def load_records(roots: list[Path]) -> list[dict]:
