@@ -222,7 +222,7 @@ def main(argv=None) -> None:
               ' '.join(f'{n}={v:.3f}' for n, v in zip(names, progress['f1'][-1])))
 
     if not progress['f1']:
-        method.fit([e.train for e in envs])
+        method.fit([e.train for e in envs], save=lambda: save('last.pth'))  # joint: mid-fit checkpoints
         evaluate(0)
         save('last.pth')
 

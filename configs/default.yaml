@@ -52,7 +52,8 @@ ocl:                         # run_ocl.py: the online protocol (Sec. V-D)
   steps_per_batch: 1         # int >= 1; optimiser steps after each stream batch (once the memory can form a batch)
   batch_size: 8              # int >= 1; training triplets per optimiser step (current + replay)
   lr: 1.0e-4                 # float > 0; Adam learning rate of the online updates
-  ckpt_every: 100            # int >= 0; stream frames between mid-environment checkpoints (0 = boundaries only)
+  ckpt_every: 100            # int >= 0; stream frames between mid-environment checkpoints, and joint's training
+                             # steps between mid-fit ones (0 = boundaries only)
   eval_batch: 32             # int >= 1; images per forward pass when embedding test sequences
 
 memory:                      # shared by every method that stores data (Sec. IV-B, V-F)

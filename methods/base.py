@@ -20,6 +20,7 @@ positives and K distinct hardest negatives (memory.batches); `train_step(batch)`
 from __future__ import annotations
 
 import time
+from typing import Callable
 
 import numpy as np
 import torch
@@ -74,9 +75,11 @@ class Method:
     def end_env(self, env: int) -> None:
         pass
 
-    def fit(self, sequences: list) -> None:
+    def fit(self, sequences: list, save: Callable[[], None] | None = None) -> None:
         """Before the first evaluation, with every environment's training sequence: the joint upper bound
-        trains on them here; the online methods see them only as streams."""
+        trains on them here; the online methods see them only as streams. A long fit calls `save` (run_ocl.py:
+        write last.pth) every ocl.ckpt_every training steps, with its progress in state_dict(), so a killed run
+        resumes mid-fit."""
 
     # ---- the online step ----
     def observe(self, frames: list) -> dict:

@@ -13,18 +13,21 @@ for mining are refreshed every memory.refresh_every steps, as the memories refre
 Not train_offline.py's recipe with pretrain.environments=all (the first joint row): on this protocol it
 stayed below the online methods it should bound (REPRODUCE.md, Quick mode, has the measurements).
 
-A run killed during `fit` starts it again (same seed, same model); its checkpoint comes after it.
+A run killed during `fit` resumes it from its last mid-fit checkpoint (every ocl.ckpt_every training steps:
+the step, the epoch's order and the descriptors used for mining; the model, optimiser and rng are in every
+checkpoint), with the numbers of an uninterrupted run.
 """
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
 
 from memory.items import Items
 from memory.short_term import PairFormer
-from methods.base import Method
+from methods.base import Method, numpy_tree
 from utils.config import ConfigError
 
 
@@ -40,19 +43,28 @@ class Joint(Method):
                               'offline model and trains on every environment itself (methods.joint); leave '
                               'pretrain.environments=first')
 
-    def fit(self, sequences: list) -> None:
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.fit_state = None  # while fit runs: where it is ({'t', 'order', 'desc'}), saved in checkpoints
+
+    def fit(self, sequences: list, save: Callable[[], None] | None = None) -> None:
         """Train on every environment's training sequence (datasets.cache.BevSequence); environment k's frames
-        get env id k."""
+        get env id k. Resumes from self.fit_state when a mid-fit checkpoint set it (load_state_dict)."""
+        resume, self.fit_state = self.fit_state, None
         first = np.cumsum([0] + [len(q) for q in sequences])  # frame id of each sequence's first frame
-        parts = [Items.of_sequence(q, k, self.embed(q.images), int(first[k])) for k, q in enumerate(sequences)]
+        descs = resume['desc'] if resume else [self.embed(q.images) for q in sequences]
+        parts = [Items.of_sequence(q, k, descs[k], int(first[k])) for k, q in enumerate(sequences)]
         pairs = np.concatenate([self._pairs(p) for p in parts])       # (P, 2) frame ids (query, positive)
         sides = np.concatenate([pairs, pairs[:, ::-1]])                # (2P, 2): each frame of a pair as anchor
         frames = Items.concat(parts)                                   # row = frame id; images not copied
         b, m = self.ocl['batch_size'], min(self.mem['size'], len(frames))
         steps_per_epoch = math.ceil(len(sides) / b)
-        bar = tqdm(total=self.hp['epochs'] * steps_per_epoch, desc='joint', unit='step',
-                   disable=not self.cfg['progress'])
-        for t in range(self.hp['epochs'] * steps_per_epoch):
+        total, every = self.hp['epochs'] * steps_per_epoch, self.ocl['ckpt_every']
+        t0, order = (int(resume['t']), np.asarray(resume['order'])) if resume else (0, None)
+        if resume:
+            print(f'joint: fit resumed at step {t0} of {total}')
+        bar = tqdm(total=total, initial=t0, desc='joint', unit='step', disable=not self.cfg['progress'])
+        for t in range(t0, total):
             if t % steps_per_epoch == 0:
                 order = self.rng.permutation(len(sides))
             if t and t % self.mem['refresh_every'] == 0:  # as the memories refresh theirs
@@ -67,7 +79,17 @@ class Joint(Method):
             if batch is not None:
                 self.train_step(batch)
             bar.update()
+            if save is not None and every and (t + 1) % every == 0 and t + 1 < total:
+                self.fit_state = {'t': t + 1, 'order': order, 'desc': [p.desc for p in parts]}
+                save()
+                self.fit_state = None
         bar.close()
+
+    def extra_state(self) -> dict:
+        return {'fit': self.fit_state}
+
+    def load_extra_state(self, sd: dict) -> None:
+        self.fit_state = numpy_tree(sd['fit']) if sd.get('fit') is not None else None
 
     def _pairs(self, frames: Items) -> np.ndarray:
         """(P, 2) frame ids (query, positive) of the pairs that the stream's PairFormer forms in one sequence."""

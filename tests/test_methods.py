@@ -173,6 +173,32 @@ def test_joint_fit_visits_every_pair_of_every_environment_each_epoch(monkeypatch
     assert not m.observe(loop_frames(1, 2, seed=0))  # nothing is learned from the stream
 
 
+def test_joint_fit_resumed_from_a_mid_fit_checkpoint_ends_where_an_uninterrupted_fit_ends(tmp_path):
+    from datasets.cache import BevSequence
+    from utils.seed import rng_state, set_rng_state
+    over = ('methods.joint.epochs=2', 'ocl.ckpt_every=5', 'memory.refresh_every=7')
+    seqs = []
+    for env in range(3):
+        f = loop_frames(env, 9, seed=env)
+        seqs.append(BevSequence(f'e{env}', np.stack([x.image for x in f]), np.stack([x.position for x in f]),
+                                np.array([x.time for x in f])))
+    m, saved = make_method('joint', *over), []
+
+    def save():  # as run_ocl.py saves last.pth: the method's state and the run's rng, through a file
+        saved.append(tmp_path / f'{len(saved)}.pth')
+        atomic_torch_save(saved[-1], {'method': m.state_dict(), 'rng': rng_state(m.rng)})
+
+    m.fit(seqs, save=save)
+    assert len(saved) == 4 and m.fit_state is None and m.extra_state() == {'fit': None}  # at steps 5 10 15 20 of 24
+    killed = torch_load(saved[2])  # step 15: in the second epoch, after two refreshes
+    assert int(killed['method']['extra']['fit']['t']) == 15
+    r = make_method('joint', *over, seed=1)  # another start: everything must come from the checkpoint
+    r.load_state_dict(killed['method'])
+    set_rng_state(r.rng, killed['rng'])
+    r.fit(seqs)
+    assert r.steps == m.steps == 24 and torch.equal(flat_params(r.model), flat_params(m.model))
+
+
 # ---- finetune and ER: what a batch is made of ----
 
 def test_finetune_trains_on_the_current_environment_only():

@@ -86,6 +86,34 @@ def test_seeds_share_one_offline_model_and_joint_trains_on_every_environment(cac
     assert offline_model(ocl(cache, tmp_path / 'j1', 'configs/table2/joint.yaml')) == seeds[0]
     res = json.loads((tmp_path / 'j1' / 'results.json').read_text())
     assert res['method'] == 'joint' and res['f1'][0] == res['f1'][-1] and res['f1'][0] != f1[0][0]
+    # killed mid-fit (a mid-fit last.pth on disk), resumed: the numbers of the uninterrupted run
+    killed = tmp_path / 'j2'
+    cmd = [sys.executable, 'run_ocl.py', 'configs/debug.yaml', 'configs/table2/joint.yaml', f'cache_dir={cache}',
+           f'run_dir={killed}', 'ocl.ckpt_every=20']
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    assert kill_at_checkpoint(proc, killed, lambda ck: ck['method']['extra']['fit'] is not None), \
+        'the fit ended before it could be killed'
+    ocl(cache, killed, 'configs/table2/joint.yaml', 'ocl.ckpt_every=20', '--resume')
+    assert json.loads((killed / 'results.json').read_text())['f1'] == res['f1']
+    assert 'joint: fit resumed at step 20' in (killed / 'log.txt').read_text()
+
+
+def kill_at_checkpoint(proc: subprocess.Popen, run_dir: Path, when) -> bool:
+    """SIGKILL `proc` once its last.pth satisfies `when(checkpoint)`; False if it ended first (or in 300 s)."""
+    last, deadline = run_dir / 'checkpoints' / 'last.pth', time.time() + 300
+    while proc.poll() is None and time.time() < deadline:
+        if last.is_file():
+            try:
+                ck = torch.load(last, weights_only=True)
+            except (RuntimeError, EOFError, OSError):
+                ck = None  # being replaced
+            if ck is not None and when(ck):
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait()
+                return True
+        time.sleep(0.02)
+    proc.wait()
+    return False
 
 
 def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
@@ -95,20 +123,7 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     cmd = [sys.executable, 'run_ocl.py', 'configs/debug.yaml', f'cache_dir={cache}', f'run_dir={killed}',
            'method.name=oclplace', 'ocl.ckpt_every=2']
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    last, mid_env = killed / 'checkpoints' / 'last.pth', False
-    deadline = time.time() + 300
-    while proc.poll() is None and time.time() < deadline:
-        if last.is_file():
-            try:
-                prog = torch.load(last, weights_only=True)['progress']
-            except (RuntimeError, EOFError, OSError):
-                prog = {'env': 0, 'pos': 0}
-            if prog['env'] == 1 and prog['pos'] > 0:
-                os.kill(proc.pid, signal.SIGKILL)  # mid-environment, with a checkpoint on disk
-                mid_env = True
-                break
-        time.sleep(0.02)
-    proc.wait()
+    mid_env = kill_at_checkpoint(proc, killed, lambda ck: ck['progress']['env'] == 1 and ck['progress']['pos'] > 0)
     assert mid_env, 'the run ended before it could be killed mid-environment'
     assert not (killed / 'results.json').exists()
     bad = ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', 'memory.size=30', '--resume', check=False)
