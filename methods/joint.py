@@ -34,7 +34,7 @@ from utils.config import ConfigError
 class Joint(Method):
     name = 'joint'
     trains = False  # nothing is learned from the stream
-    relative_cost = 2.5  # methods.joint.epochs = 3 passes over every environment: 30 min on 1 thread on v4
+    relative_cost = 2.8  # methods.joint.epochs = 3 passes over every environment: 28 min on 1 thread on v5 (fine-tuning 10)
 
     @staticmethod
     def check_config(cfg: dict) -> None:

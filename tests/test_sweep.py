@@ -83,8 +83,8 @@ def test_long_runs_start_first_within_a_wave(tmp_path):
     cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('er_m500', 'scan_context', 'agem_m500', 'joint')]
     jobs = sweep.plan(cells, 2, tmp_path, [], [])
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
-    assert names == [['er_m500/s0'], ['agem_m500/s0', 'joint/s0', 'scan_context/s0'],
-                     ['agem_m500/s1', 'joint/s1', 'er_m500/s1', 'scan_context/s1']]
+    assert names == [['er_m500/s0'], ['joint/s0', 'agem_m500/s0', 'scan_context/s0'],
+                     ['joint/s1', 'agem_m500/s1', 'er_m500/s1', 'scan_context/s1']]
 
 
 def test_finished_runs_have_built_their_caches_so_a_relaunch_needs_no_lone_wave(tmp_path):
