@@ -248,8 +248,9 @@ def latex(table: Table) -> str:
 
 
 # Mechanism counters (results.json 'mechanisms', summed over a run's online environments): column -> key.
+# 'Alg. 1 passes' counts OCLPlace's scoring passes, which run with memory_forgetting off too (they fill the LTM).
 MECHANISM_COLUMNS = {'frames': 'frames', 'pairs': 'pairs_formed', 'STM replaced': 'stm_replaced',
-                     'STM dropped': 'stm_dropped', 'forget passes': 'forget_passes', 'pairs pruned': 'pairs_pruned',
+                     'STM dropped': 'stm_dropped', 'Alg. 1 passes': 'forget_passes', 'pairs pruned': 'pairs_pruned',
                      'LTM in': 'ltm_inserted', 'LTM evicted': 'ltm_evicted', 'LTM budget drop': 'ltm_budget_dropped',
                      'steps': 'steps'}
 
