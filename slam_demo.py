@@ -191,9 +191,10 @@ def plot(out: Path, panels: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, 
 
 
 def aligned_positions(odom: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """(N, 3) world positions of odometry poses (N, 4, 4), which start at the identity, placed at the ground
-    truth's (N, 4, 4) first pose."""
-    return (gt[0] @ odom)[:, :3, 3]
+    """(N, 3) world positions of odometry poses (N, 4, 4), their first pose placed at the ground truth's
+    (N, 4, 4) first pose. KISS-ICP starts at the identity; without kiss-icp the odometry is the ground truth
+    itself, already in the world frame."""
+    return (gt[0] @ np.linalg.inv(odom[0]) @ odom)[:, :3, 3]
 
 
 def odometry_error(odom: np.ndarray, gt: np.ndarray) -> dict:

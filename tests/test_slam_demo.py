@@ -89,3 +89,5 @@ def test_odometry_error_is_measured_from_the_first_scan():
     assert slam_demo.odometry_error(odom, seq.poses) == {'max_m': 0.0, 'final_m': 0.0}
     odom[5:, 1, 3] += 4.0  # lost 4 m sideways from scan 5 on
     assert slam_demo.odometry_error(odom, seq.poses) == {'max_m': 4.0, 'final_m': 4.0}
+    # without kiss-icp the ground-truth poses stand in for the odometry: in the world frame, no error
+    assert slam_demo.odometry_error(seq.poses, seq.poses) == {'max_m': 0.0, 'final_m': 0.0}
