@@ -38,6 +38,7 @@ from datasets.synthetic import odometry_scans
 from loop_closure import STAGES, LoopDetector
 from slam.icp import downsample, icp, yaw_pose
 from slam.odometry import kiss_icp_available
+from utils import slam_report
 from utils.config import load_config, split_args
 from utils.io import atomic_write_json, git_revision
 from utils.runtime import machine, script_main, set_threads
@@ -284,31 +285,18 @@ def main(argv=None) -> None:
                 rows[k][env] = mean_row(v)
 
     # ==== report ====
-    shown = [k for k, v in rows.items() if v]
-    print('\nClosure precision / recall / F1 against the ground truth (mean over test sequences):\n')
-    print('| detector | ' + ' | '.join(f'{e} P / R / F1' for e in envs) + ' | mean F1 |')
-    print('|---' * (len(envs) + 2) + '|')
-    for k in shown:
-        cells = [f'{r["precision"]:.2f} / {r["recall"]:.2f} / **{r["f1"]:.3f}**' for r in rows[k].values()]
-        print(f'| {k} | ' + ' | '.join(cells) + f' | {np.mean([r["f1"] for r in rows[k].values()]):.3f} |')
     per_stage = {s: 1e3 * np.array([t[s] for t in latency]) for s in STAGES}
     per_stage['query (BEV + descriptor + search)'] = sum(per_stage[s] for s in ('bev', 'descriptor', 'search'))
-    print('\nOCLPlace online, wall ms per scan (sync learning: the learning stage runs after each answer):\n')
-    print('| stage | p50 | p95 | max |\n|---|---|---|---|')
-    for s, v in per_stage.items():
-        print(f'| {s} | {np.percentile(v, 50):.1f} | {np.percentile(v, 95):.1f} | {v.max():.1f} |')
-    print(f'\nBackground learning against a 10 Hz stream: {lag["learned"]} scans learned, {lag["skipped"]} skipped '
-          f'(queue full), at most {lag["frames_behind_max"]} scans / {lag["seconds_behind_max"]:.2f} s behind '
-          f'(p95 {lag["frames_behind_p95"]:.0f} scans), {lag["learn_ms_per_frame_mean"]:.0f} ms learning per '
-          f'scan, {lag["catch_up_s"]:.1f} s to catch up after the last scan')
     plot(out / 'trajectories.png', panels)
-    atomic_write_json(out / 'results.json', {
+    record = {
         'checkpoint': str(ckpt), 'envs': envs, 'odometry': 'kiss_icp' if kiss else 'ground truth',
         'odometry_substeps': args.odometry_substeps,
         'scores': rows, 'latency_ms': {s: {'p50': float(np.percentile(v, 50)), 'p95': float(np.percentile(v, 95))}
                                        for s, v in per_stage.items()},
         'lag': lag, 'odometry_error_m': drift, 'time_s': time.time() - t_start, 'git': git_revision(),
-        'machine': machine()})
+        'machine': machine()}
+    atomic_write_json(out / 'results.json', record)
+    print('\n' + slam_report.markdown(record))
     print(f'\nwrote {out / "results.json"} and {out / "trajectories.png"} ({(time.time() - t_start) / 60:.1f} min)')
 
 

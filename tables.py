@@ -10,6 +10,7 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/table2 --table 2 --latex     # booktabs LaTeX
     python tables.py runs/quick --paper                # the paper's numbers beside ours
     python tables.py runs/quick --steps --only 'er*'   # F1 after each step of some settings (--mechanisms too)
+    python tables.py results/slam_demo_campus_cpu.json --slam   # the SLAM demo's closure scores and latency
     python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
 
 A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
@@ -25,6 +26,7 @@ OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one 
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import shlex
 import sys
@@ -34,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from utils import slam_report
 from utils.io import atomic_write_text
 from utils.records import (TABLE3_ROWS, RecordError, beyond_paper, f1_ci95, load_records, one_per_seed, only,
                            setting, switches)
@@ -314,6 +317,15 @@ def steps(records: list[dict]) -> str:
     return '\n'.join(out)
 
 
+def slam(path: Path) -> str:
+    """The report of one slam_demo.py results.json (utils.slam_report)."""
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise RecordError(f'{path}: not a slam_demo.py results.json ({e})') from None
+    return slam_report.markdown(slam_report.check_record(rec, path))
+
+
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('roots', nargs='*', type=Path, help='folders searched recursively for finished runs, '
@@ -331,6 +343,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--only', nargs='+', metavar='SETTING',
                    help='with --steps or --mechanisms: only these settings (run folder names above the seed '
                         "folders; shell-style patterns, e.g. 'oclplace*' er_m500)")
+    p.add_argument('--slam', action='store_true',
+                   help="the roots are slam_demo.py results.json files: print each one's closure scores, "
+                        'latency and learning lag instead of the tables')
     p.add_argument('--out', type=Path, help='also write the tables to this file (atomically: a failed run '
                                             'leaves an older file as it was)')
     p.add_argument('--docs', nargs='+', type=Path, metavar='FILE',
@@ -346,6 +361,8 @@ def render(args: argparse.Namespace) -> str:
     missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
+    if args.slam:
+        return '\n'.join(slam(path) for path in args.roots)
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
