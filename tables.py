@@ -26,7 +26,6 @@ OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one 
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import shlex
 import sys
@@ -317,15 +316,6 @@ def steps(records: list[dict]) -> str:
     return '\n'.join(out)
 
 
-def slam(path: Path) -> str:
-    """The report of one slam_demo.py results.json (utils.slam_report)."""
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise RecordError(f'{path}: not a slam_demo.py results.json ({e})') from None
-    return slam_report.markdown(slam_report.check_record(rec, path))
-
-
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('roots', nargs='*', type=Path, help='folders searched recursively for finished runs, '
@@ -362,7 +352,11 @@ def render(args: argparse.Namespace) -> str:
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
     if args.slam:
-        return '\n'.join(slam(path) for path in args.roots)
+        others = [f for f in ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only')
+                  if getattr(args, f) != get_args_parser().get_default(f)]
+        if others:
+            raise RecordError(f'--slam prints the SLAM demo report only; drop {", ".join("--" + f for f in others)}')
+        return '\n'.join(slam_report.markdown(slam_report.load(path)) for path in args.roots)
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')

@@ -266,7 +266,7 @@ def test_a_seed_in_two_records_keeps_the_same_run_in_table_2_and_steps(tmp_path,
     assert _steps_table(tables.steps(records), 'er_m100')['2 (city)'][-1] == '81.0 ± 1.4'
 
 
-def slam_record(**scores) -> dict:
+def slam_record(scores: dict) -> dict:
     """A slam_demo.py results.json of two environments (hand-made numbers)."""
     return {'envs': ['campus', 'garden'], 'scores': scores,
             'latency_ms': {'bev': {'p50': 1.25, 'p95': 4.0}, 'query (BEV + descriptor + search)': {'p50': 9.0, 'p95': 23.5}},
@@ -278,10 +278,10 @@ def slam_record(**scores) -> dict:
 def test_slam_prints_each_detectors_scores_latency_and_lag_from_a_slam_demo_record(tmp_path, capsys):
     row = lambda p, r, f: {'precision': p, 'recall': r, 'f1': f}  # noqa: E731
     path = tmp_path / 'slam.json'
-    path.write_text(json.dumps(slam_record(**{'OCLPlace online': {'campus': row(0.78, 0.71, 0.743),
-                                                                   'garden': row(0.5, 0.6, 0.541)},
-                                              'Scan Context': {'campus': row(0.86, 0.97, 0.91)},
-                                              'MapClosures (per local map)': {}})))
+    path.write_text(json.dumps(slam_record({'OCLPlace online': {'campus': row(0.78, 0.71, 0.743),
+                                                                 'garden': row(0.5, 0.6, 0.541)},
+                                             'Scan Context': {'campus': row(0.86, 0.97, 0.91)},
+                                             'MapClosures (per local map)': {}})))
     assert tables.main([str(path), '--slam']) == 0
     out = capsys.readouterr().out
     assert '| OCLPlace online | 0.78 / 0.71 / **0.743** | 0.50 / 0.60 / **0.541** | 0.642 |' in out  # mean F1
@@ -289,6 +289,8 @@ def test_slam_prints_each_detectors_scores_latency_and_lag_from_a_slam_demo_reco
     assert 'Not installed for this run: MapClosures (per local map).' in out
     assert '| query (BEV + descriptor + search) | 9.0 | 23.5 |' in out
     assert '152 scans learned, 194 skipped' in out and 'campus/01 1.4 at most, 0.6 at the end' in out
+    with pytest.raises(tables.RecordError, match=r'--slam prints the SLAM demo report only; drop --latex'):
+        tables.main([str(path), '--slam', '--latex'])  # an option it would ignore
 
 
 def test_slam_names_a_file_that_is_not_a_slam_demo_record(tmp_path):

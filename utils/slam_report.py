@@ -4,6 +4,7 @@ from a record, never typed in.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from utils.records import RecordError
@@ -11,8 +12,12 @@ from utils.records import RecordError
 RECORD_KEYS = ('envs', 'scores', 'latency_ms', 'lag', 'odometry_error_m')  # what the report reads
 
 
-def check_record(rec: dict, path: Path | str) -> dict:
-    """`rec` if it is a slam_demo.py results.json; else a RecordError naming `path` and the missing keys."""
+def load(path: Path) -> dict:
+    """A slam_demo.py results.json; a RecordError naming `path` (and the missing keys) for any other file."""
+    try:
+        rec = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise RecordError(f'{path}: not a slam_demo.py results.json ({e})') from None
     missing = [k for k in RECORD_KEYS if not isinstance(rec, dict) or k not in rec]
     if missing:
         raise RecordError(f'{path}: not a slam_demo.py results.json (missing {", ".join(missing)})')
@@ -26,14 +31,13 @@ def markdown(rec: dict) -> str:
     lines = ['Closure precision / recall / F1 against the ground truth (mean over test sequences):', '',
              '| detector | ' + ' | '.join(f'{e} P / R / F1' for e in envs) + ' | mean F1 |',
              '|---' * (len(envs) + 2) + '|']
-    for name, per_env in rec['scores'].items():
-        if not per_env:  # a detector that was not installed for this run
-            continue
+    shown = {name: per_env for name, per_env in rec['scores'].items() if per_env}  # empty: not installed
+    for name, per_env in shown.items():
         cells = [f'{r["precision"]:.2f} / {r["recall"]:.2f} / **{r["f1"]:.3f}**' if (r := per_env.get(e)) else '–'
                  for e in envs]
         mean = sum(r['f1'] for r in per_env.values()) / len(per_env)
         lines.append(f'| {name} | ' + ' | '.join(cells) + f' | {mean:.3f} |')
-    absent = [name for name, per_env in rec['scores'].items() if not per_env]
+    absent = [name for name in rec['scores'] if name not in shown]
     if absent:
         lines += ['', f'Not installed for this run: {", ".join(absent)}.']
     lines += ['', 'OCLPlace online, wall ms per scan (sync learning: the learning stage runs after each answer):',
