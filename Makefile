@@ -35,7 +35,7 @@ bench: $(STAMP)
 # (runs/bench_gpu/results.json, time_s). Install a CUDA torch build into .venv first.
 bench-gpu: $(STAMP)
 	$(PY) -m pytest tests/test_cuda.py -m cuda
-	$(PY) bench.py --only descriptor,online --out bench_gpu.json
+	$(PY) bench.py --only descriptor,online,loop_closure --out bench_gpu.json
 	$(PY) run_ocl.py device=cuda synthetic.world.length_scale=0.07 run_dir=runs/bench_gpu progress=false
 
 # Quick mode (REPRODUCE.md): Table II at M = 500 x 3 seeds with the Scan Context, source-only and joint rows,

@@ -6,7 +6,9 @@ does not depend on them), fills its database with 5 000 frames (random unit desc
 then times `add` on HDL-64E-like scans (tests/scans.py) a quarter of the native azimuth resolution, as the CPU
 preset's synthetic sensors (30 000 points): per stage p50 / p95, verification off (the
 query stages do not use it; it is timed in the demo). Then the same network learns with OCLPlace in the
-background while scans arrive at 10 Hz: frames queued, seconds behind, frames skipped, learning time per scan.
+background while scans arrive at 10 Hz: frames queued, seconds behind, frames skipped, learning time per scan;
+on CPU, and also on the GPU when there is one (`lag_cuda`: the issue's "learning keeps up with a 10 Hz
+stream on a GPU" is `targets.cuda_keeps_up_10hz`, no scan skipped).
 """
 from __future__ import annotations
 
@@ -25,8 +27,8 @@ DATABASE = 5000
 SCAN_POINTS = 30_000
 
 
-def _detector(overrides: list[str]) -> LoopDetector:
-    cfg = load_config(['configs/cpu.yaml'], ['progress=false', 'device=cpu', *overrides])
+def _detector(overrides: list[str], device: str = 'cpu') -> LoopDetector:
+    cfg = load_config(['configs/cpu.yaml'], ['progress=false', f'device={device}', *overrides])
     return LoopDetector(cfg, build_model(cfg['model']).state_dict())
 
 
@@ -49,9 +51,9 @@ def query_latency(queries: int, rng: np.random.Generator) -> dict:
             'targets': {'query_p95_le_50ms': lat['query']['p95_ms'] <= 50.0}}
 
 
-def learning_lag(frames: int, rng: np.random.Generator, hz: float = 10.0) -> dict:
-    """Scans 2 m apart along a line at `hz`, background OCLPlace learning, verification off."""
-    det = _detector(['loop_closure.learning=background', 'loop_closure.verify.enabled=false'])
+def learning_lag(frames: int, rng: np.random.Generator, hz: float = 10.0, device: str = 'cpu') -> dict:
+    """Scans 2 m apart along a line at `hz`, background OCLPlace learning on `device`, verification off."""
+    det = _detector(['loop_closure.learning=background', 'loop_closure.verify.enabled=false'], device)
     scans = [hdl64_like_scan(SCAN_POINTS, rng) for _ in range(8)]
     t0 = time.perf_counter()
     for i in range(frames):
@@ -63,7 +65,7 @@ def learning_lag(frames: int, rng: np.random.Generator, hz: float = 10.0) -> dic
     det.close()
     lag = det.lag()
     lag['catch_up_s'] = time.perf_counter() - end
-    lag['stream_hz'], lag['frames'] = hz, frames
+    lag['stream_hz'], lag['frames'], lag['device'] = hz, frames, device
     return lag
 
 
@@ -75,7 +77,11 @@ def run(quick: bool = False) -> dict:
     torch.set_num_threads(1)
     try:
         with stream_blas_limits():
-            return {'threads': 1, 'query': query_latency(50 if quick else 300, rng),
-                    'lag_cpu': learning_lag(50 if quick else 200, rng)}
+            out = {'threads': 1, 'query': query_latency(50 if quick else 300, rng),
+                   'lag_cpu': learning_lag(50 if quick else 200, rng)}
+            if torch.cuda.is_available():
+                out['lag_cuda'] = lag = learning_lag(50 if quick else 200, rng, device='cuda')
+                out['targets'] = {'cuda_keeps_up_10hz': lag['skipped'] == 0}
+            return out
     finally:
         torch.set_num_threads(threads)
