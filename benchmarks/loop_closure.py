@@ -7,8 +7,8 @@ then times `add` on HDL-64E-like scans (tests/scans.py) a quarter of the native 
 preset's synthetic sensors (30 000 points): per stage p50 / p95, verification off (the
 query stages do not use it; it is timed in the demo). Then the same network learns with OCLPlace in the
 background while scans arrive at 10 Hz: frames queued, seconds behind, frames skipped, learning time per scan;
-on CPU, and also on the GPU when there is one (`lag_cuda`: the issue's "learning keeps up with a 10 Hz
-stream on a GPU" is `targets.cuda_keeps_up_10hz`, no scan skipped).
+on CPU, and also on the GPU when there is one (`lag_cuda`; `targets.cuda_keeps_up_10hz`: no scan skipped,
+i.e. learning keeps up with the stream).
 """
 from __future__ import annotations
 
