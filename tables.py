@@ -352,8 +352,9 @@ def render(args: argparse.Namespace) -> str:
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
     if args.slam:
+        defaults = get_args_parser()
         others = [f for f in ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only')
-                  if getattr(args, f) != get_args_parser().get_default(f)]
+                  if getattr(args, f) != defaults.get_default(f)]
         if others:
             raise RecordError(f'--slam prints the SLAM demo report only; drop {", ".join("--" + f for f in others)}')
         return '\n'.join(slam_report.markdown(slam_report.load(path)) for path in args.roots)
