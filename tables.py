@@ -10,6 +10,7 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/table2 --table 2 --latex     # booktabs LaTeX
     python tables.py runs/quick --paper                # the paper's numbers beside ours
     python tables.py runs/quick --steps --only 'er*'   # F1 after each step of some settings (--mechanisms too)
+    python tables.py runs/quick --benchmark            # the embedded benchmark's design targets, met or not
     python tables.py results/slam_demo_campus_cpu.json --slam   # the SLAM demo's closure scores and latency
     python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
 
@@ -316,6 +317,102 @@ def steps(records: list[dict]) -> str:
     return '\n'.join(out)
 
 
+# ==== the embedded benchmark's own checks (--benchmark) ====
+
+# Protocol v2's design targets (DESIGN.md, The synthetic world): what a world must give before its tables can
+# rank methods. Measured at M = 500, the paper's main budget; max F1 and mF1 in %.
+BENCHMARK_M = 500
+SCAN_CONTEXT_RANGE = (35.0, 90.0)  # a training-free descriptor neither fails nor solves an environment
+JOINT_MIN = 70.0                   # every environment is learnable (the joint upper bound's mF1)
+FINETUNE_F_MIN = 10.0              # sequential training interferes: fine-tuning forgets this much (F, %)
+STREAM_PAIRS_MIN = 1000            # M = 1000 (500 pairs) fills at least twice over
+SEED_STD_MAX = 2.0                 # OCLPlace's and ER's std of mF1 (paper: 1.89 and 1.92)
+SEEDS_NEEDED = 5                   # seeds of fine-tuning, ER and OCLPlace the last three checks ask for
+
+
+def benchmark(records: list[dict]) -> str:
+    """Markdown: per environment, the rows that tell what the benchmark measures (Scan Context, the offline
+    model, joint, fine-tuning's own-step and last-step F1, the online stream's pairs), then each design target
+    with what the records give and whether it is met. A check that needs runs the records lack says so."""
+    def cell(method: str, m: int | None = None) -> list[dict]:
+        return one_per_seed([r for r in records if r['method'] == method and not beyond_paper(r) and
+                             (m is None or r['memory_size'] == m) and (method != 'oclplace' or all(switches(r)))])
+
+    sc, offline, joint, ft = cell('scan_context'), cell('source_only'), cell('joint'), cell('finetune', BENCHMARK_M)
+    envs = next((r['envs'] for r in records), [])
+
+    def last(runs: list[dict]) -> np.ndarray | None:
+        """(T,) max F1 (%) on each environment after the last step, mean over the seeds."""
+        return 100 * np.array([r['f1'][-1] for r in runs]).mean(0) if runs else None
+    sc_f1, off_f1, joint_f1 = last(sc), last(offline), last(joint)
+    pairs = next(({e['env']: e['pairs_formed'] for e in r['mechanisms']} for r in records if r.get('mechanisms')),
+                 {})
+    ft_f1 = 100 * np.array([r['f1'] for r in ft]).mean(0) if ft else None  # (T, T)
+    ci = f1_ci95(sc[0]) if sc else None
+
+    def num(v) -> str:
+        return '–' if v is None else f'{v:.1f}'
+    header = ['environment', 'Scan Context', 'offline model', 'joint', f'fine-tuning, own step → last (M = '
+              f'{BENCHMARK_M})', 'online stream pairs']
+    lines = ['| ' + ' | '.join(header) + ' |', '|---|' + '---:|' * (len(header) - 1)]
+    for j, env in enumerate(envs):
+        sc_cell = num(None if sc_f1 is None else sc_f1[j])
+        if ci is not None:
+            sc_cell += f' ({100 * ci[-1][j][0]:.1f}-{100 * ci[-1][j][1]:.1f})'
+        ft_cell = '–' if ft_f1 is None else f'{ft_f1[j, j]:.1f} → {ft_f1[-1, j]:.1f}'
+        lines.append(f'| {env} | {sc_cell} | {num(None if off_f1 is None else off_f1[j])} | '
+                     f'{num(None if joint_f1 is None else joint_f1[j])} | {ft_cell} | {pairs.get(env, "–")} |')
+
+    def spread(runs: list[dict], key: str) -> str:
+        v = 100 * np.array([r[key] for r in runs])
+        return f'{v.mean():.2f}' + (f' ± {v.std(ddof=1):.2f}' if len(v) > 1 else '') + \
+            f' ({len(v)} seed{"s" * (len(v) > 1)})'
+
+    def seeded(met: bool, n: int) -> bool | str:
+        """A seed-count target: met or not by the seeds there are, and how many of SEEDS_NEEDED that is."""
+        return met if n >= SEEDS_NEEDED else f'{"✓" if met else "✗"} by {n} of {SEEDS_NEEDED} seeds'
+    checks = []  # (target, measured, met: True / False / None = no runs to tell / str = too few seeds)
+    lo, hi = SCAN_CONTEXT_RANGE
+    if sc_f1 is not None:
+        out = [f'{e} {v:.1f}' for e, v in zip(envs, sc_f1) if not lo <= v <= hi]
+        checks.append((f'Scan Context within {lo:.0f}-{hi:.0f} on every environment',
+                       f'{sc_f1.min():.1f}-{sc_f1.max():.1f}' + (f'; outside: {", ".join(out)}' if out else ''),
+                       not out))
+    else:
+        checks.append((f'Scan Context within {lo:.0f}-{hi:.0f} on every environment', 'no Scan Context run', None))
+    if sc_f1 is not None and off_f1 is not None:
+        checks.append((f'offline model above Scan Context on {envs[0]}',
+                       f'{off_f1[0]:.1f} against {sc_f1[0]:.1f}', bool(off_f1[0] > sc_f1[0])))
+    else:
+        checks.append(('offline model above Scan Context on the first environment',
+                       'needs source-only and Scan Context runs', None))
+    checks.append((f'joint mF1 ≥ {JOINT_MIN:.0f}', spread(joint, 'mf1') if joint else 'no joint run',
+                   bool(np.mean([r['mf1'] for r in joint]) * 100 >= JOINT_MIN) if joint else None))
+    if ft:
+        f = 100 * np.mean([r['forgetting'] for r in ft])
+        checks.append((f'fine-tuning F ≥ {FINETUNE_F_MIN:.0f} at M = {BENCHMARK_M}, {SEEDS_NEEDED} seeds',
+                       spread(ft, 'forgetting'), seeded(bool(f >= FINETUNE_F_MIN), len(ft))))
+        checks.append((f"fine-tuning's F1 on {envs[0]} falls after the later environments",
+                       f'{ft_f1[0, 0]:.1f} after step 0, {ft_f1[1:, 0].min():.1f} at its lowest, {ft_f1[-1, 0]:.1f}'
+                       ' at the end', bool(ft_f1[-1, 0] < ft_f1[0, 0])))
+    else:
+        checks.append((f'fine-tuning F ≥ {FINETUNE_F_MIN:.0f} at M = {BENCHMARK_M}', 'no fine-tuning run', None))
+    online = [pairs[e] for e in envs[1:] if e in pairs]
+    checks.append((f'every online stream ≥ {STREAM_PAIRS_MIN} pairs',
+                   f'{min(online)}-{max(online)}' if online else 'no run records its mechanisms',
+                   bool(min(online) >= STREAM_PAIRS_MIN) if len(online) == len(envs) - 1 and online else None))
+    for method, label in (('oclplace', 'OCLPlace'), ('er', 'ER')):
+        runs = cell(method, BENCHMARK_M)
+        std = 100 * np.std([r['mf1'] for r in runs], ddof=1) if len(runs) > 1 else None
+        checks.append((f'{label} std of mF1 ≤ {SEED_STD_MAX:.1f} at M = {BENCHMARK_M}, {SEEDS_NEEDED} seeds',
+                       spread(runs, 'mf1') if runs else f'no {label} run',
+                       None if std is None else seeded(bool(std <= SEED_STD_MAX), len(runs))))
+    mark = {True: '✓', False: '✗', None: '–'}
+    lines += ['', '| target | measured | met |', '|---|---|---|']
+    lines += [f'| {t} | {m} | {ok if isinstance(ok, str) else mark[ok]} |' for t, m, ok in checks]
+    return '\n'.join(lines) + '\n'
+
+
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('roots', nargs='*', type=Path, help='folders searched recursively for finished runs, '
@@ -330,6 +427,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help='print what each mechanism did per run (results.json "mechanisms") instead of the tables')
     p.add_argument('--steps', action='store_true',
                    help='print F1 on each environment after each step per setting, instead of the tables')
+    p.add_argument('--benchmark', action='store_true',
+                   help="check the embedded benchmark's design targets (Scan Context's range, the offline and "
+                        'joint rows, fine-tuning\'s forgetting, stream length, seed noise) instead of the tables')
     p.add_argument('--only', nargs='+', metavar='SETTING',
                    help='with --steps or --mechanisms: only these settings (run folder names above the seed '
                         "folders; shell-style patterns, e.g. 'oclplace*' er_m500)")
@@ -353,7 +453,7 @@ def render(args: argparse.Namespace) -> str:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
     if args.slam:
         defaults = get_args_parser()
-        others = [f for f in ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only')
+        others = [f for f in ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark')
                   if getattr(args, f) != defaults.get_default(f)]
         if others:
             raise RecordError(f'--slam prints the SLAM demo report only; drop {", ".join("--" + f for f in others)}')
@@ -363,6 +463,13 @@ def render(args: argparse.Namespace) -> str:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
     if args.only and not (args.mechanisms or args.steps):
         raise RecordError('--only works with --steps or --mechanisms')
+    if args.benchmark:
+        if args.mechanisms or args.steps or args.latex:
+            raise RecordError('--benchmark prints its own report; drop --mechanisms, --steps and --latex')
+        protocols = sorted({r['protocol'] for r in records})
+        if len(protocols) > 1:
+            raise RecordError(f'--benchmark checks one protocol at a time; the runs hold {", ".join(protocols)}')
+        return benchmark(records)
     if args.mechanisms or args.steps:
         if args.only:
             records = only(records, args.only)

@@ -3,6 +3,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import tables
@@ -302,3 +303,77 @@ def test_slam_names_a_file_that_is_not_a_slam_demo_record(tmp_path):
     run.write_text('{')
     with pytest.raises(tables.RecordError, match=r'results.json: not a slam_demo.py results.json'):
         tables.main([str(run), '--slam'])
+
+
+def _write_run(root: Path, setting: str, seed: int, method: str, f1: list, forgetting: float, memory_size: int = 500,
+               pairs: int | None = None, protocol: str = 'synthetic') -> None:
+    run = root / setting / f's{seed}'
+    run.mkdir(parents=True)
+    envs = ['roads', 'campus', 'city']
+    rec = {'method': method, 'seed': seed, 'protocol': protocol, 'memory_size': memory_size, 'envs': envs,
+           'f1': f1, 'recall_at_1': f1, 'mf1': float(np.mean(f1[-1])), 'forgetting': forgetting, 'config': {}}
+    if pairs is not None:
+        rec['mechanisms'] = [{'env': e, 'pairs_formed': pairs + i} for i, e in enumerate(envs[1:])]
+    (run / 'results.json').write_text(json.dumps(rec))
+    (run / 'done').touch()
+
+
+def _benchmark_rows(text: str) -> dict[str, list[str]]:
+    return {r[0]: r[1:] for r in (line.strip('| ').split(' | ') for line in text.splitlines() if line.startswith('| '))}
+
+
+def test_benchmark_reports_each_design_target_from_the_runs(tmp_path, capsys):
+    fixed = lambda row: [row] * 3  # noqa: E731 (a reference row's model never changes)
+    _write_run(tmp_path, 'scan_context', 0, 'scan_context', fixed([0.80, 0.60, 0.40]), 0.0)
+    _write_run(tmp_path, 'source_only', 0, 'source_only', fixed([0.85, 0.30, 0.20]), 0.0)
+    for s in range(2):
+        _write_run(tmp_path, 'joint', s, 'joint', fixed([0.90, 0.70, 0.60 + 0.02 * s]), 0.0)
+    for s in range(5):  # fine-tuning forgets 20 points of roads and 10 of campus: F = 15
+        _write_run(tmp_path, 'finetune_m500', s, 'finetune',
+                   [[0.85, 0.30, 0.20], [0.75, 0.80, 0.30], [0.65, 0.70, 0.90]], 0.15, pairs=1200)
+        for method, mf1 in (('er', 0.70 + 0.01 * s), ('oclplace', 0.72 + 0.001 * s)):
+            _write_run(tmp_path, f'{method}_m500', s, method, fixed([0.9, 0.8, 3 * mf1 - 1.7]), 0.02)
+    assert tables.main([str(tmp_path), '--benchmark']) == 0
+    rows = _benchmark_rows(capsys.readouterr().out)
+    assert rows['roads'] == ['80.0', '85.0', '90.0', '85.0 → 65.0', '–']
+    assert rows['city'] == ['40.0', '20.0', '61.0', '90.0 → 90.0', '1201']
+    assert rows['Scan Context within 35-90 on every environment'] == ['40.0-80.0', '✓']
+    assert rows['offline model above Scan Context on roads'] == ['85.0 against 80.0', '✓']
+    assert rows['joint mF1 ≥ 70'] == ['73.67 ± 0.47 (2 seeds)', '✓']
+    assert rows['fine-tuning F ≥ 10 at M = 500, 5 seeds'] == ['15.00 ± 0.00 (5 seeds)', '✓']
+    assert rows["fine-tuning's F1 on roads falls after the later environments"] == \
+        ['85.0 after step 0, 65.0 at its lowest, 65.0 at the end', '✓']
+    assert rows['every online stream ≥ 1000 pairs'] == ['1200-1201', '✓']
+    assert rows['ER std of mF1 ≤ 2.0 at M = 500, 5 seeds'][1] == '✓'  # std 1.58
+    assert rows['OCLPlace std of mF1 ≤ 2.0 at M = 500, 5 seeds'] == ['72.20 ± 0.16 (5 seeds)', '✓']
+
+
+def test_benchmark_names_what_fails_and_what_too_few_seeds_cannot_show(tmp_path, capsys):
+    fixed = lambda row: [row] * 3  # noqa: E731
+    _write_run(tmp_path, 'scan_context', 0, 'scan_context', fixed([0.80, 0.95, 0.30]), 0.0)
+    _write_run(tmp_path, 'source_only', 0, 'source_only', fixed([0.75, 0.30, 0.20]), 0.0)
+    for s in range(3):  # fine-tuning gains on roads and forgets 4 points: F small, 3 seeds only
+        _write_run(tmp_path, 'finetune_m500', s, 'finetune',
+                   [[0.75, 0.30, 0.20], [0.80, 0.80, 0.30], [0.85, 0.76, 0.90]], 0.04, pairs=900)
+    for s in range(5):  # ER's seeds spread by 4 points
+        _write_run(tmp_path, 'er_m500', s, 'er', fixed([0.9, 0.8, 0.5 + 0.12 * (s % 2)]), 0.02)
+    assert tables.main([str(tmp_path), '--benchmark']) == 0
+    rows = _benchmark_rows(capsys.readouterr().out)
+    assert rows['Scan Context within 35-90 on every environment'] == \
+        ['30.0-95.0; outside: campus 95.0, city 30.0', '✗']
+    assert rows['offline model above Scan Context on roads'][1] == '✗'
+    assert rows['joint mF1 ≥ 70'] == ['no joint run', '–']
+    assert rows['fine-tuning F ≥ 10 at M = 500, 5 seeds'] == ['4.00 ± 0.00 (3 seeds)', '✗ by 3 of 5 seeds']
+    assert rows["fine-tuning's F1 on roads falls after the later environments"][1] == '✗'
+    assert rows['every online stream ≥ 1000 pairs'] == ['900-901', '✗']
+    assert rows['ER std of mF1 ≤ 2.0 at M = 500, 5 seeds'][1] == '✗'
+    assert rows['OCLPlace std of mF1 ≤ 2.0 at M = 500, 5 seeds'] == ['no OCLPlace run', '–']
+
+
+def test_benchmark_checks_one_protocol_and_prints_nothing_else(tmp_path):
+    _write_run(tmp_path, 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0)
+    with pytest.raises(tables.RecordError, match='--benchmark prints its own report'):
+        tables.main([str(tmp_path), '--benchmark', '--steps'])
+    _write_run(tmp_path / 'real', 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0, protocol='real')
+    with pytest.raises(tables.RecordError, match='one protocol at a time; the runs hold real, synthetic'):
+        tables.main([str(tmp_path), '--benchmark'])
