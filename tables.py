@@ -11,6 +11,7 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/quick --paper                # the paper's numbers beside ours
     python tables.py runs/quick --steps --only 'er*'   # F1 after each step of some settings (--mechanisms too)
     python tables.py runs/quick --benchmark            # the embedded benchmark's design targets, met or not
+    python tables.py runs/quick --cost                 # run time per setting and in all
     python tables.py results/slam_demo_campus_cpu.json --slam   # the SLAM demo's closure scores and latency
     python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
 
@@ -317,6 +318,35 @@ def steps(records: list[dict]) -> str:
     return '\n'.join(out)
 
 
+def cost(records: list[dict]) -> str:
+    """Markdown: each setting's run time (results.json time_s: the online protocol of one run, the offline
+    model it loads excluded) over its seeds, with torch threads and machine, then the total and what it comes
+    to when the machine's cores run one-thread runs side by side, as sweep.py's workers do."""
+    groups: dict[str, list[dict]] = {}
+    for rec in records:
+        groups.setdefault(setting(rec), []).append(rec)
+    rows, total, machines = [], 0.0, set()
+    for name in sorted(groups):
+        runs = [r for r in one_per_seed(groups[name]) if 'time_s' in r]
+        if not runs:
+            continue
+        t = np.array([r['time_s'] for r in runs])
+        threads = sorted({r.get('config', {}).get('num_threads', 0) for r in runs})
+        machines |= {(r.get('machine') or {}).get('cpu', '?') + f" × {(r.get('machine') or {}).get('cores', '?')}"
+                     for r in runs}
+        rows.append(f'| {name} | {len(runs)} | {", ".join(map(str, threads))} | {t.min():.0f}-{t.max():.0f} | '
+                    f'{t.sum():.0f} |')
+        total += float(t.sum())
+    if not rows:
+        raise RecordError('none of the finished runs records its time_s')
+    cores = [(r.get('machine') or {}).get('cores') for r in records]
+    lines = ['| setting | seeds | torch threads | s per run | s in all |', '|---|---:|---:|---:|---:|', *rows, '',
+             f'{total:.0f} s of run time in all ({total / 3600:.2f} h) on {", ".join(sorted(machines))}']
+    if all(cores) and len(set(cores)) == 1:
+        lines[-1] += f'; {total / 3600 / cores[0]:.2f} h on {cores[0]} one-thread workers'
+    return '\n'.join(lines) + '\n'
+
+
 # ==== the embedded benchmark's own checks (--benchmark) ====
 
 # Protocol v2's design targets (DESIGN.md, The synthetic world): what a world must give before its tables can
@@ -427,11 +457,14 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help='print what each mechanism did per run (results.json "mechanisms") instead of the tables')
     p.add_argument('--steps', action='store_true',
                    help='print F1 on each environment after each step per setting, instead of the tables')
+    p.add_argument('--cost', action='store_true',
+                   help='print the run time of each setting (time_s over its seeds) and the total instead of the '
+                        'tables')
     p.add_argument('--benchmark', action='store_true',
                    help="check the embedded benchmark's design targets (Scan Context's range, the offline and "
                         'joint rows, fine-tuning\'s forgetting, stream length, seed noise) instead of the tables')
     p.add_argument('--only', nargs='+', metavar='SETTING',
-                   help='with --steps or --mechanisms: only these settings (run folder names above the seed '
+                   help='with --steps, --mechanisms or --cost: only these settings (run folder names above the seed '
                         "folders; shell-style patterns, e.g. 'oclplace*' er_m500)")
     p.add_argument('--slam', action='store_true',
                    help="the roots are slam_demo.py results.json files: print each one's closure scores, "
@@ -453,7 +486,7 @@ def render(args: argparse.Namespace) -> str:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
     if args.slam:
         defaults = get_args_parser()
-        others = [f for f in ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark')
+        others = [f for f in ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark', 'cost')
                   if getattr(args, f) != defaults.get_default(f)]
         if others:
             raise RecordError(f'--slam prints the SLAM demo report only; drop {", ".join("--" + f for f in others)}')
@@ -461,18 +494,21 @@ def render(args: argparse.Namespace) -> str:
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
-    if args.only and not (args.mechanisms or args.steps):
-        raise RecordError('--only works with --steps or --mechanisms')
+    reports = [f'--{f}' for f in ('benchmark', 'cost', 'mechanisms', 'steps') if getattr(args, f)]
+    if len(reports) > 1 or (reports and args.latex):
+        raise RecordError(f'{" and ".join(reports)} each print a Markdown report of their own: give one, no --latex')
+    if args.only:
+        if not (args.mechanisms or args.steps or args.cost):
+            raise RecordError('--only works with --steps, --mechanisms or --cost')
+        records = only(records, args.only)
+    if args.cost:
+        return cost(records)
     if args.benchmark:
-        if args.mechanisms or args.steps or args.latex:
-            raise RecordError('--benchmark prints its own report; drop --mechanisms, --steps and --latex')
         protocols = sorted({r['protocol'] for r in records})
         if len(protocols) > 1:
             raise RecordError(f'--benchmark checks one protocol at a time; the runs hold {", ".join(protocols)}')
         return benchmark(records)
     if args.mechanisms or args.steps:
-        if args.only:
-            records = only(records, args.only)
         text = mechanisms(records) if args.mechanisms else steps(records)
         if not text:  # only --mechanisms can find nothing to print
             raise RecordError('none of the finished runs records its mechanisms (runs before the counters)')

@@ -372,8 +372,27 @@ def test_benchmark_names_what_fails_and_what_too_few_seeds_cannot_show(tmp_path,
 
 def test_benchmark_checks_one_protocol_and_prints_nothing_else(tmp_path):
     _write_run(tmp_path, 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0)
-    with pytest.raises(tables.RecordError, match='--benchmark prints its own report'):
+    with pytest.raises(tables.RecordError, match='--benchmark and --steps each print a Markdown report'):
         tables.main([str(tmp_path), '--benchmark', '--steps'])
+    with pytest.raises(tables.RecordError, match='no --latex'):
+        tables.main([str(tmp_path), '--benchmark', '--latex'])
     _write_run(tmp_path / 'real', 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0, protocol='real')
     with pytest.raises(tables.RecordError, match='one protocol at a time; the runs hold real, synthetic'):
         tables.main([str(tmp_path), '--benchmark'])
+
+
+def test_cost_sums_each_settings_run_time_over_its_seeds(tmp_path, capsys):
+    for setting, method, times in (('er_m500', 'er', (100.0, 140.0, 120.0)), ('joint', 'joint', (400.0,))):
+        for seed, t in enumerate(times):
+            _write_run(tmp_path, setting, seed, method, [[0.8, 0.3, 0.2]] * 3, 0.0)
+            path = tmp_path / setting / f's{seed}' / 'results.json'
+            rec = json.loads(path.read_text())
+            path.write_text(json.dumps({**rec, 'time_s': t, 'config': {'num_threads': 1},
+                                        'machine': {'cpu': 'AMD EPYC', 'cores': 2}}))
+    assert tables.main([str(tmp_path), '--cost']) == 0
+    text = capsys.readouterr().out
+    rows = _benchmark_rows(text)
+    assert rows['er_m500'] == ['3', '1', '100-140', '360'] and rows['joint'] == ['1', '1', '400-400', '400']
+    assert '760 s of run time in all (0.21 h) on AMD EPYC × 2; 0.11 h on 2 one-thread workers' in text
+    assert tables.main([str(tmp_path), '--cost', '--only', 'er*']) == 0
+    assert 'joint' not in capsys.readouterr().out
