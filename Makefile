@@ -39,10 +39,13 @@ bench-gpu: $(STAMP)
 	$(PY) run_ocl.py device=cuda synthetic.world.length_scale=0.07 run_dir=runs/bench_gpu progress=false
 
 # Quick mode (REPRODUCE.md): Table II at M = 500 x 3 seeds with the Scan Context, source-only and joint rows,
-# Fig. 2, Fig. 3 and the heatmaps on the synthetic world with configs/quick.yaml. Rerunning skips finished runs.
+# Fig. 2, Fig. 3 and the heatmaps on the synthetic world with configs/quick.yaml, the benchmark's design
+# targets checked on its runs and their run time. Rerunning skips finished runs.
 quick: $(STAMP)
 	$(PY) sweep.py --quick
 	$(PY) tables.py runs/quick --paper --out runs/quick/tables.md
+	$(PY) tables.py runs/quick --benchmark --out runs/quick/benchmark.md
+	$(PY) tables.py runs/quick --cost --out runs/quick/cost.md
 	$(PY) plots.py fig3 runs/quick --memory-size 500 --out figures/quick
 	$(PY) plots.py heatmaps runs/quick --out figures/quick
 	$(PY) plots.py fig2 configs/cpu.yaml --out figures/quick
