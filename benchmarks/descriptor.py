@@ -6,7 +6,8 @@ It runs on the same module, so both forwards share weights; their global descrip
 
 Measured: images/s at batch 1 and 32 (eval mode, no grad) for the paper preset (201 x 201, 8 rotations) and
 the CPU preset (65 x 65, 4 rotations): fp32 and channels_last, and on CUDA TF32, bf16 autocast and bf16 with
-channels_last. The forwards are timed in turn within each repeat and reported as min and median, with
+channels_last; on a CPU with native bf16 (oneDNN: AVX512_BF16 or AMX) also bf16 with channels_last, the
+`precision: bf16` a user of such a CPU may choose. The forwards are timed in turn within each repeat and reported as min and median, with
 per-repeat speed-up ratios, so that a busy machine cannot fake a speed-up.
 
     python -c "import benchmarks.descriptor as b; print(b.run(quick=True))"
@@ -74,6 +75,12 @@ def _interleaved(fns: dict, x: torch.Tensor, iters: int, repeats: int) -> dict:
     return out
 
 
+def cpu_has_bf16() -> bool:
+    """Whether oneDNN runs bf16 natively on this CPU (AVX512_BF16 or AMX); elsewhere bf16 is emulated, slower
+    than fp32, and the benchmarks leave it out."""
+    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 def _autocast(device: torch.device, fn):
     """fn under bf16 autocast (the descriptors come back as float32 for comparison)."""
     def run_bf16(t):
@@ -100,6 +107,7 @@ def run(quick: bool = False) -> dict:
     the descriptors' max |diff| (fp32) and cosine (bf16) against the fast fp32 forward."""
     device = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     cpu = device.type == 'cpu'
+    bf16 = not cpu or cpu_has_bf16()
     repeats = 3 if quick or cpu else 5
     gen = torch.Generator().manual_seed(0)
     results = {'device': 'cpu' if cpu else torch.cuda.get_device_name(0), 'torch_threads': torch.get_num_threads(),
@@ -115,15 +123,17 @@ def run(quick: bool = False) -> dict:
             fns = {'fast': (model, x), 'official': (lambda t: official_forward(model, t)[2], x),
                    'fast_channels_last': (model_cl, x_cl)}
             if not cpu:
-                fns.update({'fast_tf32': (_tf32(model), x), 'fast_bf16': (_autocast(device, model), x),
-                            'fast_bf16_channels_last': (_autocast(device, model_cl), x_cl)})
+                fns.update({'fast_tf32': (_tf32(model), x), 'fast_bf16': (_autocast(device, model), x)})
+            if bf16:
+                fns['fast_bf16_channels_last'] = (_autocast(device, model_cl), x_cl)
             with torch.no_grad():
                 desc = model(x)
                 row = {'iters': iters, 'max_abs_diff': float((desc - official_forward(model, x)[2]).abs().max()),
                        'channels_last_max_abs_diff': float((model_cl(x_cl) - desc).abs().max())}
+                if bf16:
+                    low = _autocast(device, model_cl)(x_cl)
+                    row['bf16_min_cosine'] = float(torch.nn.functional.cosine_similarity(low, desc, dim=1).min())
                 if not cpu:
-                    bf16 = _autocast(device, model)(x)
-                    row['bf16_min_cosine'] = float(torch.nn.functional.cosine_similarity(bf16, desc, dim=1).min())
                     row['tf32_max_abs_diff'] = float((_tf32(model)(x) - desc).abs().max())
             row.update(_interleaved(fns, x, iters, repeats))
             entry[f'batch_{batch}'] = row
@@ -132,10 +142,11 @@ def run(quick: bool = False) -> dict:
              for d in ('max_abs_diff', 'channels_last_max_abs_diff')]
     results['max_abs_diff'] = max(diffs)
     results['within_1e-4'] = results['max_abs_diff'] <= 1e-4
-    if not cpu:
+    if bf16:
         cosines = [r['bf16_min_cosine'] for p in results['presets'].values() for k, r in p.items()
                    if k.startswith('batch_')]
         results['bf16_cosine_ge_0.999'] = min(cosines) >= 0.999
+    if not cpu:
         paper32 = results['presets']['paper'].get('batch_32', {})
         results['paper_bf16_batch32_ge_2000_img_s'] = paper32.get('fast_bf16_img_s_median', 0) >= 2000
     return results

@@ -7,7 +7,8 @@ memory work: insertion, mining, one forgetting pass (Alg. 1, median of 3) amorti
 methods.oclplace.forget_every frames, feature refreshing amortised over memory.refresh_every frames, and the
 end-of-environment LTM consolidation amortised over a 1000-frame environment. Throughput (scans/s) and the
 real-time factor against a 10 Hz LiDAR follow from the per-frame total. `scaling_M` repeats the CPU-preset measurement for M = 100, 200,
-500 and 1000.
+500 and 1000. On a CPU with native bf16 (AVX512_BF16 or AMX) one more CPU-preset row runs with
+`precision=bf16`.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import time
 import numpy as np
 import torch
 
+from benchmarks.descriptor import cpu_has_bf16
 from datasets.stream import Frame
 from memory.items import Items
 from methods.oclplace import OCLPlace
@@ -45,15 +47,16 @@ def _timed(fn) -> float:
 
 
 def measure(preset: str, steps: int, device: torch.device, memory_size: int = 1000,
-            forget_repeats: int = 3) -> dict:
+            forget_repeats: int = 3, precision: str = 'fp32') -> dict:
     if forget_repeats < 1:
         raise ValueError(f'bench online: forget_repeats must be >= 1, got {forget_repeats}')
     with stream_blas_limits():  # as in run_ocl.py's stream
-        return _measure(preset, steps, device, memory_size, forget_repeats)
+        return _measure(preset, steps, device, memory_size, forget_repeats, precision)
 
 
-def _measure(preset: str, steps: int, device: torch.device, memory_size: int, forget_repeats: int) -> dict:
-    cfg = load_config(PRESETS[preset], [f'memory.size={memory_size}', 'progress=false'])
+def _measure(preset: str, steps: int, device: torch.device, memory_size: int, forget_repeats: int,
+             precision: str) -> dict:
+    cfg = load_config(PRESETS[preset], [f'memory.size={memory_size}', f'precision={precision}', 'progress=false'])
     rng = seed_everything(0)
     size = 2 * round(cfg['bev']['range_m'] / cfg['bev']['pixel_m']) + 1
     model = build_model(cfg['model']).to(device)
@@ -92,7 +95,7 @@ def _measure(preset: str, steps: int, device: torch.device, memory_size: int, fo
     memory = (per['memory'] + per['mining'] + forget_s / cfg['methods']['oclplace']['forget_every']
               + refresh_s / cfg['memory']['refresh_every'] + consolidate_s / FRAMES_PER_ENV)
     total = per['embed'] + per['train'] + memory
-    return {'preset': preset, 'device': str(device), 'M': cfg['memory']['size'], 'D': dim, 'K': cfg['memory']['negatives'],
+    return {'preset': preset, 'device': str(device), 'precision': precision, 'M': cfg['memory']['size'], 'D': dim, 'K': cfg['memory']['negatives'],
             'batch_size': cfg['ocl']['batch_size'], 'steps_timed': steps, 'forget_repeats': forget_repeats,
             'ltm_triplets': ltm_n,
             'ms_embed': 1e3 * per['embed'], 'ms_train': 1e3 * per['train'],
@@ -113,6 +116,10 @@ def run(quick: bool = False) -> dict:
     # how the memory work grows with M (CPU preset on CPU): forgetting pass, per-step insertion + mining;
     # M = 1000 is the CPU-preset row above, measured with the same number of steps
     cpu_row = next(r for r in rows if r['preset'] == 'cpu' and r['device'] == 'cpu')
+    # bf16 autocast on a CPU that runs it natively (benchmarks.descriptor.cpu_has_bf16): the CPU preset's
+    # step with `precision=bf16`, the same steps as its fp32 row
+    if cpu_has_bf16():
+        rows.append(measure('cpu', cpu_row['steps_timed'], torch.device('cpu'), precision='bf16'))
     scaling = [measure('cpu', cpu_row['steps_timed'], torch.device('cpu'), memory_size=m)
                for m in (100, 200, 500)] + [cpu_row]
     keys = ('M', 'ms_forgetting_pass', 'ms_insert_and_mining', 'ms_memory', 'ms_train', 'memory_share')
