@@ -319,19 +319,21 @@ def steps(records: list[dict]) -> str:
 
 
 def cost(records: list[dict]) -> str:
-    """Markdown: each setting's run time (results.json time_s: the online protocol of one run, the offline
-    model it loads excluded) over its seeds, with torch threads and machine, then the total and what it comes
-    to when the machine's cores run one-thread runs side by side, as sweep.py's workers do."""
+    """Markdown: each setting's run time (results.json time_s: a run's wall time from its start, so the first
+    run of a fresh sweep also counts building the world, the BEV caches and the offline model) over its seeds,
+    with torch threads and machine, then the total and, when every run had one thread, what it comes to on the
+    machine's cores side by side, as sweep.py's workers run them."""
     groups: dict[str, list[dict]] = {}
     for rec in records:
         groups.setdefault(setting(rec), []).append(rec)
-    rows, total, machines = [], 0.0, set()
+    rows, total, machines, all_threads = [], 0.0, set(), set()
     for name in sorted(groups):
         runs = [r for r in one_per_seed(groups[name]) if 'time_s' in r]
         if not runs:
             continue
         t = np.array([r['time_s'] for r in runs])
         threads = sorted({r.get('config', {}).get('num_threads', 0) for r in runs})
+        all_threads.update(threads)
         machines |= {(r.get('machine') or {}).get('cpu', '?') + f" × {(r.get('machine') or {}).get('cores', '?')}"
                      for r in runs}
         rows.append(f'| {name} | {len(runs)} | {", ".join(map(str, threads))} | {t.min():.0f}-{t.max():.0f} | '
@@ -342,7 +344,7 @@ def cost(records: list[dict]) -> str:
     cores = [(r.get('machine') or {}).get('cores') for r in records]
     lines = ['| setting | seeds | torch threads | s per run | s in all |', '|---|---:|---:|---:|---:|', *rows, '',
              f'{total:.0f} s of run time in all ({total / 3600:.2f} h) on {", ".join(sorted(machines))}']
-    if all(cores) and len(set(cores)) == 1:
+    if all(cores) and len(set(cores)) == 1 and all_threads == {1}:
         lines[-1] += f'; {total / 3600 / cores[0]:.2f} h on {cores[0]} one-thread workers'
     return '\n'.join(lines) + '\n'
 
@@ -357,7 +359,7 @@ JOINT_MIN = 70.0                   # every environment is learnable (the joint u
 FINETUNE_F_MIN = 10.0              # sequential training interferes: fine-tuning forgets this much (F, %)
 STREAM_PAIRS_MIN = 1000            # M = 1000 (500 pairs) fills at least twice over
 SEED_STD_MAX = 2.0                 # OCLPlace's and ER's std of mF1 (paper: 1.89 and 1.92)
-SEEDS_NEEDED = 5                   # seeds of fine-tuning, ER and OCLPlace the last three checks ask for
+SEEDS_NEEDED = 5                   # seeds the fine-tuning F check and the two seed-noise checks ask for
 
 
 def benchmark(records: list[dict]) -> str:
@@ -368,17 +370,26 @@ def benchmark(records: list[dict]) -> str:
         return one_per_seed([r for r in records if r['method'] == method and not beyond_paper(r) and
                              (m is None or r['memory_size'] == m) and (method != 'oclplace' or all(switches(r)))])
 
+    orders = {tuple(r['envs']): r for r in records}
+    if len(orders) > 1:
+        a, b = list(orders.values())[:2]
+        raise RecordError(f'--benchmark: the runs have different environments ({a["_dir"]}: {a["envs"]}, '
+                          f'{b["_dir"]}: {b["envs"]})')
     sc, offline, joint, ft = cell('scan_context'), cell('source_only'), cell('joint'), cell('finetune', BENCHMARK_M)
-    envs = next((r['envs'] for r in records), [])
+    envs = records[0]['envs']
 
     def last(runs: list[dict]) -> np.ndarray | None:
         """(T,) max F1 (%) on each environment after the last step, mean over the seeds."""
         return 100 * np.array([r['f1'][-1] for r in runs]).mean(0) if runs else None
     sc_f1, off_f1, joint_f1 = last(sc), last(offline), last(joint)
-    pairs = next(({e['env']: e['pairs_formed'] for e in r['mechanisms']} for r in records if r.get('mechanisms')),
-                 {})
+    # pairs an online method formed from each stream (the reference rows count none: they do not stream)
+    pairs = next(({e['env']: e['pairs_formed'] for e in r['mechanisms']} for r in records
+                  if r.get('mechanisms') and r['method'] not in REFERENCES), {})
     ft_f1 = 100 * np.array([r['f1'] for r in ft]).mean(0) if ft else None  # (T, T)
+    # intervals of the first seed's last step: Scan Context and the offline model learn nothing online, so
+    # every seed has the same F1 and the same interval
     ci = f1_ci95(sc[0]) if sc else None
+    off_ci = f1_ci95(offline[0]) if offline else None
 
     def num(v) -> str:
         return '–' if v is None else f'{v:.1f}'
@@ -411,8 +422,14 @@ def benchmark(records: list[dict]) -> str:
     else:
         checks.append((f'Scan Context within {lo:.0f}-{hi:.0f} on every environment', 'no Scan Context run', None))
     if sc_f1 is not None and off_f1 is not None:
+        def with_ci(v: float, interval: list | None) -> str:
+            return f'{v:.1f}' + ('' if interval is None else f' ({100 * interval[-1][0][0]:.1f}-'
+                                                             f'{100 * interval[-1][0][1]:.1f})')
+        overlap = ci is not None and off_ci is not None and \
+            off_ci[-1][0][0] <= ci[-1][0][1] and ci[-1][0][0] <= off_ci[-1][0][1]
         checks.append((f'offline model above Scan Context on {envs[0]}',
-                       f'{off_f1[0]:.1f} against {sc_f1[0]:.1f}', bool(off_f1[0] > sc_f1[0])))
+                       f'{with_ci(off_f1[0], off_ci)} against {with_ci(sc_f1[0], ci)}'
+                       + ('; the 95 % intervals overlap' if overlap else ''), bool(off_f1[0] > sc_f1[0])))
     else:
         checks.append(('offline model above Scan Context on the first environment',
                        'needs source-only and Scan Context runs', None))
@@ -426,7 +443,10 @@ def benchmark(records: list[dict]) -> str:
                        f'{ft_f1[0, 0]:.1f} after step 0, {ft_f1[1:, 0].min():.1f} at its lowest, {ft_f1[-1, 0]:.1f}'
                        ' at the end', bool(ft_f1[-1, 0] < ft_f1[0, 0])))
     else:
-        checks.append((f'fine-tuning F ≥ {FINETUNE_F_MIN:.0f} at M = {BENCHMARK_M}', 'no fine-tuning run', None))
+        checks.append((f'fine-tuning F ≥ {FINETUNE_F_MIN:.0f} at M = {BENCHMARK_M}, {SEEDS_NEEDED} seeds',
+                       'no fine-tuning run', None))
+        checks.append((f"fine-tuning's F1 on {envs[0]} falls after the later environments", 'no fine-tuning run',
+                       None))
     online = [pairs[e] for e in envs[1:] if e in pairs]
     checks.append((f'every online stream ≥ {STREAM_PAIRS_MIN} pairs',
                    f'{min(online)}-{max(online)}' if online else 'no run records its mechanisms',
@@ -495,8 +515,10 @@ def render(args: argparse.Namespace) -> str:
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
     reports = [f'--{f}' for f in ('benchmark', 'cost', 'mechanisms', 'steps') if getattr(args, f)]
-    if len(reports) > 1 or (reports and args.latex):
-        raise RecordError(f'{" and ".join(reports)} each print a Markdown report of their own: give one, no --latex')
+    if len(reports) > 1:
+        raise RecordError(f'{" and ".join(reports)} each print a report of their own: give one')
+    if reports and args.latex:
+        raise RecordError(f'{reports[0]} prints Markdown only: drop --latex')
     if args.only:
         if not (args.mechanisms or args.steps or args.cost):
             raise RecordError('--only works with --steps, --mechanisms or --cost')
@@ -504,9 +526,10 @@ def render(args: argparse.Namespace) -> str:
     if args.cost:
         return cost(records)
     if args.benchmark:
-        protocols = sorted({r['protocol'] for r in records})
-        if len(protocols) > 1:
-            raise RecordError(f'--benchmark checks one protocol at a time; the runs hold {", ".join(protocols)}')
+        other = sorted({r['protocol'] for r in records} - {'synthetic'})
+        if other:
+            raise RecordError(f'--benchmark checks the embedded world\'s design targets: only synthetic runs, '
+                              f'not {", ".join(other)}')
         return benchmark(records)
     if args.mechanisms or args.steps:
         text = mechanisms(records) if args.mechanisms else steps(records)

@@ -6,9 +6,9 @@ It runs on the same module, so both forwards share weights; their global descrip
 
 Measured: images/s at batch 1 and 32 (eval mode, no grad) for the paper preset (201 x 201, 8 rotations) and
 the CPU preset (65 x 65, 4 rotations): fp32 and channels_last, and on CUDA TF32, bf16 autocast and bf16 with
-channels_last; on a CPU with native bf16 (oneDNN: AVX512_BF16 or AMX) also bf16 with channels_last, the
-`precision: bf16` a user of such a CPU may choose. The forwards are timed in turn within each repeat and reported as min and median, with
-per-repeat speed-up ratios, so that a busy machine cannot fake a speed-up.
+channels_last; on a CPU with bf16 instructions (AVX512_BF16 or AMX) also bf16 with channels_last, the
+`precision: bf16` a user of such a CPU may choose. The forwards are timed in turn within each repeat and
+reported as min and median, with per-repeat speed-up ratios, so that a busy machine cannot fake a speed-up.
 
     python -c "import benchmarks.descriptor as b; print(b.run(quick=True))"
 """
@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
@@ -76,9 +77,14 @@ def _interleaved(fns: dict, x: torch.Tensor, iters: int, repeats: int) -> dict:
 
 
 def cpu_has_bf16() -> bool:
-    """Whether oneDNN runs bf16 natively on this CPU (AVX512_BF16 or AMX); elsewhere bf16 is emulated, slower
-    than fp32, and the benchmarks leave it out."""
-    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    """Whether this CPU has bf16 instructions (the avx512_bf16 or amx_bf16 flag of /proc/cpuinfo, so Linux
+    only) for oneDNN. torch's own mkldnn check also says yes on AVX-512 CPUs without them (Skylake to Ice
+    Lake), where bf16 is emulated and slower than fp32; the benchmarks leave it out there."""
+    try:
+        flags = Path('/proc/cpuinfo').read_text().split()
+    except OSError:
+        return False
+    return torch.backends.mkldnn.is_available() and bool({'avx512_bf16', 'amx_bf16'} & set(flags))
 
 
 def _autocast(device: torch.device, fn):
@@ -102,9 +108,10 @@ def _tf32(fn):
 
 
 def run(quick: bool = False) -> dict:
-    """Per preset and batch size: images/s of the fast forward (fp32, channels_last; on CUDA also TF32, bf16
-    and bf16 + channels_last) against the official forward, interleaved over repeats (min and median), and
-    the descriptors' max |diff| (fp32) and cosine (bf16) against the fast fp32 forward."""
+    """Per preset and batch size: images/s of the fast forward (fp32, channels_last; on CUDA also TF32 and
+    bf16; on CUDA and on a CPU with bf16 instructions bf16 + channels_last) against the official forward,
+    interleaved over repeats (min and median), and the descriptors' max |diff| (fp32) and min cosine (bf16 +
+    channels_last) against the fast fp32 forward."""
     device = torch.device('cuda' if torch.cuda.is_available() else 'cpu')
     cpu = device.type == 'cpu'
     bf16 = not cpu or cpu_has_bf16()

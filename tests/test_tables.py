@@ -326,8 +326,8 @@ def test_benchmark_reports_each_design_target_from_the_runs(tmp_path, capsys):
     fixed = lambda row: [row] * 3  # noqa: E731 (a reference row's model never changes)
     _write_run(tmp_path, 'scan_context', 0, 'scan_context', fixed([0.80, 0.60, 0.40]), 0.0)
     _write_run(tmp_path, 'source_only', 0, 'source_only', fixed([0.85, 0.30, 0.20]), 0.0)
-    for s in range(2):
-        _write_run(tmp_path, 'joint', s, 'joint', fixed([0.90, 0.70, 0.60 + 0.02 * s]), 0.0)
+    for s in range(2):  # joint counts no stream pairs (it does not stream): the check must not read them
+        _write_run(tmp_path, 'joint', s, 'joint', fixed([0.90, 0.70, 0.60 + 0.02 * s]), 0.0, pairs=0)
     for s in range(5):  # fine-tuning forgets 20 points of roads and 10 of campus: F = 15
         _write_run(tmp_path, 'finetune_m500', s, 'finetune',
                    [[0.85, 0.30, 0.20], [0.75, 0.80, 0.30], [0.65, 0.70, 0.90]], 0.15, pairs=1200)
@@ -338,12 +338,14 @@ def test_benchmark_reports_each_design_target_from_the_runs(tmp_path, capsys):
     assert rows['roads'] == ['80.0', '85.0', '90.0', '85.0 → 65.0', '–']
     assert rows['city'] == ['40.0', '20.0', '61.0', '90.0 → 90.0', '1201']
     assert rows['Scan Context within 35-90 on every environment'] == ['40.0-80.0', '✓']
-    assert rows['offline model above Scan Context on roads'] == ['85.0 against 80.0', '✓']
+    assert rows['offline model above Scan Context on roads'] == ['85.0 against 80.0', '✓']  # no intervals here
     assert rows['joint mF1 ≥ 70'] == ['73.67 ± 0.47 (2 seeds)', '✓']
     assert rows['fine-tuning F ≥ 10 at M = 500, 5 seeds'] == ['15.00 ± 0.00 (5 seeds)', '✓']
     assert rows["fine-tuning's F1 on roads falls after the later environments"] == \
         ['85.0 after step 0, 65.0 at its lowest, 65.0 at the end', '✓']
     assert rows['every online stream ≥ 1000 pairs'] == ['1200-1201', '✓']
+    joint_first = sorted(tables.load_records([tmp_path]), key=lambda r: r['method'] != 'joint')
+    assert _benchmark_rows(tables.benchmark(joint_first))['every online stream ≥ 1000 pairs'] == ['1200-1201', '✓']
     assert rows['ER std of mF1 ≤ 2.0 at M = 500, 5 seeds'][1] == '✓'  # std 1.58
     assert rows['OCLPlace std of mF1 ≤ 2.0 at M = 500, 5 seeds'] == ['72.20 ± 0.16 (5 seeds)', '✓']
 
@@ -362,6 +364,14 @@ def test_benchmark_names_what_fails_and_what_too_few_seeds_cannot_show(tmp_path,
     assert rows['Scan Context within 35-90 on every environment'] == \
         ['30.0-95.0; outside: campus 95.0, city 30.0', '✗']
     assert rows['offline model above Scan Context on roads'][1] == '✗'
+    for setting, lo in (('scan_context', 0.70), ('source_only', 0.65)):  # bootstrap intervals of each F1
+        path = tmp_path / setting / 's0' / 'results.json'
+        path.write_text(json.dumps({**json.loads(path.read_text()), 'f1_ci95': [[[lo, lo + 0.2]] * 3] * 3}))
+    assert tables.main([str(tmp_path), '--benchmark']) == 0
+    rows = _benchmark_rows(capsys.readouterr().out)
+    assert rows['roads'][0] == '80.0 (70.0-90.0)'
+    assert rows['offline model above Scan Context on roads'] == \
+        ['75.0 (65.0-85.0) against 80.0 (70.0-90.0); the 95 % intervals overlap', '✗']
     assert rows['joint mF1 ≥ 70'] == ['no joint run', '–']
     assert rows['fine-tuning F ≥ 10 at M = 500, 5 seeds'] == ['4.00 ± 0.00 (3 seeds)', '✗ by 3 of 5 seeds']
     assert rows["fine-tuning's F1 on roads falls after the later environments"][1] == '✗'
@@ -372,12 +382,23 @@ def test_benchmark_names_what_fails_and_what_too_few_seeds_cannot_show(tmp_path,
 
 def test_benchmark_checks_one_protocol_and_prints_nothing_else(tmp_path):
     _write_run(tmp_path, 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0)
-    with pytest.raises(tables.RecordError, match='--benchmark and --steps each print a Markdown report'):
+    with pytest.raises(tables.RecordError, match='--benchmark and --steps each print a report of their own'):
         tables.main([str(tmp_path), '--benchmark', '--steps'])
-    with pytest.raises(tables.RecordError, match='no --latex'):
+    with pytest.raises(tables.RecordError, match='--benchmark prints Markdown only: drop --latex'):
         tables.main([str(tmp_path), '--benchmark', '--latex'])
+    with pytest.raises(tables.RecordError, match='--only works with'):
+        tables.main([str(tmp_path), '--benchmark', '--only', 'source_only'])
     _write_run(tmp_path / 'real', 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0, protocol='real')
-    with pytest.raises(tables.RecordError, match='one protocol at a time; the runs hold real, synthetic'):
+    with pytest.raises(tables.RecordError, match='only synthetic runs, not real'):
+        tables.main([str(tmp_path), '--benchmark'])
+
+
+def test_benchmark_names_runs_of_different_environments(tmp_path):
+    _write_run(tmp_path, 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0)
+    _write_run(tmp_path, 'scan_context', 0, 'scan_context', [[0.8, 0.3, 0.2]] * 3, 0.0)
+    path = tmp_path / 'scan_context' / 's0' / 'results.json'
+    path.write_text(json.dumps({**json.loads(path.read_text()), 'envs': ['roads', 'city', 'campus']}))
+    with pytest.raises(tables.RecordError, match=r"different environments \(.*scan_context/s0: \['roads', 'city'"):
         tables.main([str(tmp_path), '--benchmark'])
 
 
@@ -396,3 +417,11 @@ def test_cost_sums_each_settings_run_time_over_its_seeds(tmp_path, capsys):
     assert '760 s of run time in all (0.21 h) on AMD EPYC × 2; 0.11 h on 2 one-thread workers' in text
     assert tables.main([str(tmp_path), '--cost', '--only', 'er*']) == 0
     assert 'joint' not in capsys.readouterr().out
+    path = tmp_path / 'joint' / 's0' / 'results.json'  # a run on 2 threads: no one-thread-worker estimate
+    path.write_text(json.dumps({**json.loads(path.read_text()), 'config': {'num_threads': 2}}))
+    assert tables.main([str(tmp_path), '--cost']) == 0
+    text = capsys.readouterr().out
+    assert text.rstrip().endswith('on AMD EPYC × 2') and "| joint | 1 | 2 |" in text
+    _write_run(tmp_path / 'untimed', 'er_m500', 0, 'er', [[0.8, 0.3, 0.2]] * 3, 0.0)  # no time_s
+    with pytest.raises(tables.RecordError, match='records its time_s'):
+        tables.main([str(tmp_path / 'untimed'), '--cost'])
