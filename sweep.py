@@ -20,7 +20,7 @@ import os
 import shutil
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -117,21 +117,21 @@ def launch(job: Job, threads: int) -> int:
         return subprocess.run(job.command(threads), cwd=REPO, stdout=subprocess.DEVNULL, stderr=err).returncode
 
 
-def waves(jobs: list[Job]) -> list[list[Job]]:
+def stages(jobs: list[Job]) -> tuple[Job | None, list[Job], list[Job]]:
     """Split the jobs (the runs still to do) so that no two concurrent runs build the same cache entry.
 
     On one machine the caches are locked (utils.locks), so this only saves workers from waiting on a lock;
     on SLURM, runs on different nodes may share a network file system that ignores the locks.
 
-    Wave 1: one job alone (it generates the synthetic world and the BEV caches, shared by every run, and the
+    The lead: one job alone (it generates the synthetic world and the BEV caches, shared by every run, and the
     offline model, shared by every seed: pretrain.seed). It is a source-only run where the sweep has one: that
     builds the same and then only evaluates, so the other cores wait minutes, not a whole online run (on
-    2 cores the first A-GEM run kept one idle for 20 min). Wave 2: the first seed of every other cell (each
-    builds what only its cell uses, such as Scan Context's descriptors). Wave 3: the other seeds. A finished
-    run (`done`) has built what its run needs: once the sweep folder holds one, no run leads alone, and a cell
-    with one needs no first seed of its own (a relaunch with more seeds runs all at once). Within a wave the
-    runs start longest first (Method.relative_cost: A-GEM and joint before the others, reference rows last).
-    Assumes the cells share data and offline settings, as the table configs do.
+    2 cores the first A-GEM run kept one idle for 20 min). The firsts: the first seed of every other cell
+    (each builds what only its cell uses, such as Scan Context's descriptors). The rest: the other seeds. A
+    finished run (`done`) has built what its run needs: once the sweep folder holds one, there is no lead, and
+    a cell with one needs no first seed of its own (a relaunch with more seeds starts them all at once). The
+    firsts and the rest are each sorted longest first (Method.relative_cost: A-GEM and joint before the
+    others, reference rows last). Assumes the cells share data and offline settings, as the table configs do.
     """
     cells = list(dict.fromkeys(j.run_dir.parent for j in jobs))
     built = {cell for cell in cells if any(cell.glob('*/done'))}
@@ -141,9 +141,36 @@ def waves(jobs: list[Job]) -> list[list[Job]]:
     if firsts and not shared_built:
         lead = next((j for j in firsts if j.method == 'source_only'), firsts[0])
     rest = [j for j in jobs if j not in firsts]
-    # longest first within a wave, so that the wave does not end on one long run beside idle workers
-    by_cost = lambda wave: sorted(wave, key=lambda j: -j.cost)  # noqa: E731 (stable: config order otherwise)
-    return [w for w in ([lead] if lead else [], by_cost([j for j in firsts if j is not lead]), by_cost(rest)) if w]
+    # longest first, so that the sweep does not end on one long run beside idle workers
+    by_cost = lambda part: sorted(part, key=lambda j: -j.cost)  # noqa: E731 (stable: config order otherwise)
+    return lead, by_cost([j for j in firsts if j is not lead]), by_cost(rest)
+
+
+def waves(jobs: list[Job]) -> list[list[Job]]:
+    """stages() as waves, each started when the one before has ended (the SLURM arrays, --dry-run): the lead
+    alone, then the firsts, then the rest; empty waves left out."""
+    lead, firsts, rest = stages(jobs)
+    return [w for w in ([lead] if lead else [], firsts, rest) if w]
+
+
+def prerequisites(jobs: list[Job]) -> list[tuple[Job, list[int]]]:
+    """The jobs in waves() order, each with the positions (in that order) of the jobs that must end before
+    it starts: the lead before every other job, and a cell's first seed before the cell's other seeds. A
+    local sweep starts each job once these have ended, rather than waiting for a whole wave: a cell's later
+    seeds need not wait for another cell's first seed (on 2 cores, make quick's second wave ended on
+    one run beside an idle worker)."""
+    lead, firsts, rest = stages(jobs)
+    order = ([lead] if lead else []) + firsts + rest
+    at = {id(j): i for i, j in enumerate(order)}
+    first_of = {j.run_dir.parent: at[id(j)] for j in ([lead] if lead else []) + firsts}
+    out = []
+    for job in order:
+        after = [] if lead is None or job is lead else [at[id(lead)]]
+        first = first_of.get(job.run_dir.parent)
+        if first is not None and first != at[id(job)] and first not in after:
+            after.append(first)
+        out.append((job, after))
+    return out
 
 
 def local_threads(workers: int) -> int:
@@ -152,20 +179,31 @@ def local_threads(workers: int) -> int:
 
 
 def run_local(jobs: list[Job], workers: int) -> list[Job]:
-    """Run the jobs wave by wave, `workers` at a time; return the failed jobs.
+    """Run the jobs `workers` at a time, each as soon as its prerequisites() have ended (failed or not: a
+    later seed then builds what it needs itself, under the cache locks) and a worker is free, in waves()
+    order among those ready; return the failed jobs.
 
-    Every run gets cores // workers torch threads, in whichever wave it runs: the thread count changes a
-    run's numbers (the reduction order), so a run repeated alone or relaunched later gives the numbers it
-    gave in the full sweep. The first wave's one run leaves the other cores idle; its offline pre-training
-    has its own thread count (pretrain.num_threads)."""
-    failed = []
+    Every run gets cores // workers torch threads, whenever it runs: the thread count changes a run's
+    numbers (the reduction order), so a run repeated alone or relaunched later gives the numbers it gave in
+    the full sweep. The lead runs alone and leaves the other cores idle; its offline pre-training has its
+    own thread count (pretrain.num_threads)."""
     threads = local_threads(workers)
-    for wave in waves(jobs):
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            codes = list(pool.map(lambda j: launch(j, threads), wave))
-        for job, code in zip(wave, codes):
-            print(f'{"ok" if code == 0 else f"FAILED (exit {code})":>16}  {job.run_dir}', flush=True)
-        failed += [j for j, c in zip(wave, codes) if c != 0]
+    order = prerequisites(jobs)
+    waiting, ended, running, failed = list(range(len(order))), set(), {}, []
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        while waiting or running:
+            ready = [i for i in waiting if all(k in ended for k in order[i][1])]
+            for i in ready[:workers - len(running)]:
+                waiting.remove(i)
+                running[pool.submit(launch, order[i][0], threads)] = i
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                i = running.pop(future)
+                job, code = order[i][0], future.result()
+                ended.add(i)
+                print(f'{"ok" if code == 0 else f"FAILED (exit {code})":>16}  {job.run_dir}', flush=True)
+                if code != 0:
+                    failed.append(job)
     return failed
 
 

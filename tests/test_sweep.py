@@ -1,6 +1,7 @@
 """sweep.py with a fake runner (no training), and the committed Table II / III cell configs."""
 import json
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -203,3 +204,36 @@ def test_every_wave_runs_with_the_same_thread_count(tmp_path, fake_launch, monke
     monkeypatch.setattr(sweep.os, 'cpu_count', lambda: 4)
     assert sweep.main([*CELLS, '--seeds', '2', '--workers', '2', '--root', str(tmp_path)]) == 0
     assert len(fake_launch) == 4 and {threads for _, threads in fake_launch} == {2}
+
+
+def test_a_later_seed_starts_when_its_cells_first_seed_ends_not_when_the_wave_does(tmp_path, monkeypatch):
+    # Lead source_only/s0 alone; then joint/s0 (long) and er_m500/s0 (short). er_m500/s1 needs only er_m500/s0:
+    # it must start while joint/s0 still runs (waves would hold it until joint/s0 ends; joint/s0 here waits
+    # for it, up to 10 s, and records whether it came).
+    cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('er_m500', 'source_only', 'joint')]
+    jobs = sweep.plan(cells, 2, tmp_path, [], [])
+    er_s1_started, events = threading.Event(), []
+
+    def launch(job, threads):
+        name = f'{job.run_dir.parent.name}/s{job.seed}'
+        events.append(name)
+        if name == 'er_m500/s1':
+            er_s1_started.set()
+        if name == 'joint/s0':
+            events.append(f'joint/s0 saw er_m500/s1: {er_s1_started.wait(timeout=10)}')
+        return 1 if name == 'source_only/s1' else 0
+
+    monkeypatch.setattr(sweep, 'launch', launch)
+    failed = sweep.run_local(jobs, 2)
+    assert events[0] == 'source_only/s0' and 'joint/s0 saw er_m500/s1: True' in events
+    assert events.index('joint/s1') > events.index('joint/s0 saw er_m500/s1: True')  # after its own first seed
+    assert len([e for e in events if '/s' in e and 'saw' not in e]) == 6  # every run once
+    assert [f'{j.run_dir.parent.name}/s{j.seed}' for j in failed] == ['source_only/s1']
+
+
+def test_prerequisites_are_the_lead_and_the_cells_first_seed(tmp_path):
+    cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('er_m500', 'source_only')]
+    order = sweep.prerequisites(sweep.plan(cells, 2, tmp_path, [], []))
+    names = [f'{j.run_dir.parent.name}/s{j.seed}' for j, _ in order]
+    assert names == ['source_only/s0', 'er_m500/s0', 'er_m500/s1', 'source_only/s1']
+    assert [after for _, after in order] == [[], [0], [0, 1], [0]]
