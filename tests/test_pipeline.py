@@ -387,7 +387,8 @@ def test_ctrl_c_of_a_script_exits_130_without_traceback(cache, tmp_path):
         assert proc.poll() is None and time.time() < deadline
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
-    assert proc.wait(120) == 130 and proc.stderr.read() == 'interrupted (Ctrl-C)\n'
+    rc, err = proc.wait(120), proc.stderr.read()
+    assert (rc, err) == (130, 'interrupted (Ctrl-C)\n')  # a failure shows what the script printed instead
 
 
 def holder(folder: Path) -> subprocess.Popen:
