@@ -113,9 +113,15 @@ def paper(pair: tuple | None) -> tuple[Stat | None, Stat | None]:
 
 # ==== the two tables ====
 
-def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None:
-    full = [r for r in records if r['method'] in TABLE2_METHODS and not beyond_paper(r) and
+def table2_runs(records: list[dict]) -> list[dict]:
+    """The runs Table II reports: its methods, OCLPlace only with its three components on, nothing beyond the
+    paper."""
+    return [r for r in records if r['method'] in TABLE2_METHODS and not beyond_paper(r) and
             (r['method'] != 'oclplace' or all(switches(r)))]
+
+
+def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None:
+    full = table2_runs(records)
     sizes = sorted({r['memory_size'] for r in full if r['method'] not in REFERENCES}) or \
         sorted({r['memory_size'] for r in full})
     methods = [m for m in TABLE2_METHODS if any(r['method'] == m for r in full)]
@@ -366,9 +372,10 @@ def benchmark(records: list[dict]) -> str:
     """Markdown: per environment, the rows that tell what the benchmark measures (Scan Context, the offline
     model, joint, fine-tuning's own-step and last-step F1, the online stream's pairs), then each design target
     with what the records give and whether it is met. A check that needs runs the records lack says so."""
+    reported = table2_runs(records)
+
     def cell(method: str, m: int | None = None) -> list[dict]:
-        return one_per_seed([r for r in records if r['method'] == method and not beyond_paper(r) and
-                             (m is None or r['memory_size'] == m) and (method != 'oclplace' or all(switches(r)))])
+        return one_per_seed([r for r in reported if r['method'] == method and (m is None or r['memory_size'] == m)])
 
     orders = {tuple(r['envs']): r for r in records}
     if len(orders) > 1:
