@@ -9,7 +9,9 @@ csiro-robotics/LoGG3D-Net evaluation/eval_sequence.py, and InCloud, eval/eval_si
   * The top-1 candidate is the searchable frame nearest in plain L2 descriptor distance d.
     Queries with no searchable frame are skipped (counted, never scored).
   * The query is a *revisit* if some searchable frame lies within revisit_radius_m (metres,
-    3-D, or 2-D x-y with planar=True).
+    3-D, or 2-D x-y with planar=True). With min_support = m > 1 (eval.min_support; 1, the paper's
+    rule, on real data) a revisit with fewer than m searchable frames within the radius is *marginal*
+    and, like a skipped query, never scored.
   * At threshold tau the candidate is accepted iff d <= tau. Accepted and the top-1 within
     revisit_radius_m -> TP; accepted and the top-1 beyond fp_radius_m -> FP (this includes
     queries that are not revisits); accepted and the top-1 in the grey zone
@@ -130,19 +132,22 @@ def top1_candidates(desc: np.ndarray, times: np.ndarray, exclusion_s: float,
 
 
 def distance_to_past(positions: np.ndarray, times: np.ndarray, exclusion_s: float,
-                     planar: bool = False) -> np.ndarray:
-    """(N,) float64 metres from each frame to its nearest searchable frame (inf when none).
+                     planar: bool = False, rank: int = 1) -> np.ndarray:
+    """(N,) float64 metres from each frame to its rank-th nearest searchable frame (inf when fewer).
 
     positions: (N, 3) metres; distance in 3-D, or in x-y only when planar. Searchable as in
     top1_candidates. Exact differences (no |a|^2+|b|^2-2ab) so radius boundaries are honoured;
-    blocks keep the scratch at about 32 MB whatever N.
+    blocks keep the scratch at about 32 MB whatever N. rank = m answers "do m frames lie within r?"
+    (eval.min_support).
     """
+    if isinstance(rank, bool) or not isinstance(rank, (int, np.integer)) or rank < 1:
+        raise ValueError(f"rank: expected an int >= 1, got {rank!r}")
     p = _check_positions(positions, None, planar)
     n = p.shape[0]
     k = searchable_count(_check_times(times, n), exclusion_s)
     out = np.full(n, np.inf)
     rows = max(1, _PAIRS_PER_BLOCK // max(n, 1))
-    for a in range(int(np.count_nonzero(k == 0)), n, rows):
+    for a in range(int(np.count_nonzero(k < rank)), n, rows):
         b = min(a + rows, n)
         lo, hi = int(k[a]), int(k[b - 1])
         d2 = np.zeros((b - a, hi))
@@ -150,8 +155,22 @@ def distance_to_past(positions: np.ndarray, times: np.ndarray, exclusion_s: floa
             d2 += np.square(p[a:b, None, axis] - p[None, :hi, axis])
         tail = d2[:, lo:hi]
         tail[np.arange(lo, hi)[None, :] >= k[a:b, None]] = np.inf
-        out[a:b] = np.sqrt(d2.min(axis=1))
+        nearest = d2.min(axis=1) if rank == 1 else np.partition(d2, rank - 1, axis=1)[:, rank - 1]
+        out[a:b] = np.sqrt(nearest)
     return out
+
+
+def marginal_revisits(positions: np.ndarray, times: np.ndarray, revisit_radius_m: float, exclusion_s: float,
+                      min_support: int, planar: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(revisit (N,) bool, marginal (N,) bool): a frame is a revisit when some searchable frame lies within
+    the radius; a revisit is marginal when fewer than min_support do. One frame at the radius's edge makes
+    a coin flip of a query, not a measurement, so eval.min_support > 1 leaves marginal queries out of every
+    count; min_support = 1 (the paper's rule) marks none."""
+    near = distance_to_past(positions, times, exclusion_s, planar) <= revisit_radius_m
+    if min_support == 1:
+        return near, np.zeros_like(near)
+    supported = distance_to_past(positions, times, exclusion_s, planar, rank=min_support) <= revisit_radius_m
+    return near, near & ~supported
 
 
 # ==== outcomes and scores ====
@@ -163,7 +182,9 @@ class LoopClosureOutcomes:
     query: frame index; dist: top-1 descriptor distance (accepted iff dist <= threshold);
     revisit: some searchable frame within the revisit radius; correct: top-1 within the revisit
     radius (TP if accepted); wrong: top-1 beyond the FP radius (FP if accepted). Neither correct
-    nor wrong = grey zone. n_skipped: queries with no searchable frame, left out of every count.
+    nor wrong = grey zone. n_skipped: queries with no searchable frame, n_marginal: revisit queries with
+    fewer than min_support searchable frames within the radius (marginal_revisits); both are left out of
+    every count.
     """
     query: np.ndarray
     dist: np.ndarray
@@ -171,6 +192,7 @@ class LoopClosureOutcomes:
     correct: np.ndarray
     wrong: np.ndarray
     n_skipped: int
+    n_marginal: int = 0
 
     def __post_init__(self) -> None:
         q = np.shape(self.query)
@@ -218,13 +240,15 @@ class MaxF1:
 
 def loop_closure_outcomes(top1_idx: np.ndarray, top1_dist: np.ndarray, positions: np.ndarray,
                           times: np.ndarray, revisit_radius_m: float, exclusion_s: float,
-                          fp_radius_m: float | None = None, planar: bool = False) -> LoopClosureOutcomes:
+                          fp_radius_m: float | None = None, planar: bool = False,
+                          min_support: int = 1) -> LoopClosureOutcomes:
     """Label every query from its top-1 (as returned by top1_candidates with the same exclusion_s).
 
     positions: (N, 3) metres; times: (N,) seconds, sorted. Radii compare with <=: a top-1 at exactly
     revisit_radius_m is correct, one at exactly fp_radius_m is in the grey zone. fp_radius_m=None
-    means fp_radius_m = revisit_radius_m. Raises ValueError when a top-1 is not searchable or the
-    skipped queries do not match the exclusion window.
+    means fp_radius_m = revisit_radius_m. Marginal revisits (marginal_revisits with min_support) are left
+    out. Raises ValueError when a top-1 is not searchable or the skipped queries do not match the exclusion
+    window.
     """
     idx = np.asarray(top1_idx)
     d = np.asarray(top1_dist, dtype=np.float64)
@@ -241,14 +265,15 @@ def loop_closure_outcomes(top1_idx: np.ndarray, top1_dist: np.ndarray, positions
     if np.any((idx >= 0) != has) or np.any(idx[has] >= k[has]):
         raise ValueError("top1_idx: must be -1 exactly where no frame is searchable and otherwise a "
                          "searchable frame (same times and exclusion_s as top1_candidates)")
-    q = np.flatnonzero(has)
+    near, marginal = marginal_revisits(positions, times, revisit_radius_m, exclusion_s, min_support, planar)
+    q = np.flatnonzero(has & ~marginal)
     geo = np.linalg.norm(p[q] - p[idx[q]], axis=1)  # metres from each query to its top-1
     correct = geo <= revisit_radius_m
     # A correct top-1 is itself a searchable frame within the radius; or-ing it in keeps that true
     # when the two distance computations differ in the last bit at the boundary.
-    revisit = (distance_to_past(positions, times, exclusion_s, planar)[q] <= revisit_radius_m) | correct
+    revisit = near[q] | correct
     return LoopClosureOutcomes(query=q, dist=d[q], revisit=revisit, correct=correct, wrong=geo > fp_radius_m,
-                               n_skipped=int(n - q.size))
+                               n_skipped=int(np.count_nonzero(~has)), n_marginal=int(np.count_nonzero(marginal)))
 
 
 def confusion_at(outcomes: LoopClosureOutcomes, threshold: float) -> Confusion:
@@ -335,28 +360,29 @@ def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: in
 
 def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray, revisit_radius_m: float,
                       exclusion_s: float, fp_radius_m: float | None = None, planar: bool = False,
-                      chunk: int = DEFAULT_CHUNK, draws_out: list | None = None) -> dict:
+                      chunk: int = DEFAULT_CHUNK, draws_out: list | None = None, min_support: int = 1) -> dict:
     """Loop-closure scores of one sequence from (N, D) descriptors: top1_candidates, then score_top1."""
     _check_positions(positions, np.shape(desc)[0], planar)  # fail before the expensive search
     idx, dist = top1_candidates(desc, times, exclusion_s, chunk)
     return score_top1(idx, dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m, planar,
-                      draws_out=draws_out)
+                      draws_out=draws_out, min_support=min_support)
 
 
 def score_top1(top1_idx: np.ndarray, top1_dist: np.ndarray, positions: np.ndarray, times: np.ndarray,
                revisit_radius_m: float, exclusion_s: float, fp_radius_m: float | None = None, planar: bool = False,
-               distance: str = 'l2', draws_out: list | None = None) -> dict:
+               distance: str = 'l2', draws_out: list | None = None, min_support: int = 1) -> dict:
     """Loop-closure scores of one sequence as a JSON-able dict (protocol in the module docstring), from each
     query's top-1 (N,) index and distance (-1 / inf where no frame is searchable, as top1_candidates returns
     them; any search that honours the same exclusion window may supply them: Scan Context does).
 
     positions: (N, 3) metres; times: (N,) seconds, sorted. Keys: max_f1, recall_at_1, threshold (None when no
     threshold gives a TP), precision, recall, tp, fp, fn, tn, ignored (at the F1max threshold), n_frames,
-    n_queries (queries with a searchable frame), n_skipped, n_revisits, max_f1_ci95 (the 2.5 and 97.5
-    percentiles of `bootstrap_max_f1`), and settings (the protocol parameters and `distance`, echoed).
+    n_queries (scored queries: a searchable frame, not marginal), n_skipped, n_marginal, n_revisits,
+    max_f1_ci95 (the 2.5 and 97.5 percentiles of `bootstrap_max_f1`), and settings (the protocol parameters
+    and `distance`, echoed).
     """
     o = loop_closure_outcomes(top1_idx, top1_dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m,
-                              planar)
+                              planar, min_support)
     best = max_f1(o)
     c = best.counts
     draws = bootstrap_max_f1(o)
@@ -369,29 +395,32 @@ def score_top1(top1_idx: np.ndarray, top1_dist: np.ndarray, positions: np.ndarra
         "precision": best.precision, "recall": best.recall,
         "tp": c.tp, "fp": c.fp, "fn": c.fn, "tn": c.tn, "ignored": c.ignored,
         "n_frames": int(np.shape(top1_idx)[0]), "n_queries": int(o.query.size), "n_skipped": o.n_skipped,
-        "n_revisits": int(np.count_nonzero(o.revisit)),
+        "n_marginal": o.n_marginal, "n_revisits": int(np.count_nonzero(o.revisit)),
         "settings": {"revisit_radius_m": float(revisit_radius_m),
                      "fp_radius_m": float(revisit_radius_m if fp_radius_m is None else fp_radius_m),
-                     "exclusion_s": float(exclusion_s), "planar": bool(planar),
+                     "exclusion_s": float(exclusion_s), "min_support": int(min_support), "planar": bool(planar),
                      "distance": distance, "sweep": "exact"},
     }
 
 
 def detection_scores(match: np.ndarray, positions: np.ndarray, times: np.ndarray, revisit_radius_m: float,
-                     exclusion_s: float, fp_radius_m: float | None = None) -> dict:
+                     exclusion_s: float, fp_radius_m: float | None = None, min_support: int = 1) -> dict:
     """Precision, recall and F1 of an online detector's own decisions on one sequence (no threshold sweep).
 
     match: (N,) int, the earlier frame each frame was closed with (-1: no closure); positions (N, 3) m and
     times (N,) s of the ground truth. The outcomes follow the protocol above: a closure within
     revisit_radius_m of its query is a TP, one beyond fp_radius_m (default: the revisit radius) an FP, one in
     between ignored; a revisit (a frame older than exclusion_s lies within the radius) without a closure is
-    an FN. Keys: tp, fp, fn, ignored, precision, recall, f1 (0 when undefined), n_revisits.
+    an FN; marginal revisits (marginal_revisits) count nowhere, closed or not. Keys: tp, fp, fn, ignored,
+    precision, recall, f1 (0 when undefined), n_revisits, n_marginal.
     """
     match = np.asarray(match, dtype=np.int64)
     p = _check_positions(positions, match.shape[0], planar=False)
-    revisit = distance_to_past(p, times, exclusion_s) <= _check_length("revisit_radius_m", revisit_radius_m, True)
+    revisit_radius_m = _check_length("revisit_radius_m", revisit_radius_m, True)
+    revisit, marginal = marginal_revisits(p, times, revisit_radius_m, exclusion_s, min_support)
     fp_radius = revisit_radius_m if fp_radius_m is None else _check_length("fp_radius_m", fp_radius_m, True)
-    closed = match >= 0
+    closed = (match >= 0) & ~marginal
+    revisit &= ~marginal
     dist = np.full(match.shape[0], np.inf)
     dist[closed] = np.linalg.norm(p[closed] - p[match[closed]], axis=1)
     tp = int(np.count_nonzero(closed & (dist <= revisit_radius_m)))
@@ -399,7 +428,8 @@ def detection_scores(match: np.ndarray, positions: np.ndarray, times: np.ndarray
     fn = int(np.count_nonzero(revisit & ~closed))
     return {"tp": tp, "fp": fp, "fn": fn, "ignored": int(np.count_nonzero(closed)) - tp - fp,
             "precision": tp / (tp + fp) if tp + fp else 0.0, "recall": tp / (tp + fn) if tp + fn else 0.0,
-            "f1": 2 * tp / (2 * tp + fp + fn) if tp else 0.0, "n_revisits": int(np.count_nonzero(revisit))}
+            "f1": 2 * tp / (2 * tp + fp + fn) if tp else 0.0, "n_revisits": int(np.count_nonzero(revisit)),
+            "n_marginal": int(np.count_nonzero(marginal))}
 
 
 def environment_row(name: str, per_seq: list[dict], draws: list[np.ndarray]) -> dict:

@@ -115,7 +115,9 @@ def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> d
     (map_closures/pipeline.py, version 2.2): a map is closed once the odometry is MAP_TRAVEL_M from its origin,
     and the next one starts with the points of the closed map that lie within MAP_TRAVEL_M of its new origin
     (overlapping maps). The pipeline uses KISS-ICP's max range (100 m) as that distance; the synthetic test
-    sessions turn back within 100 m, so they would hold one or two maps."""
+    sessions turn back within 100 m, so they would hold one or two maps. A map is a revisit when one of its
+    scans lies within the radius of an older map's scan: eval.min_support applies to scans, not maps, so this
+    row counts no marginal revisits."""
     from map_closures.config import MapClosuresConfig
     from map_closures.map_closures import MapClosures
     closer, cfg = MapClosures(MapClosuresConfig()), MapClosuresConfig()
@@ -266,7 +268,7 @@ def main(argv=None) -> None:
             drift[f'{env}/{seq.name}'] = error = odometry_error(odom, seq.poses)
             print(f'{seq.name}: odometry error {error["max_m"]:.1f} m at most', flush=True)
             score = lambda m: metrics.detection_scores(m, gt, seq.times, ev['revisit_radius_m'],  # noqa: E731
-                                                       ev['exclusion_s'], ev['fp_radius_m'])
+                                                       ev['exclusion_s'], ev['fp_radius_m'], ev['min_support'])
             per['OCLPlace online'].append(score(match))
             per['frozen offline'].append(score(stream(frozen, seq, odom)))
             if sc is not None:

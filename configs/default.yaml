@@ -158,13 +158,16 @@ synthetic:                   # the embedded LiDAR world (datasets/synthetic); pr
     noise_scale: 1.0         # float >= 0; multiplier on each sensor's range noise (0 = exact ranges)
     dropout_prob: 0.01       # float in [0, 1); share of returns lost at random
     workers: 2               # int >= 1; processes generating environments in parallel
-  environments:              # z_range_m > 0 or null, aggregate >= 1, eval radii and exclusion_s >= 0
-    roads:   {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
-    campus:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
-    city:    {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
-    garden:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
-    forest:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0}}
-    aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0},
+  environments:              # z_range_m > 0 or null, aggregate >= 1, eval radii and exclusion_s >= 0, min_support
+                             # int >= 1: a revisit query with fewer searchable frames within the radius is left out
+                             # of every count (metrics.marginal_revisits; 3 here, so every scored revisit has a
+                             # few frames to find, 1 on the real data as in the paper)
+    roads:   {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0, min_support: 3}}
+    campus:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0, min_support: 3}}
+    city:    {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0, min_support: 3}}
+    garden:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0, min_support: 3}}
+    forest:  {bev: density, z_range_m: null, aggregate: 1, eval: {revisit_radius_m: 5.0, fp_radius_m: null, exclusion_s: 30.0, min_support: 3}}
+    aerial:  {bev: height, z_range_m: 200.0, aggregate: 10, eval: {revisit_radius_m: 10.0, fp_radius_m: null, exclusion_s: 30.0, min_support: 3},
               scan_context_height_m: 47.0}  # aerial only: Scan Context's lidar_height_m (45 m flight altitude + 2 m)
 
 # Evaluation settings of the real datasets (the paper states none): revisit radius 5 m and a 20 m false-
@@ -178,10 +181,10 @@ real:                        # the paper's datasets in their native layouts (REA
   order: [kitti, nclt, helipr, botanic, wildplaces, mars]  # non-empty, each environment once
   environments:              # loader: kitti | nclt | helipr | botanic | wildplaces | mars; path below data_root;
                              # subsample_m >= 0 and the rest as under synthetic.environments
-    kitti:      {loader: kitti,      path: kitti,      train: '00',         test: ['02', '08'],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 30.0}}
-    nclt:       {loader: nclt,       path: nclt,       train: '2013-02-23', test: ['2012-09-28', '2012-11-16'], bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
-    helipr:     {loader: helipr,     path: helipr,     train: KAIST04,      test: [KAIST06],                    bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
-    botanic:    {loader: botanic,    path: botanic,    train: '1005_00',    test: ['1006_01', '1008_03'],       bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0}}
-    wildplaces: {loader: wildplaces, path: wildplaces, train: V-01,         test: [V-04, K-04],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 300.0}}
-    mars:       {loader: mars,       path: mars,       train: AMtown02,     test: [AMtown01],                   bev: height,  z_range_m: 200.0, aggregate: 10, subsample_m: 1.0, eval: {revisit_radius_m: 10.0, fp_radius_m: 20.0, exclusion_s: 90.0},
+    kitti:      {loader: kitti,      path: kitti,      train: '00',         test: ['02', '08'],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 30.0, min_support: 1}}
+    nclt:       {loader: nclt,       path: nclt,       train: '2013-02-23', test: ['2012-09-28', '2012-11-16'], bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0, min_support: 1}}
+    helipr:     {loader: helipr,     path: helipr,     train: KAIST04,      test: [KAIST06],                    bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0, min_support: 1}}
+    botanic:    {loader: botanic,    path: botanic,    train: '1005_00',    test: ['1006_01', '1008_03'],       bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0, min_support: 1}}
+    wildplaces: {loader: wildplaces, path: wildplaces, train: V-01,         test: [V-04, K-04],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 300.0, min_support: 1}}
+    mars:       {loader: mars,       path: mars,       train: AMtown02,     test: [AMtown01],                   bev: height,  z_range_m: 200.0, aggregate: 10, subsample_m: 1.0, eval: {revisit_radius_m: 10.0, fp_radius_m: 20.0, exclusion_s: 90.0, min_support: 1},
                  ground_truth: auto, time_offset_s: 0.0}  # MARS-LVIG only: auto | rtk | tum; RTK clock - LiDAR clock, s

@@ -12,6 +12,8 @@ reports what decides the statistical power of its max-F1 score:
     lateral offset    of the query from the nearest searchable frame, across that frame's heading, m
     database support  searchable frames within the radius per revisit query (a query with one marginal
                       match is a coin flip, not a measurement)
+    marginal          revisit queries with fewer than eval.min_support such frames: never scored
+                      (metrics.marginal_revisits), so left out of every other count here too
     stream pairs      frames of the training stream that get a query-positive partner (PairFormer rule:
                       an earlier frame of the last `window` within [tau_min, tau_pos]): what fills a memory
 
@@ -22,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from metrics import searchable_count
+from metrics import marginal_revisits, searchable_count
 
 
 def _heading(poses: np.ndarray) -> np.ndarray:
@@ -41,26 +43,30 @@ def segments(mask: np.ndarray, gap_frames: int = 2) -> list[tuple[int, int]]:
 
 
 def revisit_stats(poses: np.ndarray, times: np.ndarray, radius_m: float, exclusion_s: float,
-                  gap_frames: int = 2) -> dict:
+                  min_support: int = 1, gap_frames: int = 2) -> dict:
     """Revisit structure of one test sequence: poses (N, 4, 4) world <- sensor, times (N,) s.
 
-    Distances are 3-D, as in metrics.evaluate_sequence; the lateral offset is measured in the ground plane.
+    Distances are 3-D and use the metric's own arithmetic (metrics.distance_to_past), so a frame at the
+    radius counts as it does in the scores; the lateral offset is measured in the ground plane.
     """
     p = poses[:, :3, 3]
     xy = p[:, :2]
     k = searchable_count(times, exclusion_s)  # frame j is searchable for query i iff j < k[i]
-    near = cKDTree(p).query_ball_point(p, radius_m)
+    near, marginal = marginal_revisits(p, times, radius_m, exclusion_s, min_support)
+    revisit = near & ~marginal
+    # Candidates from the tree with a margin, then the exact test: cKDTree compares squared distances, which
+    # can round the other way at the radius.
+    candidates = cKDTree(p).query_ball_point(p, radius_m * (1 + 1e-9) + 1e-9)
     heading = _heading(poses)
-    revisit = np.zeros(len(xy), bool)
     support = np.zeros(len(xy), int)
     lateral = np.full(len(xy), np.nan)
     opposite = np.zeros(len(xy), bool)
-    for i, js in enumerate(near):
-        js = np.asarray([j for j in js if j < k[i]], int)
-        if js.size == 0:
-            continue
-        revisit[i], support[i] = True, js.size
-        j = js[np.argmin(np.linalg.norm(p[js] - p[i], axis=1))]
+    for i in np.flatnonzero(revisit):
+        js = np.asarray([j for j in candidates[i] if j < k[i]], int)
+        d = np.sqrt(np.square(p[js] - p[i]).sum(axis=1))
+        js, d = js[d <= radius_m], d[d <= radius_m]
+        support[i] = js.size
+        j = js[np.argmin(d)]
         rel = xy[i] - xy[j]
         lateral[i] = abs(-np.sin(heading[j]) * rel[0] + np.cos(heading[j]) * rel[1])
         opposite[i] = abs(np.angle(np.exp(1j * (heading[i] - heading[j])))) > np.pi / 2
@@ -73,7 +79,7 @@ def revisit_stats(poses: np.ndarray, times: np.ndarray, radius_m: float, exclusi
         'opposite_direction': int((revisit & opposite).sum()),
         'lateral_offset_m': [float(lat.min()), float(np.median(lat)), float(lat.max())] if lat.size else [],
         'min_support': int(support[revisit].min()) if revisit.any() else 0,
-        'support_below_3': int((support[revisit] < 3).sum()),
+        'marginal': int(marginal.sum()),
     }
 
 
@@ -91,7 +97,8 @@ def stream_pairs(poses: np.ndarray, tau_min_m: float, tau_pos_m: float, window: 
 def environment_stats(train: tuple[np.ndarray, np.ndarray], tests: list[tuple[np.ndarray, np.ndarray]],
                       eval_cfg: dict, memory_cfg: dict) -> dict:
     """One environment: (poses, times) of its training stream and of each test sequence, summed over tests."""
-    per_seq = [revisit_stats(p, t, eval_cfg['revisit_radius_m'], eval_cfg['exclusion_s']) for p, t in tests]
+    per_seq = [revisit_stats(p, t, eval_cfg['revisit_radius_m'], eval_cfg['exclusion_s'], eval_cfg['min_support'])
+               for p, t in tests]
     lat = [s['lateral_offset_m'] for s in per_seq if s['lateral_offset_m']]
     return {
         'train_frames': int(len(train[0])),
@@ -103,7 +110,7 @@ def environment_stats(train: tuple[np.ndarray, np.ndarray], tests: list[tuple[np
         'opposite_direction': sum(s['opposite_direction'] for s in per_seq),
         'lateral_offset_m': [min(v[0] for v in lat), max(v[2] for v in lat)] if lat else [],
         'min_support': min((s['min_support'] for s in per_seq if s['revisit_queries']), default=0),
-        'support_below_3': sum(s['support_below_3'] for s in per_seq),
+        'marginal': sum(s['marginal'] for s in per_seq),
         'sequences': per_seq,
     }
 
@@ -111,10 +118,10 @@ def environment_stats(train: tuple[np.ndarray, np.ndarray], tests: list[tuple[np
 def format_stats(stats: dict[str, dict]) -> str:
     """A Markdown table of environment_stats per environment."""
     lines = ['| environment | train frames | stream pairs | test frames | revisit queries | segments | '
-             'same / opposite | lateral offset m | min support | support < 3 |', '|---' * 10 + '|']
+             'same / opposite | lateral offset m | min support | marginal |', '|---' * 10 + '|']
     for name, s in stats.items():
         lat = '-'.join(f'{v:.1f}' for v in s['lateral_offset_m']) or '-'
         lines.append(f"| {name} | {s['train_frames']} | {s['stream_pairs']} | {s['test_frames']} | "
                      f"{s['revisit_queries']} | {s['segments']} | {s['same_direction']} / "
-                     f"{s['opposite_direction']} | {lat} | {s['min_support']} | {s['support_below_3']} |")
+                     f"{s['opposite_direction']} | {lat} | {s['min_support']} | {s['marginal']} |")
     return '\n'.join(lines)

@@ -91,6 +91,42 @@ def test_distance_to_past_matches_brute_force():
     np.testing.assert_allclose(metrics.distance_to_past(pos, times, 4.0, planar=True), d2.min(1))
 
 
+def test_distance_to_past_rank_is_the_kth_nearest_searchable_frame():
+    rng = np.random.default_rng(2)
+    n = 300
+    pos = rng.uniform(0, 30, (n, 3))
+    times = np.arange(n) * 0.5
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    d[~(times[None, :] < times[:, None] - 4.0)] = np.inf
+    for rank in (1, 2, 3, 7):
+        want = np.sort(d, axis=1)[:, rank - 1]  # inf where fewer than rank frames are searchable
+        np.testing.assert_allclose(metrics.distance_to_past(pos, times, 4.0, rank=rank), want)
+    with pytest.raises(ValueError, match="rank"):
+        metrics.distance_to_past(pos, times, 4.0, rank=0)
+
+
+def test_min_support_leaves_marginal_revisits_out_of_every_count():
+    """Query 5 has one database frame within 5 m (frame 2: 4 m), query 6 has three (frames 0-2): with
+    min_support 3 query 5 is marginal, counted neither as a revisit nor as a TP / FP / FN / TN."""
+    _, pos = _line([0, 1, 2, 50, 80, 6, 1.5])
+    times = np.arange(7.0)
+    desc = np.c_[np.array([0, 1, 2, 9, 20, 2.1, 1.4]), np.zeros(7)]
+    plain = metrics.evaluate_sequence(desc, pos, times, 5.0, 2.5)
+    strict = metrics.evaluate_sequence(desc, pos, times, 5.0, 2.5, min_support=3)
+    assert (plain["n_revisits"], plain["n_queries"], plain["n_marginal"]) == (2, 4, 0)
+    assert (strict["n_revisits"], strict["n_queries"], strict["n_marginal"]) == (1, 3, 1)
+    assert strict["tp"] + strict["fp"] + strict["fn"] + strict["tn"] + strict["ignored"] == 3
+    assert strict["settings"]["min_support"] == 3
+    revisit, marginal = metrics.marginal_revisits(pos, times, 5.0, 2.5, 3)
+    np.testing.assert_array_equal(revisit, [0, 0, 0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(marginal, [0, 0, 0, 0, 0, 1, 0])
+    # The online detector's own decisions follow the same rule: a closure of a marginal query counts nowhere.
+    closed = np.array([-1, -1, -1, -1, -1, 2, 1])
+    assert metrics.detection_scores(closed, pos, times, 5.0, 2.5)["tp"] == 2
+    s = metrics.detection_scores(closed, pos, times, 5.0, 2.5, min_support=3)
+    assert (s["tp"], s["fp"], s["fn"], s["n_revisits"], s["n_marginal"]) == (1, 0, 0, 1, 1)
+
+
 # ==== outcomes and F1max ====
 
 def test_toy_sequence_scores():
@@ -103,7 +139,8 @@ def test_toy_sequence_scores():
     assert (r["tp"], r["fp"], r["fn"], r["tn"], r["ignored"]) == (2, 2, 0, 0, 0)
     assert r["recall_at_1"] == pytest.approx(2 / 3)
     assert (r["n_frames"], r["n_queries"], r["n_skipped"], r["n_revisits"]) == (7, 4, 3, 3)
-    assert r["settings"] == {"revisit_radius_m": 5.0, "fp_radius_m": 5.0, "exclusion_s": 2.5,
+    assert r["n_marginal"] == 0
+    assert r["settings"] == {"revisit_radius_m": 5.0, "fp_radius_m": 5.0, "exclusion_s": 2.5, "min_support": 1,
                              "planar": False, "distance": "l2", "sweep": "exact"}
     json.dumps(r, allow_nan=False)
 

@@ -128,9 +128,10 @@ def test_settings_are_validated():
 def test_protocol_has_statistical_power(env):
     """Full-scale trajectories (no ray casting), scored with the evaluation's own revisit rule: the test
     sequences hold >= 300 revisit queries in >= 4 separate segments, in both directions, at lateral offsets
-    up to 4 m and more in U-turns, nearly all with >= 3 database frames in the radius (the first and last query of a segment see
-    the old pass come into or leave the radius); the training stream forms >= 1000 pairs, so M = 1000 fills
-    twice; every test frame lies near a train frame."""
+    up to 4 m and more in U-turns, every scored one with >= 3 database frames in the radius (eval.min_support;
+    the marginal ones, mostly the first and last query of a segment, where the old pass comes into or leaves
+    the radius, are few); the training stream forms >= 1000 pairs, so M = 1000 fills twice; every test frame
+    lies near a train frame."""
     from datasets.revisits import environment_stats
     from utils.config import load_config
     cfg = load_config()
@@ -145,7 +146,7 @@ def test_protocol_has_statistical_power(env):
     # up to the revisit radius: a U-turn's arc passes between and beyond the lanes
     radius = cfg['synthetic']['environments'][env]['eval']['revisit_radius_m']
     assert stats['lateral_offset_m'][0] < 0.5 and 2.0 <= stats['lateral_offset_m'][1] <= radius, stats
-    assert stats['support_below_3'] <= 0.07 * stats['revisit_queries'], stats
+    assert stats['min_support'] >= 3 and stats['marginal'] <= 0.07 * stats['revisit_queries'], stats
     train = cKDTree(trajectories[0][0][:, :2, 3])
     for poses, _ in trajectories[1:]:
         assert (train.query(poses[:, :2, 3])[0] < 5.0).mean() > 0.95, env

@@ -163,7 +163,7 @@ RANGES = {
     '*.environments.*.z_range_m': '> 0', '*.environments.*.aggregate': '>= 1',
     'real.environments.*.subsample_m': '>= 0', 'real.max_skip_share': 'in [0, 1]',
     '*.environments.*.eval.revisit_radius_m': '>= 0', '*.environments.*.eval.fp_radius_m': '>= 0',
-    '*.environments.*.eval.exclusion_s': '>= 0',
+    '*.environments.*.eval.exclusion_s': '>= 0', '*.environments.*.eval.min_support': '>= 1',
     'loop_closure.exclusion_s': '>= 0', 'loop_closure.threshold': '>= 0', 'loop_closure.top_k': '>= 1',
     'loop_closure.kiss_icp.*': '> 0', 'loop_closure.publish_every': '>= 1',
     'loop_closure.max_lag_frames': '>= 1',
