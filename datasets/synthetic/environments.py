@@ -255,19 +255,18 @@ def _garden(lay: Layout, b: SceneBuilder, static: np.random.Generator, session: 
     shrubs, lawn, grove = ('shrubs',), ('lawn',), ('grove',)
     # The main avenue is 5 m wide (corridor_half_m 2.5) and the robot keeps lanes up to 2 m off its centre, so
     # revisits come at 0-4 m lateral offsets; plantings start beyond the path's edge.
-    # Clipped hedges of one design line every path without gaps (spacing 4 m; a hedge is 4.4-7.8 m long,
-    # claimed first), with planted shrubs of two designs behind them (a garden repeats its plantings: places
-    # along one path look alike). Both stand taller than the robot's 1 m sensor (hedges 2.5-3.5 m, shrubs
-    # 1.5-3.0 m), so near plantings hide most of the far crowns that would tell one stretch of path from
-    # another, as in a walled garden.
-    xy, yaw = lay.along(static, 4.0, (3.4, 3.6), jitter=0.05)
-    keep = lay.claim(xy, 0.5, static)
-    _prototypes(b, static, xy[keep], yaw[keep], 1, lambda bb, p, y, r: objects.bushes(
-        bb, p, r, (0.4, 0.6), (2.5, 3.5), 4.0, foliage, (5.5, 6.5), y))
+    # Planted shrubs of two designs at regular spacing, and clipped hedges of one design lining every path
+    # between them (every 4 m; a hedge is 4.4-7.8 m long): a garden repeats its plantings, so places along
+    # one path look alike. Both stand taller than the robot's 1 m sensor (shrubs 1.5-3.0 m, hedges 2.5-3.5
+    # m), so near plantings hide most of the far crowns that would tell one stretch of path from another.
     xy, yaw = lay.along(static, 3.0, (4.0, 4.4), shrubs + grove, jitter=0.05)
     keep = lay.claim(xy, 0.8, static)
     _prototypes(b, static, xy[keep], yaw[keep], 2, lambda bb, p, y, r: objects.bushes(
         bb, p, r, (0.6, 1.4), (1.5, 3.0), 2.5, foliage, yaw=y))
+    xy, yaw = lay.along(static, 4.0, (3.4, 3.6), jitter=0.05)
+    keep = lay.claim(xy, 0.5, static)
+    _prototypes(b, static, xy[keep], yaw[keep], 1, lambda bb, p, y, r: objects.bushes(
+        bb, p, r, (0.4, 0.6), (2.5, 3.5), 4.0, foliage, (5.5, 6.5), y))
     xy = lay.scatter(static, 0.01, (4.0, 30.0), shrubs)
     objects.bushes(b, xy[lay.claim(xy, 1.0, static)], static, (0.7, 2.0), (1.0, 3.0), 2.0, foliage)
     # Groves of broad crowns and conifers; specimen trees and flower beds on the lawns.
