@@ -166,6 +166,8 @@ def marginal_revisits(positions: np.ndarray, times: np.ndarray, revisit_radius_m
     the radius; a revisit is marginal when fewer than min_support do. One frame at the radius's edge makes
     a coin flip of a query, not a measurement, so eval.min_support > 1 leaves marginal queries out of every
     count; min_support = 1 (the paper's rule) marks none."""
+    if isinstance(min_support, bool) or not isinstance(min_support, (int, np.integer)) or min_support < 1:
+        raise ValueError(f"min_support: expected an int >= 1, got {min_support!r}")
     near = distance_to_past(positions, times, exclusion_s, planar) <= revisit_radius_m
     if min_support == 1:
         return near, np.zeros_like(near)

@@ -125,6 +125,8 @@ def test_min_support_leaves_marginal_revisits_out_of_every_count():
     assert metrics.detection_scores(closed, pos, times, 5.0, 2.5)["tp"] == 2
     s = metrics.detection_scores(closed, pos, times, 5.0, 2.5, min_support=3)
     assert (s["tp"], s["fp"], s["fn"], s["n_revisits"], s["n_marginal"]) == (1, 0, 0, 1, 1)
+    with pytest.raises(ValueError, match="min_support"):
+        metrics.evaluate_sequence(desc, pos, times, 5.0, 2.5, min_support=0)
 
 
 # ==== outcomes and F1max ====
