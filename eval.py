@@ -2,7 +2,7 @@
 
 Protocol (metrics.py): for each query, the top-1 match by L2 descriptor distance among frames older than
 the environment's exclusion window (eval.exclusion_s); a query is a revisit when a searchable frame lies
-within eval.revisit_radius_m; accepted matches within that radius are true positives, others false
+within eval.revisit_radius_m (and is left out when fewer than eval.min_support do); accepted matches within that radius are true positives, others false
 positives (grey zone up to eval.fp_radius_m, when set, is not counted); max F1 over an exact sweep of every
 distinct top-1 distance. An environment's score is the mean over its test sequences.
 

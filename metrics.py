@@ -272,7 +272,8 @@ def loop_closure_outcomes(top1_idx: np.ndarray, top1_dist: np.ndarray, positions
     geo = np.linalg.norm(p[q] - p[idx[q]], axis=1)  # metres from each query to its top-1
     correct = geo <= revisit_radius_m
     # A correct top-1 is itself a searchable frame within the radius; or-ing it in keeps that true
-    # when the two distance computations differ in the last bit at the boundary.
+    # when the two distance computations differ in the last bit at the boundary (such a query is not
+    # tested for min_support: a last-bit case at the radius, left as it is).
     revisit = near[q] | correct
     return LoopClosureOutcomes(query=q, dist=d[q], revisit=revisit, correct=correct, wrong=geo > fp_radius_m,
                                n_skipped=int(np.count_nonzero(~has)), n_marginal=int(np.count_nonzero(marginal)))

@@ -14,8 +14,8 @@ front end sees every scan of its sensor, while only the saved scans are keyframe
     odometry; it closes local maps, not scans, so its row is scored per local map (a closure is true when its
     relative pose is within the revisit radius of the true one; a map is a revisit when one of its scans is).
 Each scan's decision is its nearest verified closure; precision, recall and F1 against the ground truth follow
-metrics.detection_scores (revisit radius and exclusion window of the environment's eval block), averaged over
-the test sequences. Then: latency percentiles per stage, how far background learning falls behind a 10 Hz
+metrics.detection_scores (revisit radius, exclusion window and min_support of the environment's eval block),
+averaged over the test sequences. Then: latency percentiles per stage, how far background learning falls behind a 10 Hz
 stream (one test sequence replayed at 10 Hz), and a plot of each environment's first test trajectory with
 true and false closures.
 

@@ -20,7 +20,7 @@ class Environment:
     name: str
     train: BevSequence | None  # None where only the tests are read (load_scan_contexts)
     tests: list[BevSequence] | list[ScanContextSequence]
-    eval: dict  # revisit_radius_m, fp_radius_m (None = revisit radius), exclusion_s
+    eval: dict  # revisit_radius_m, fp_radius_m (None = revisit radius), exclusion_s, min_support
 
 
 def _open_real(loader: str, root: Path, seq: str, env_cfg: dict) -> LidarSequence:

@@ -49,7 +49,7 @@ def revisit_stats(poses: np.ndarray, times: np.ndarray, radius_m: float, exclusi
     Distances are 3-D and use the metric's own arithmetic (metrics.distance_to_past), so a frame at the
     radius counts as it does in the scores; the lateral offset is measured in the ground plane.
     """
-    p = poses[:, :3, 3]
+    p = np.asarray(poses[:, :3, 3], np.float64)  # the metric's dtype, so its exact test below agrees
     xy = p[:, :2]
     k = searchable_count(times, exclusion_s)  # frame j is searchable for query i iff j < k[i]
     near, marginal = marginal_revisits(p, times, radius_m, exclusion_s, min_support)

@@ -46,6 +46,8 @@ def test_delta_file_with_base_chain_and_overrides(tmp_path):
     ('cache_dir=', ["'cache_dir'", 'folder']),
     ('synthetic.environments.roads.eval.revisit_radius_m=-1', ["'synthetic.environments.roads.eval.revisit_radius_m'"]),
     ('real.environments.kitti.eval.exclusion_s=-30', ["'real.environments.kitti.eval.exclusion_s'", '>= 0']),
+    ('synthetic.environments.garden.eval.min_support=0', ["'synthetic.environments.garden.eval.min_support'", '>= 1']),
+    ('real.environments.kitti.eval.min_support=2.5', ["'real.environments.kitti.eval.min_support'"]),
     ('nonsense', ['key.sub=value']),
 ])
 def test_bad_overrides_are_one_line_errors(override, words):

@@ -105,10 +105,20 @@ def test_distance_to_past_rank_is_the_kth_nearest_searchable_frame():
         metrics.distance_to_past(pos, times, 4.0, rank=0)
 
 
+def test_distance_to_past_rank_across_blocks(monkeypatch):
+    """Small blocks (a few query rows each) give the same k-th distances as one block."""
+    rng = np.random.default_rng(3)
+    pos, times = rng.uniform(0, 20, (120, 3)), np.arange(120) * 0.5
+    want = metrics.distance_to_past(pos, times, 4.0, rank=3)
+    monkeypatch.setattr(metrics, "_PAIRS_PER_BLOCK", 500)  # 4-5 rows per block at N = 120
+    np.testing.assert_array_equal(metrics.distance_to_past(pos, times, 4.0, rank=3), want)
+    assert np.isinf(want[:11]).all() and np.isfinite(want[11:]).all()  # frame i has i - 8 searchable frames
+
+
 def test_min_support_leaves_marginal_revisits_out_of_every_count():
-    """Query 5 has one database frame within 5 m (frame 2: 4 m), query 6 has three (frames 0-2): with
+    """Query 5 has one database frame within 5 m (frame 2: 4.5 m), query 6 has three (frames 0-2): with
     min_support 3 query 5 is marginal, counted neither as a revisit nor as a TP / FP / FN / TN."""
-    _, pos = _line([0, 1, 2, 50, 80, 6, 1.5])
+    _, pos = _line([0, 1, 2, 50, 80, 6.5, 1.5])
     times = np.arange(7.0)
     desc = np.c_[np.array([0, 1, 2, 9, 20, 2.1, 1.4]), np.zeros(7)]
     plain = metrics.evaluate_sequence(desc, pos, times, 5.0, 2.5)
