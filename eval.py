@@ -2,9 +2,10 @@
 
 Protocol (metrics.py): for each query, the top-1 match by L2 descriptor distance among frames older than
 the environment's exclusion window (eval.exclusion_s); a query is a revisit when a searchable frame lies
-within eval.revisit_radius_m (and is left out when fewer than eval.min_support do); accepted matches within that radius are true positives, others false
-positives (grey zone up to eval.fp_radius_m, when set, is not counted); max F1 over an exact sweep of every
-distinct top-1 distance. An environment's score is the mean over its test sequences.
+within eval.revisit_radius_m (and is left out when fewer than eval.min_support do); accepted matches within
+that radius are true positives, others false positives (grey zone up to eval.fp_radius_m, when set, is not
+counted); max F1 over an exact sweep of every distinct top-1 distance. An environment's score is the mean
+over its test sequences.
 
     python eval.py --checkpoint runs/demo/oclplace/checkpoints/env5.pth   # on the protocol the run used
     python eval.py --checkpoint runs/pretrain/model.pth synthetic.order=[roads]   # ... with an override
@@ -12,9 +13,10 @@ distinct top-1 distance. An environment's score is the mean over its test sequen
     python eval.py --scan-context configs/cpu.yaml          # the training-free Scan Context reference row
 
 A checkpoint of this repository stores its config: it is evaluated with the network, images, protocol and
-world it was trained for, and config files and key=value given here change that config (never the network or
-the images). Official checkpoints store none: default.yaml plus the files and overrides given. The results
-JSON goes next to the checkpoint (<name>_eval.json) unless --out says otherwise.
+world it was trained for (the rest of the stored config, such as its method, is the writing run's and is left
+out), and config files and key=value given here change that config (never the network or the images).
+Official checkpoints store none: default.yaml plus the files and overrides given. The results JSON goes next
+to the checkpoint (<name>_eval.json) unless --out says otherwise.
 
 --scan-context scores Scan Context (models/scan_context.py, settings methods.scan_context) instead of a network,
 by the same rules and on the same frames, on the protocol of default.yaml plus the files and overrides given;
@@ -36,7 +38,8 @@ from utils.runtime import resolve_device, script_main
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value',
-                   help='delta YAML files (applied in order on configs/default.yaml), then dotted overrides, e.g. synthetic.order=[roads,city]')
+                   help='delta YAML files (applied in order on configs/default.yaml), then dotted overrides, '
+                        'e.g. synthetic.order=[roads,city]')
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument('--checkpoint', help="this repo's .pth or the official model_best.pth.tar")
     what.add_argument('--scan-context', action='store_true',

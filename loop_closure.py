@@ -19,8 +19,9 @@ closures only, never ground truth. The query network is a copy of the learner's,
 loop_closure.publish_every optimiser steps, when the database is re-embedded with it (feature refreshing of
 Sec. IV-B3 applied to the database), so database and query descriptors always come from one network.
 
-The network and its BEV geometry come from the checkpoint (utils.config.checkpoint_config); config files and
-key=value words given to from_checkpoint set the rest (the loop_closure block of configs/default.yaml).
+The network, its BEV geometry and the protocol's data come from the checkpoint (utils.config.checkpoint_config);
+the method, memories and online settings never do (they belong to the run that wrote it): configs/default.yaml,
+then the config files and key=value words given to from_checkpoint, set them (its loop_closure block here).
 `latency()` gives per-stage percentiles of the wall time per scan; `lag()` how far the background learner is
 behind the stream.
 """

@@ -42,8 +42,9 @@ def scans():
 
 
 def detector(ckpt, *extra):
-    return LoopDetector.from_checkpoint(ckpt, 'loop_closure.odometry=given', f'loop_closure.exclusion_s={EXCLUSION_S}',
-                                        'loop_closure.threshold=2.0', 'loop_closure.top_k=5', *extra)
+    return LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.odometry=given',
+                                        f'loop_closure.exclusion_s={EXCLUSION_S}', 'loop_closure.threshold=2.0',
+                                        'loop_closure.top_k=5', *extra)
 
 
 def feed(det, scans, frames):
@@ -102,6 +103,25 @@ def test_learning_without_ground_truth_uses_only_verified_loops(ckpt, scans):
     verified = {frozenset((c.query_id, c.match_id)) for per in out for c in per if c.verified}
     assert det.method.steps > 0 and det.learner.loop_pairs == sum(c.verified for per in out for c in per)
     assert loop_pairs and {frozenset(map(int, p)) for p in loop_pairs} <= verified
+
+
+def test_a_checkpoint_brings_its_network_and_data_not_the_run_that_wrote_it(scans, tmp_path):
+    """An offline model in the shared cache stores the config of whichever run built it: a source-only lead
+    run's method, seed and online settings must not reach a detector built from it (one that never learned)."""
+    from models.bevplace import build_model
+    run = ['method.name=source_only', 'seed=7', 'ocl.stream_batch=3', 'memory.size=40',
+           'synthetic.environments.city.eval.revisit_radius_m=4.0']
+    stored = load_config(['configs/debug.yaml'], run)
+    path = tmp_path / 'model.pth'
+    atomic_torch_save(path, {'model': build_model(stored['model']).state_dict(), 'config': stored})
+    det = detector(path, 'loop_closure.learning=sync')
+    cfg, debug = det.cfg, load_config(['configs/debug.yaml'])
+    assert cfg['method']['name'] == 'oclplace' and cfg['seed'] == 0  # default.yaml's, not the run's
+    assert cfg['ocl'] == debug['ocl'] and cfg['memory'] == debug['memory']  # the files given, not the run's
+    assert cfg['synthetic']['environments']['city']['eval']['revisit_radius_m'] == 4.0  # its data stay,
+    assert cfg['model'] == stored['model']  # and its network
+    feed(det, scans, range(len(scans[2])))
+    assert det.method.name == 'oclplace' and det.method.steps > 0
 
 
 def test_loop_gate_decides_revisits_whatever_the_positions_say():
@@ -201,19 +221,20 @@ def no_extras(monkeypatch):
 
 def test_without_kiss_icp_a_pose_is_needed_and_the_message_says_how(ckpt, scans, no_extras):
     assert not kiss_icp_available()
-    det = LoopDetector.from_checkpoint(ckpt, 'loop_closure.learning=frozen')  # odometry=auto
+    det = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.learning=frozen')  # odometry=auto
     with pytest.raises(ValueError, match='kiss-icp is not installed'):
         det.add(scans[0][0], 0.0)
     assert det.add(scans[0][0], 0.0, scans[1][0]) == []  # with a pose it works
     with pytest.raises(ImportError, match='pip install kiss-icp'):
-        LoopDetector.from_checkpoint(ckpt, 'loop_closure.odometry=kiss_icp')
+        LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.odometry=kiss_icp')
 
 
 @pytest.mark.skipif(not kiss_icp_available(), reason='kiss-icp not installed (optional extra)')
 def test_kiss_icp_odometry_follows_a_known_motion(ckpt):
     """One 'campus' scan seen from a sensor that moves 1 m forward per scan: KISS-ICP's poses follow it."""
     points = sensor_scan('campus', WORLD, 0, 0, azimuth_scale=0.25)[0].copy()
-    det = LoopDetector.from_checkpoint(ckpt, 'loop_closure.learning=frozen', 'loop_closure.odometry=kiss_icp')
+    det = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.learning=frozen',
+                                       'loop_closure.odometry=kiss_icp')
     for k in range(8):
         scan = points.copy()
         scan[:, 0] -= k  # the scene 1 m further back each scan
@@ -230,10 +251,10 @@ def test_save_and_load_keep_kiss_icp_map_motion_and_threshold(ckpt, tmp_path):
     points = sensor_scan('campus', WORLD, 0, 0, azimuth_scale=0.25)[0].copy()
     scans = [points - np.array([1.0 * k, 0.0, 0.0, 0.0], dtype=points.dtype) for k in range(10)]
     args = ('loop_closure.learning=frozen', 'loop_closure.odometry=kiss_icp')
-    whole = LoopDetector.from_checkpoint(ckpt, *args)
+    whole = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', *args)
     for k, scan in enumerate(scans):
         whole.add(scan, 0.1 * k)
-    first = LoopDetector.from_checkpoint(ckpt, *args)
+    first = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', *args)
     for k, scan in enumerate(scans[:5]):
         first.add(scan, 0.1 * k)
     first.save(tmp_path / 'detector.pt')
@@ -260,7 +281,7 @@ class _StepOdometry:
 
 def test_track_moves_the_odometry_and_stores_nothing(ckpt, scans):
     points = scans[0]
-    det = LoopDetector.from_checkpoint(ckpt, 'loop_closure.learning=frozen')  # odometry=auto: KISS-ICP's slot
+    det = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.learning=frozen')  # odometry=auto: KISS-ICP's slot
     det._odometry = odo = _StepOdometry()
     det.add(points[0], 0.0)
     for k in range(3):  # three scans between the two keyframes: the odometry's only

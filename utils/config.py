@@ -263,15 +263,26 @@ def load_config(paths: str | Path | list | None = None, overrides: list[str] = (
     return cfg
 
 
+# What a checkpoint's stored config contributes besides its network: the data it was trained and evaluated on.
+# The rest (method, memories, online settings, loop_closure, seed, device, ...) belongs to the run that wrote
+# the checkpoint, not to its weights: an offline model in the shared cache stores whichever run built it, and
+# a detector built from it must not inherit that run's method (a source-only lead run's model gave a loop
+# detector that never learned).
+CHECKPOINT_DATA_KEYS = ('protocol', 'synthetic', 'real', 'cache_dir')
+
+
 def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrides: list[str]) -> dict:
-    """The config of a checkpoint of this repository (`trained`, the config stored in it), then files and
-    overrides. The network and the images it was trained on (global BEV geometry and each environment's kind,
-    z crop and aggregation) always stay the checkpoint's: other images would not fit its weights."""
+    """default.yaml with the data keys of a checkpoint's stored config (`trained`; CHECKPOINT_DATA_KEYS), then
+    files and overrides. The network and the images it was trained on (global BEV geometry and each
+    environment's kind, z crop and aggregation) always stay the checkpoint's: other images would not fit its
+    weights."""
     from utils.io import CheckpointError
+    defaults = load_config()
     try:
-        base = merge(load_config(), trained, str(ckpt))
+        base = merge(defaults, trained, str(ckpt))
     except ConfigError as e:
         raise CheckpointError(f'{ckpt}: its config is not a config of this repository ({e})') from None
+    base = {k: base[k] if k in CHECKPOINT_DATA_KEYS + ('model', 'bev') else defaults[k] for k in defaults}
     cfg = load_config(files, overrides, base=base)
     cfg['model'], cfg['bev'] = base['model'], base['bev']
     for name, env in cfg[cfg['protocol']]['environments'].items():
