@@ -511,8 +511,8 @@ def render(args: argparse.Namespace) -> str:
     missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
+    defaults = get_args_parser()
     if args.slam:
-        defaults = get_args_parser()
         others = [f for f in ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark', 'cost')
                   if getattr(args, f) != defaults.get_default(f)]
         if others:
@@ -526,6 +526,10 @@ def render(args: argparse.Namespace) -> str:
         raise RecordError(f'{" and ".join(reports)} each print a report of their own: give one')
     if reports and args.latex:
         raise RecordError(f'{reports[0]} prints Markdown only: drop --latex')
+    table_flags = [f'--{f.replace("_", "-")}' for f in ('table', 'paper', 'ablation_memory')
+                   if getattr(args, f) != defaults.get_default(f)]
+    if reports and table_flags:
+        raise RecordError(f'{reports[0]} prints no Table II or III: drop {", ".join(table_flags)}')
     if args.only:
         if not (args.mechanisms or args.steps or args.cost):
             raise RecordError('--only works with --steps, --mechanisms or --cost')

@@ -386,6 +386,10 @@ def test_benchmark_checks_one_protocol_and_prints_nothing_else(tmp_path):
         tables.main([str(tmp_path), '--benchmark', '--steps'])
     with pytest.raises(tables.RecordError, match='--benchmark prints Markdown only: drop --latex'):
         tables.main([str(tmp_path), '--benchmark', '--latex'])
+    with pytest.raises(tables.RecordError, match='--cost prints no Table II or III: drop --table, --paper'):
+        tables.main([str(tmp_path), '--cost', '--table', '2', '--paper'])
+    with pytest.raises(tables.RecordError, match='--steps prints no Table II or III: drop --ablation-memory'):
+        tables.main([str(tmp_path), '--steps', '--ablation-memory', '100'])
     with pytest.raises(tables.RecordError, match='--only works with'):
         tables.main([str(tmp_path), '--benchmark', '--only', 'source_only'])
     _write_run(tmp_path / 'real', 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0, protocol='real')
