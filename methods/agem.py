@@ -40,7 +40,7 @@ def project_gradient(g: torch.Tensor, g_ref: torch.Tensor) -> tuple[torch.Tensor
 
 class AGEM(ER):
     name = 'agem'
-    relative_cost = 2.5  # a reference gradient on a memory batch before every step
+    relative_cost = 1.6  # a reference gradient on a memory batch before every step (v6: 318 s, fine-tuning 201)
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)

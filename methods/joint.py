@@ -34,7 +34,7 @@ from utils.config import ConfigError
 class Joint(Method):
     name = 'joint'
     trains = False  # nothing is learned from the stream
-    relative_cost = 2.8  # methods.joint.epochs = 3 passes over every environment: 28 min on 1 thread on v5 (fine-tuning 10)
+    relative_cost = 3.7  # methods.joint.epochs passes over every environment: 741 s on 1 thread on v6 (fine-tuning 201)
 
     @staticmethod
     def check_config(cfg: dict) -> None:
