@@ -6,6 +6,7 @@ Tables and figures in README.md and REPRODUCE.md are generated from such files (
     python collect.py runs/table3_quick --out results/v5_quick_table3.json
     python tables.py results/v5_quick_table3.json --table 3 --paper
     python collect.py runs/quick --only '*_m100' '*_m200' '*_m1000' --out results/v5_budgets.json
+    python collect.py runs/quick --only '*_m200' --out results/v6_budgets.json --add   # more runs, same file
 
 A record keeps what tables and figures read of each results.json (utils.records.RECORD_KEYS: the F1 matrix,
 mF1, F, the mechanism counters, the resolved config and the git revision); the sweep's own commit is the
@@ -14,11 +15,12 @@ commit the record file is committed with.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 from utils.io import atomic_write_json
-from utils.records import RecordError, load_records, only, slim
+from utils.records import RecordError, load_record_file, load_records, only, slim
 
 
 def main(argv=None) -> None:
@@ -28,16 +30,30 @@ def main(argv=None) -> None:
     p.add_argument('--only', nargs='+', metavar='SETTING',
                    help="only these settings (run folder names above the seed folders; shell-style patterns, "
                         "e.g. '*_m100' joint): one sweep folder can then give several records")
+    p.add_argument('--add', action='store_true',
+                   help='keep the records already in --out and add these (runs of a later session: a run folder '
+                        'name that the file already holds is an error)')
     args = p.parse_args(argv)
     records = load_records([args.sweep])
     if not records:
         raise RecordError(f'{args.sweep}: no finished run (a run is finished when its folder has `done`)')
     if args.only:
         records = only(records, args.only)
-    revisions = sorted({r.get('git', '?') for r in records})
+    new = [slim(r, args.sweep) for r in records]
+    kept = []
+    if args.add:
+        if not args.out.is_file():
+            raise RecordError(f'{args.out}: --add adds to an existing record file; there is none')
+        load_record_file(args.out)  # a file that tables.py could not read is an error here too
+        kept = json.loads(args.out.read_text())['records']
+        clash = sorted({r['run'] for r in kept} & {r['run'] for r in new})
+        if clash:
+            raise RecordError(f'{args.out} already holds {", ".join(clash)}: leave --add out to replace the file')
+    revisions = sorted({r.get('git', '?') for r in kept + new})
     atomic_write_json(args.out, {'sweep': args.sweep.name, 'git': revisions,
-                                 'records': [slim(r, args.sweep) for r in records]})
-    print(f'{len(records)} runs of {args.sweep} (git {", ".join(revisions)}) -> {args.out}')
+                                 'records': sorted(kept + new, key=lambda r: r['run'])})
+    print(f'{len(new)} runs of {args.sweep} (git {", ".join(revisions)}) -> {args.out}'
+          + (f' beside its {len(kept)}' if kept else ''))
 
 
 if __name__ == '__main__':

@@ -47,3 +47,21 @@ def test_only_keeps_the_matching_settings_and_names_patterns_that_match_nothing(
     with pytest.raises(RecordError, match=r'--only nothing\*: no finished run'):
         collect.main([str(RUNS / 'table2'), '--only', 'nothing*', '--out', str(tmp_path / 'x.json')])
     assert not (tmp_path / 'x.json').exists()
+
+
+def test_add_keeps_the_records_of_the_file_and_refuses_a_run_it_holds(tmp_path):
+    out = tmp_path / 'budgets.json'
+    with pytest.raises(RecordError, match='--add adds to an existing record file'):
+        collect.main([str(RUNS / 'table2'), '--only', '*_m100', '--out', str(out), '--add'])
+    collect.main([str(RUNS / 'table2'), '--only', '*_m100', '--out', str(out)])
+    first = json.loads(out.read_text())['records']
+    collect.main([str(RUNS / 'table2'), '--only', '*_m200', '--out', str(out), '--add'])
+    both = json.loads(out.read_text())['records']
+    m200 = [r for r in both if r['run'].split('/')[0].endswith('_m200')]
+    assert m200 and [r for r in both if r not in m200] == first  # the file's records are kept as they were
+    runs = {str(Path(r['_dir']).relative_to(RUNS / 'table2')) for r in load_records([RUNS / 'table2'])}
+    assert {r['run'] for r in both} == {r for r in runs if not r.startswith('source_only')}
+    before = out.read_bytes()
+    with pytest.raises(RecordError, match=r'already holds .*_m200/s0'):
+        collect.main([str(RUNS / 'table2'), '--only', '*_m200', '--out', str(out), '--add'])
+    assert out.read_bytes() == before  # nothing written
