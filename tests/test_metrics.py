@@ -78,13 +78,19 @@ def test_chunked_search_matches_brute_force(chunk):
     np.testing.assert_allclose(dist, ref_dist, rtol=1e-5)
 
 
-def test_distance_to_past_matches_brute_force():
-    rng = np.random.default_rng(1)
-    n = 250
-    pos = rng.uniform(0, 40, (n, 3))
+def _random_past(seed: int, n: int, size_m: float):
+    """n random positions (n, 3) in a size_m cube, 0.5 s apart, and their brute-force (n, n) distances to
+    every frame older than a 4 s exclusion window (inf elsewhere)."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0, size_m, (n, 3))
     times = np.arange(n) * 0.5
     d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
     d[~(times[None, :] < times[:, None] - 4.0)] = np.inf
+    return pos, times, d
+
+
+def test_distance_to_past_matches_brute_force():
+    pos, times, d = _random_past(1, 250, 40.0)
     np.testing.assert_allclose(metrics.distance_to_past(pos, times, 4.0), d.min(1))
     d2 = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=2)
     d2[np.isinf(d)] = np.inf
@@ -92,12 +98,7 @@ def test_distance_to_past_matches_brute_force():
 
 
 def test_distance_to_past_rank_is_the_kth_nearest_searchable_frame():
-    rng = np.random.default_rng(2)
-    n = 300
-    pos = rng.uniform(0, 30, (n, 3))
-    times = np.arange(n) * 0.5
-    d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
-    d[~(times[None, :] < times[:, None] - 4.0)] = np.inf
+    pos, times, d = _random_past(2, 300, 30.0)
     for rank in (1, 2, 3, 7):
         want = np.sort(d, axis=1)[:, rank - 1]  # inf where fewer than rank frames are searchable
         np.testing.assert_allclose(metrics.distance_to_past(pos, times, 4.0, rank=rank), want)
