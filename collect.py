@@ -15,7 +15,6 @@ commit the record file is committed with.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -44,8 +43,8 @@ def main(argv=None) -> None:
     if args.add:
         if not args.out.is_file():
             raise RecordError(f'{args.out}: --add adds to an existing record file; there is none')
-        load_record_file(args.out)  # a file that tables.py could not read is an error here too
-        kept = json.loads(args.out.read_text())['records']
+        # as tables.py reads it (a bad file is an error here too), less the '_dir' that the loader adds
+        kept = [{k: v for k, v in r.items() if k != '_dir'} for r in load_record_file(args.out)]
         clash = sorted({r['run'] for r in kept} & {r['run'] for r in new})
         if clash:
             raise RecordError(f'{args.out} already holds {", ".join(clash)}: leave --add out to replace the file')

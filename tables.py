@@ -504,6 +504,12 @@ def get_args_parser() -> argparse.ArgumentParser:
     return p
 
 
+def given_flags(args: argparse.Namespace, names: tuple[str, ...]) -> list[str]:
+    """The options among `names` (argparse dests) set away from their defaults, as '--option' words."""
+    defaults = get_args_parser()
+    return [f'--{n.replace("_", "-")}' for n in names if getattr(args, n) != defaults.get_default(n)]
+
+
 def render(args: argparse.Namespace) -> str:
     """The text that `tables.py` prints for parsed arguments (every mode but --docs)."""
     if not args.roots:
@@ -511,12 +517,10 @@ def render(args: argparse.Namespace) -> str:
     missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
-    defaults = get_args_parser()
     if args.slam:
-        others = [f for f in ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark', 'cost')
-                  if getattr(args, f) != defaults.get_default(f)]
+        others = given_flags(args, ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark', 'cost'))
         if others:
-            raise RecordError(f'--slam prints the SLAM demo report only; drop {", ".join("--" + f for f in others)}')
+            raise RecordError(f'--slam prints the SLAM demo report only; drop {", ".join(others)}')
         return '\n'.join(slam_report.markdown(slam_report.load(path)) for path in args.roots)
     records = load_records(args.roots)
     if not records:
@@ -526,8 +530,7 @@ def render(args: argparse.Namespace) -> str:
         raise RecordError(f'{" and ".join(reports)} each print a report of their own: give one')
     if reports and args.latex:
         raise RecordError(f'{reports[0]} prints Markdown only: drop --latex')
-    table_flags = [f'--{f.replace("_", "-")}' for f in ('table', 'paper', 'ablation_memory')
-                   if getattr(args, f) != defaults.get_default(f)]
+    table_flags = given_flags(args, ('table', 'paper', 'ablation_memory'))
     if reports and table_flags:
         raise RecordError(f'{reports[0]} prints no Table II or III: drop {", ".join(table_flags)}')
     if args.only:

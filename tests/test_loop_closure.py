@@ -281,7 +281,8 @@ class _StepOdometry:
 
 def test_track_moves_the_odometry_and_stores_nothing(ckpt, scans):
     points = scans[0]
-    det = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.learning=frozen')  # odometry=auto: KISS-ICP's slot
+    # odometry=auto: KISS-ICP's slot
+    det = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.learning=frozen')
     det._odometry = odo = _StepOdometry()
     det.add(points[0], 0.0)
     for k in range(3):  # three scans between the two keyframes: the odometry's only
