@@ -9,6 +9,7 @@ incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI)
     python sweep.py configs/table3/*.yaml --slurm --slurm-partition gpu
     python sweep.py configs/debug.yaml --seeds 2 --slurm --slurm-cluster local --slurm-gpus 0   # try it here
     python sweep.py --quick              # Table II at M = 500 + the reference rows, 3 seeds, configs/quick.yaml
+    python sweep.py configs/table3/a_none.yaml --seeds 2 --first-seed 3   # seeds 3 and 4 only
 """
 from __future__ import annotations
 
@@ -90,14 +91,16 @@ def expand(patterns: list[str]) -> list[Path]:
     return files
 
 
-def plan(configs: list[Path], seeds: int, root: Path, presets: list[str], sets: list[str]) -> list[Job]:
-    """Every (config, seed) run of the sweep, config-major, as jobs (nothing is checked or started)."""
+def plan(configs: list[Path], seeds: int, root: Path, presets: list[str], sets: list[str],
+         first_seed: int = 0) -> list[Job]:
+    """Every (config, seed) run of the sweep, seeds first_seed .. first_seed + seeds - 1, config-major, as jobs
+    (nothing is checked or started)."""
     for item in sets:
         if item.split('=', 1)[0].strip() in RESERVED:
             raise SweepError(f'--set {item!r}: the sweep sets {" and ".join(RESERVED)} itself')
     presets = [str(Path(p).resolve()) for p in presets]
     return [Job(run_dir=(root / cfg.stem / f's{seed}').resolve(), seed=seed, configs=[*presets, str(cfg)],
-                sets=list(sets)) for cfg in configs for seed in range(seeds)]
+                sets=list(sets)) for cfg in configs for seed in range(first_seed, first_seed + seeds)]
 
 
 def check_configs(jobs: list[Job]) -> None:
@@ -260,7 +263,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--name', help='sweep name, i.e. the folder under --root (default: the folder of the first '
                                   'config, e.g. table2; "quick" with --quick)')
     p.add_argument('--root', default='runs', help='parent of the sweep folders (default: runs)')
-    p.add_argument('--seeds', type=int, help='runs per config with seeds 0..N-1 (default: 5, as in the paper)')
+    p.add_argument('--seeds', type=int, help='runs per config, seeds 0..N-1 (default: 5, as in the paper)')
+    p.add_argument('--first-seed', type=int, default=0, metavar='S',
+                   help='start the seeds at S (seeds S..S+N-1): more seeds of a sweep finished elsewhere, '
+                        'e.g. --seeds 2 --first-seed 3 for seeds 3 and 4 (default: 0)')
     p.add_argument('--preset', action='append', default=[], metavar='FILE',
                    help='config file applied before each cell config, e.g. configs/cpu.yaml (repeatable)')
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE', dest='sets',
@@ -304,13 +310,15 @@ def main(argv: list[str] | None = None) -> int:
     workers = 1 if args.workers is None else args.workers
     if seeds < 1 or workers < 1:
         raise SweepError('--seeds and --workers must be >= 1')
+    if args.first_seed < 0:
+        raise SweepError('--first-seed must be >= 0')
     for preset in args.preset:
         if not Path(preset).is_file():
             raise SweepError(f'--preset {preset}: file not found')
 
     configs = expand(args.configs)
     root = Path(args.root) / (args.name or configs[0].parent.name)
-    jobs = plan(configs, seeds, root, args.preset, args.sets)
+    jobs = plan(configs, seeds, root, args.preset, args.sets, args.first_seed)
     check_configs(jobs)
 
     if args.clean:

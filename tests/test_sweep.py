@@ -39,6 +39,15 @@ def test_second_launch_of_a_finished_sweep_runs_nothing(tmp_path, fake_launch):
     assert len(fake_launch) == 4
 
 
+def test_first_seed_runs_only_the_later_seeds(tmp_path, fake_launch):
+    """Seeds 3 and 4 of a sweep whose seeds 0-2 ran elsewhere: only s3 and s4, with their own seed."""
+    assert sweep.main([CELLS[0], '--seeds', '2', '--first-seed', '3', '--root', str(tmp_path)]) == 0
+    assert sorted((job.run_dir.name, job.seed) for job, _ in fake_launch) == [('s3', 3), ('s4', 4)]
+    assert all(f'seed={job.seed}' in job.command(1) for job, _ in fake_launch)
+    with pytest.raises(sweep.SweepError, match='--first-seed'):
+        sweep.main([CELLS[0], '--first-seed', '-1', '--root', str(tmp_path)])
+
+
 def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch):
     args = [*CELLS, '--seeds', '2', '--root', str(tmp_path)]
     sweep.main(args)
