@@ -96,6 +96,7 @@ class TeacherMixin:
 
 class LwF(TeacherMixin, FineTune):
     name = 'lwf'
+    relative_cost = 1.2  # the teacher's forward pass on every batch (v6: 248 s, fine-tuning 201)
 
     def regularizers(self, batch: TripletBatch, z: torch.Tensor) -> dict:
         if self.teacher is None:

@@ -41,6 +41,7 @@ from utils.config import ConfigError
 
 class OCLPlace(Method):
     name = 'oclplace'
+    relative_cost = 1.2  # feature refreshing, hardness scoring and mining (v6: 240 s, fine-tuning 201)
 
     def __init__(self, model, cfg, image_shape, device, rng):
         super().__init__(model, cfg, image_shape, device, rng)

@@ -106,8 +106,8 @@ def test_finished_runs_have_built_their_caches_so_a_relaunch_needs_no_lone_wave(
     todo = [j for j in sweep.plan(cells, 4, tmp_path, [], []) if not j.done]
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(todo)]
     # source_only has no finished run, so its first seed still goes before its others; nothing runs alone
-    assert names == [['source_only/s0'], ['er_m500/s1', 'er_m500/s2', 'er_m500/s3', 'oclplace_m500/s2',
-                                          'oclplace_m500/s3', 'source_only/s1', 'source_only/s2', 'source_only/s3']]
+    assert names == [['source_only/s0'], ['oclplace_m500/s2', 'oclplace_m500/s3', 'er_m500/s1', 'er_m500/s2',
+                                          'er_m500/s3', 'source_only/s1', 'source_only/s2', 'source_only/s3']]
     # with the source-only row finished too, more seeds of every cell start at once
     (tmp_path / 'source_only' / 's0' / 'done').write_text('ok\n')
     todo = [j for j in sweep.plan(cells, 4, tmp_path, [], []) if not j.done]
