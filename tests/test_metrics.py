@@ -116,6 +116,21 @@ def test_distance_to_past_rank_across_blocks(monkeypatch):
     assert np.isinf(want[:11]).all() and np.isfinite(want[11:]).all()  # frame i has i - 8 searchable frames
 
 
+@pytest.mark.parametrize("pairs_per_block", [None, 500])
+def test_marginal_revisits_count_the_searchable_frames_within_the_radius(monkeypatch, pairs_per_block):
+    """revisit: >= 1 searchable frame within r; marginal: a revisit with fewer than min_support, in one
+    block or in blocks of a few rows."""
+    if pairs_per_block:
+        monkeypatch.setattr(metrics, "_PAIRS_PER_BLOCK", pairs_per_block)
+    pos, times, d = _random_past(4, 200, 25.0)
+    within = (d <= 6.0).sum(axis=1)
+    for m in (1, 2, 4):
+        revisit, marginal = metrics.marginal_revisits(pos, times, 6.0, 4.0, m)
+        np.testing.assert_array_equal(revisit, within >= 1)
+        np.testing.assert_array_equal(marginal, (within >= 1) & (within < m))
+    assert ((within >= 1) & (within < 4)).any() and (within >= 4).any()  # both kinds occur
+
+
 def test_min_support_leaves_marginal_revisits_out_of_every_count():
     """Query 5 has one database frame within 5 m (frame 2: 4.5 m), query 6 has three (frames 0-2): with
     min_support 3 query 5 is marginal, counted neither as a revisit nor as a TP / FP / FN / TN."""
