@@ -7,6 +7,7 @@ Tables and figures in README.md and REPRODUCE.md are generated from such files (
     python tables.py results/v6_quick_table3.json --table 3 --paper
     python collect.py runs/quick --only '*_m100' '*_m200' '*_m1000' --out results/v6_budgets.json
     python collect.py runs/quick --only '*_m200' --out results/v6_budgets.json --add   # more runs, same file
+    python collect.py runs/quick --only '*_m100' --seeds 2 3 --out results/v6_budgets.json --add   # more seeds
 
 A record keeps what tables and figures read of each results.json (utils.records.RECORD_KEYS: the F1 matrix,
 mF1, F, the mechanism counters, the resolved config and the git revision); the sweep's own commit is the
@@ -29,6 +30,9 @@ def main(argv=None) -> None:
     p.add_argument('--only', nargs='+', metavar='SETTING',
                    help="only these settings (run folder names above the seed folders; shell-style patterns, "
                         "e.g. '*_m100' joint): one sweep folder can then give several records")
+    p.add_argument('--seeds', nargs='+', type=int, metavar='SEED',
+                   help='only the runs of these seeds (with --add: the seeds a later session ran beside the '
+                        'ones the file holds)')
     p.add_argument('--add', action='store_true',
                    help='keep the records already in --out and add these (runs of a later session: a run folder '
                         'name that the file already holds is an error)')
@@ -38,6 +42,10 @@ def main(argv=None) -> None:
         raise RecordError(f'{args.sweep}: no finished run (a run is finished when its folder has `done`)')
     if args.only:
         records = only(records, args.only)
+    if args.seeds:
+        records = [r for r in records if r['seed'] in args.seeds]
+        if not records:
+            raise RecordError(f'--seeds {" ".join(map(str, args.seeds))}: no finished run of these seeds')
     new = [slim(r, args.sweep) for r in records]
     kept = []
     if args.add:

@@ -65,3 +65,14 @@ def test_add_keeps_the_records_of_the_file_and_refuses_a_run_it_holds(tmp_path):
     with pytest.raises(RecordError, match=r'already holds .*_m200/s0'):
         collect.main([str(RUNS / 'table2'), '--only', '*_m200', '--out', str(out), '--add'])
     assert out.read_bytes() == before  # nothing written
+
+
+def test_seeds_keep_only_those_seeds_so_a_later_seed_adds_to_a_file_that_holds_the_others(tmp_path):
+    out = tmp_path / 'budgets.json'
+    collect.main([str(RUNS / 'table2'), '--only', '*_m100', '--seeds', '0', '--out', str(out)])
+    assert {r['seed'] for r in json.loads(out.read_text())['records']} == {0}
+    collect.main([str(RUNS / 'table2'), '--only', '*_m100', '--seeds', '1', '--out', str(out), '--add'])
+    runs = {r['run'] for r in json.loads(out.read_text())['records']}
+    assert {'er_m100/s0', 'er_m100/s1'} <= runs and {r.split('/')[1] for r in runs} == {'s0', 's1'}
+    with pytest.raises(RecordError, match='--seeds 7: no finished run'):
+        collect.main([str(RUNS / 'table2'), '--seeds', '7', '--out', str(tmp_path / 'x.json')])
