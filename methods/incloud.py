@@ -104,7 +104,6 @@ class BalancedPairMemory(ShortTermMemory):
 
 class InCloud(TeacherMixin, ER):
     name = 'incloud'
-    relative_cost = 1.2  # the teacher's forward pass on every batch (v6: 241 s, fine-tuning 201)
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)

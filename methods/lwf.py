@@ -69,6 +69,8 @@ class TeacherMixin:
     """A frozen teacher copied at every begin_env, saved in the method's extra state (lwf and incloud)."""
 
     teacher: torch.nn.Module | None = None
+    # Method.relative_cost: the teacher's forward pass on every batch (v6: lwf 248 s, incloud 241 s, fine-tuning 201)
+    relative_cost = 1.2
 
     def begin_env(self, env: int) -> None:
         super().begin_env(env)
@@ -96,7 +98,6 @@ class TeacherMixin:
 
 class LwF(TeacherMixin, FineTune):
     name = 'lwf'
-    relative_cost = 1.2  # the teacher's forward pass on every batch (v6: 248 s, fine-tuning 201)
 
     def regularizers(self, batch: TripletBatch, z: torch.Tensor) -> dict:
         if self.teacher is None:
