@@ -168,7 +168,7 @@ class LoopDetector:
 
     def _make_odometry(self, origin: np.ndarray) -> KissOdometry:
         k = self.lc['kiss_icp']
-        return KissOdometry(k['max_range_m'], k['voxel_m'], origin)
+        return KissOdometry(k['max_range_m'], k['voxel_m'], k['max_points_per_voxel'], origin)
 
     def _pose(self, points: np.ndarray, stamp: float, pose: np.ndarray | None, caller: str = 'add') -> np.ndarray:
         mode = self.lc['odometry']

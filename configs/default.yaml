@@ -126,7 +126,9 @@ loop_closure:                # loop_closure.py / slam_demo.py: online loop detec
   top_k: 3                   # int >= 1; nearest database frames per query that the threshold and verification see
   odometry: auto             # auto | kiss_icp | given: poses of scans added without one (auto: KISS-ICP when
                              # installed); given: every scan needs its pose
-  kiss_icp: {max_range_m: 100.0, voxel_m: 1.0}  # float > 0, m; KISS-ICP's max range and voxel size
+  kiss_icp: {max_range_m: 100.0, voxel_m: 1.0, max_points_per_voxel: 20}  # KISS-ICP: max range and voxel
+                             # size (float > 0, m), points kept per map voxel (int > 0; its default 20,
+                             # fewer for a dense, slow handheld stream: a registration's cost grows with it)
   learning: background       # frozen | sync | background: online learning after each answer (sync: inline,
                              # reproducible; background: a worker thread, frames skipped when it falls behind)
   learn_loops: true          # bool; verified closures become loop positives of the learner (slam/learner.py)

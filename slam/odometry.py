@@ -39,7 +39,8 @@ class KissOdometry:
     """update(points (M, >=3), stamp s) -> (4, 4) world <- sensor pose; the first scan is the world origin
     (or `origin`)."""
 
-    def __init__(self, max_range_m: float, voxel_m: float, origin: np.ndarray | None = None):
+    def __init__(self, max_range_m: float, voxel_m: float, max_points_per_voxel: int,
+                 origin: np.ndarray | None = None):
         try:
             from kiss_icp.config import KISSConfig
             from kiss_icp.kiss_icp import KissICP
@@ -48,6 +49,7 @@ class KissOdometry:
                               '(pip install kiss-icp)') from None
         cfg = KISSConfig()
         cfg.data.max_range, cfg.data.deskew, cfg.mapping.voxel_size = max_range_m, False, voxel_m
+        cfg.mapping.max_points_per_voxel = max_points_per_voxel
         self._kiss = KissICP(cfg)
         self._threshold = self._kiss.adaptive_threshold = _RecordedThreshold(self._kiss.adaptive_threshold)
         self.origin = np.eye(4) if origin is None else np.asarray(origin, dtype=np.float64)
@@ -66,7 +68,7 @@ class KissOdometry:
                 'deviations': deviations}
 
     def load_state_dict(self, sd: dict) -> None:
-        """Continue from `state_dict` (on an odometry built with the same range and voxel size)."""
+        """Continue from `state_dict` (on an odometry built with the same range, voxel size and points per voxel)."""
         k = self._kiss
         self.origin = np.asarray(sd['origin'], dtype=np.float64)
         k.last_pose, k.last_delta = (np.asarray(sd[key], dtype=np.float64) for key in ('last_pose', 'last_delta'))

@@ -3,6 +3,7 @@ inside the exclusion window is; save/load continues with the same closures; lear
 positions and takes loop positives only from verified closures; the optional extras skip cleanly."""
 import builtins
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -227,6 +228,35 @@ def test_without_kiss_icp_a_pose_is_needed_and_the_message_says_how(ckpt, scans,
     assert det.add(scans[0][0], 0.0, scans[1][0]) == []  # with a pose it works
     with pytest.raises(ImportError, match='pip install kiss-icp'):
         LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.odometry=kiss_icp')
+
+
+def test_kiss_icp_is_built_with_the_loop_closure_kiss_icp_settings(ckpt, scans, monkeypatch):
+    """loop_closure.kiss_icp's max range, voxel size and points per voxel are what KISS-ICP is built with (a
+    stand-in package records its config, so this runs without the optional extra)."""
+    built = []
+
+    class KissICP:
+        def __init__(self, config):
+            built.append(config)
+            self.adaptive_threshold, self.last_pose = None, np.eye(4)
+
+        def register_frame(self, points, stamps):
+            pass
+    package, config, kiss = (types.ModuleType(n) for n in ('kiss_icp', 'kiss_icp.config', 'kiss_icp.kiss_icp'))
+    config.KISSConfig = lambda: types.SimpleNamespace(data=types.SimpleNamespace(), mapping=types.SimpleNamespace())
+    kiss.KissICP = KissICP
+    for module in (package, config, kiss):
+        monkeypatch.setitem(sys.modules, module.__name__, module)
+    det = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.learning=frozen',
+                                       'loop_closure.odometry=kiss_icp', 'loop_closure.kiss_icp.max_range_m=40.0',
+                                       'loop_closure.kiss_icp.voxel_m=0.5',
+                                       'loop_closure.kiss_icp.max_points_per_voxel=5')
+    det.add(scans[0][0], 0.0)
+    (cfg,) = built
+    assert (cfg.data.max_range, cfg.data.deskew, cfg.mapping.voxel_size) == (40.0, False, 0.5)
+    assert cfg.mapping.max_points_per_voxel == 5
+    with pytest.raises(ConfigError, match='loop_closure.kiss_icp.max_points_per_voxel'):
+        load_config(['configs/debug.yaml'], ['loop_closure.kiss_icp.max_points_per_voxel=0'])
 
 
 @pytest.mark.skipif(not kiss_icp_available(), reason='kiss-icp not installed (optional extra)')
