@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 import metrics
 from datasets.protocol import open_sequences, synthetic_source
@@ -72,12 +73,13 @@ def offline_model(files: list[str], overrides: list[str], out: Path) -> Path:
     return run / 'model.pth'
 
 
-def stream(detector: LoopDetector, seq, poses: np.ndarray | None, between=None) -> np.ndarray:
+def stream(detector: LoopDetector, seq, poses: np.ndarray | None, between=None, label: str = '') -> np.ndarray:
     """Every scan of seq through the detector (poses None: its odometry); returns (N,) the database frame each
     scan was closed with (nearest verified closure, -1: none). between(i) -> [(points, stamp)]: the sensor's
     scans between saved scans i - 1 and i, which only the odometry sees (detector.track)."""
     match = np.full(len(seq), -1, dtype=np.int64)
-    for i in range(len(seq)):
+    for i in tqdm(range(len(seq)), desc=f'{seq.name} {label}', unit='scan', leave=False,
+                  disable=not detector.cfg['progress']):
         for points, stamp in (between(i) if between is not None else ()):
             detector.track(points, stamp)
         closures = detector.add(seq.points(i), float(seq.times[i]), None if poses is None else poses[i])
@@ -256,21 +258,22 @@ def main(argv=None) -> None:
         train, tests, _ = open_sequences(cfg, [env])[env]
         online = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=sync')
         frozen = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=frozen')
-        stream(online, train, None if kiss else train.poses, between(env, train))  # earlier session: learning only
+        # an earlier session: learning only, not scored
+        stream(online, train, None if kiss else train.poses, between(env, train), 'OCLPlace online (training)')
         per = {k: [] for k in rows}
         for s, seq in enumerate(tests):
             print(f'{env}: {seq.name} ({len(seq)} scans)', flush=True)
             online.new_session()
             frozen.new_session()
             gt = seq.poses[:, :3, 3]
-            match = stream(online, seq, None if kiss else seq.poses, between(env, seq))
+            match = stream(online, seq, None if kiss else seq.poses, between(env, seq), 'OCLPlace online')
             odom = online.db.poses[:len(seq)].copy()  # the detector's odometry, reused by the other rows
             drift[f'{env}/{seq.name}'] = error = odometry_error(odom, seq.poses)
             print(f'{seq.name}: odometry error {error["max_m"]:.1f} m at most', flush=True)
             score = lambda m: metrics.detection_scores(m, gt, seq.times, ev['revisit_radius_m'],  # noqa: E731
                                                        ev['exclusion_s'], ev['fp_radius_m'], ev['min_support'])
             per['OCLPlace online'].append(score(match))
-            per['frozen offline'].append(score(stream(frozen, seq, odom)))
+            per['frozen offline'].append(score(stream(frozen, seq, odom, label='frozen offline')))
             if sc is not None:
                 per['Scan Context'].append(score(scan_context_run(seq, online.cfg, sc)))
             if mapc:

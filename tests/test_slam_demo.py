@@ -1,14 +1,20 @@
-"""slam_demo.map_closures_run's bookkeeping, with a stand-in for the optional map-closures package: which local
-maps are revisits, how the maps overlap, and which closures count as true."""
+"""slam_demo.py end to end on the debug world, and map_closures_run's bookkeeping with a stand-in for the
+optional map-closures package: which local maps are revisits, how the maps overlap, and which closures count
+as true."""
+import json
+import subprocess
 import sys
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import slam_demo
+from loop_closure import STAGES
 
 EVAL = {'revisit_radius_m': 5.0, 'exclusion_s': 30.0}
+REPO = Path(__file__).resolve().parents[1]
 
 
 class Sequence:
@@ -91,3 +97,23 @@ def test_odometry_error_is_measured_from_the_first_scan():
     assert slam_demo.odometry_error(odom, seq.poses) == {'max_m': 4.0, 'final_m': 4.0}
     # without kiss-icp the ground-truth poses stand in for the odometry: in the world frame, no error
     assert slam_demo.odometry_error(seq.poses, seq.poses) == {'max_m': 0.0, 'final_m': 0.0}
+
+
+def test_slam_demo_runs_on_the_debug_world_and_writes_its_record(tmp_path):
+    """`python slam_demo.py` on the debug world's one shifted single-scan environment (city), as a user runs
+    it: an offline model built into --out, every detector row scored against the ground truth, latency per
+    stage, the 10 Hz replay, the trajectory plot, and the report that tables.py --slam prints."""
+    out = tmp_path / 'out'
+    cmd = [sys.executable, 'slam_demo.py', 'configs/debug.yaml', f'cache_dir={tmp_path / "cache"}', '--out', str(out)]
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rec = json.loads((out / 'results.json').read_text())
+    assert rec['envs'] == ['city'] and (out / 'trajectories.png').stat().st_size > 0
+    rows = {'OCLPlace online', 'frozen offline', 'Scan Context'}
+    assert rows <= set(rec['scores'])
+    for row in rows:
+        assert 0.0 <= rec['scores'][row]['city']['f1'] <= 1.0
+    assert rec['scores']['Scan Context']['city']['f1'] > 0.0  # the debug city's revisits are closed
+    assert set(rec['latency_ms']) == {*STAGES, 'query (BEV + descriptor + search)'}
+    assert rec['lag']['learned'] + rec['lag']['skipped'] > 0 and rec['lag']['steps'] > 0
+    assert '| OCLPlace online |' in res.stdout and 'Odometry error' in res.stdout
