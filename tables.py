@@ -267,7 +267,8 @@ MECHANISM_COLUMNS = {'frames': 'frames', 'pairs': 'pairs_formed', 'STM replaced'
 
 def mechanisms(records: list[dict]) -> str:
     """Markdown: what each mechanism did in each run (sums over its online environments), with the share of
-    positives by rule of Eq. 16 and the distinct negatives per anchor. Runs without counters are left out."""
+    positives by rule of Eq. 16, the distinct negatives per anchor and, where an A-GEM run counted them, its
+    projected steps (– for the other methods). Runs without counters are left out."""
     rows = []
     for rec in sorted((r for r in records if r.get('mechanisms')), key=lambda r: r['_dir']):
         total = Counter()
@@ -279,11 +280,15 @@ def mechanisms(records: list[dict]) -> str:
         rows.append([run.parent.name, str(rec['seed']),
                      *(str(total.get(k, 0)) for k in MECHANISM_COLUMNS.values()), *shares,
                      f'{total.get("negatives", 0) / anchors:.2f}',
-                     f'{100 * total.get("anchors_with_k_negatives", 0) / anchors:.0f}'])
+                     f'{100 * total.get("anchors_with_k_negatives", 0) / anchors:.0f}',
+                     f'{100 * total["projected_steps"] / max(total["reference_steps"], 1):.0f}'
+                     if 'reference_steps' in total else '–'])
     if not rows:
         return ''
     header = ['run', 'seed', *MECHANISM_COLUMNS, 'loop %', 'partner %', 'nearest %', 'negatives / anchor',
-              'anchors with K %']
+              'anchors with K %', 'A-GEM projected %']
+    if all(r[-1] == '–' for r in rows):  # no A-GEM run (or only runs made before it counted): no column
+        header, rows = header[:-1], [r[:-1] for r in rows]
     return '\n'.join(['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)] +
                       ['| ' + ' | '.join(r) + ' |' for r in rows]) + '\n'
 

@@ -15,7 +15,9 @@ Memory: er's reservoir of pairs over the whole stream (the episodic memory). One
        if g . g_ref < 0:  g <- g - (g . g_ref / g_ref . g_ref) g_ref,   else g unchanged,
    so the applied step never increases the memory loss to first order.
 4. Adam step with the (projected) g.
-The fraction of projected steps is logged as `agem_projected` (over the steps that had a reference).
+The steps that had a reference and those of them that were projected are mechanism counters
+(`reference_steps`, `projected_steps`, per environment in results.json); their ratio in the current
+environment is logged as `agem_projected`.
 Both forward passes run in train mode, so the memory batch also moves the BatchNorm running statistics.
 """
 from __future__ import annotations
@@ -23,6 +25,7 @@ from __future__ import annotations
 import torch
 
 from memory.batches import TripletBatch
+from methods.base import COUNTERS
 from methods.er import ER
 from models.losses import lazy_triplet_loss
 
@@ -41,13 +44,12 @@ def project_gradient(g: torch.Tensor, g_ref: torch.Tensor) -> tuple[torch.Tensor
 class AGEM(ER):
     name = 'agem'
     relative_cost = 1.6  # a reference gradient on a memory batch before every step (v6: 318 s, fine-tuning 201)
+    counter_names = (*COUNTERS, 'reference_steps', 'projected_steps')
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         self.g_ref: torch.Tensor | None = None  # (P,) reference gradient of the step in progress
-        self.n_reference = 0   # steps that had a memory batch
-        self.n_projected = 0   # ... of which were projected
 
     def make_batch(self) -> TripletBatch | None:
         return self.mixed_batch(self.ocl['batch_size'], 0)
@@ -55,8 +57,8 @@ class AGEM(ER):
     def train_step(self, batch: TripletBatch) -> dict:
         self.g_ref = self.reference_gradient()
         logs = super().train_step(batch)  # backward on the current batch, then adjust_gradients, then step
-        if self.n_reference:
-            logs['agem_projected'] = self.n_projected / self.n_reference
+        if self.counters['reference_steps']:
+            logs['agem_projected'] = self.counters['projected_steps'] / self.counters['reference_steps']
         return logs
 
     def reference_gradient(self) -> torch.Tensor | None:
@@ -86,16 +88,10 @@ class AGEM(ER):
         if self.g_ref is None:
             return
         g, projected = project_gradient(self.flat_grad(), self.g_ref)
-        self.n_reference += 1
-        self.n_projected += int(projected)
+        self.counters['reference_steps'] += 1
+        self.counters['projected_steps'] += int(projected)
         if projected:
             offset = 0
             for p in self.params:
                 p.grad = g[offset:offset + p.numel()].view_as(p).clone()
                 offset += p.numel()
-
-    def extra_state(self) -> dict:
-        return {'n_reference': self.n_reference, 'n_projected': self.n_projected}
-
-    def load_extra_state(self, sd: dict) -> None:
-        self.n_reference, self.n_projected = int(sd['n_reference']), int(sd['n_projected'])

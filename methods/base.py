@@ -42,6 +42,7 @@ class Method:
     name = 'base'
     trains = True  # source_only sets False: no optimiser steps, no memory
     relative_cost = 1.0  # a run's wall time against fine-tuning's (quick preset): sweep.py starts long runs first
+    counter_names = COUNTERS  # a method may count more of what it does (A-GEM: its projected steps)
 
     def __init__(self, model: torch.nn.Module, cfg: dict, image_shape: tuple[int, int], device: torch.device,
                  rng: np.random.Generator):
@@ -54,7 +55,7 @@ class Method:
         self.pairs = PairFormer(self.mem['tau_min_m'], self.mem['tau_pos_m'])
         self.recent = RecentPairs(self.ocl['batch_size'])  # newest (query, positive) pairs of the stream
         self.env, self.frames_seen, self.steps = 0, 0, 0  # frames_seen also numbers the frames (frame_id)
-        self.counters = dict.fromkeys(COUNTERS, 0)
+        self.counters = dict.fromkeys(self.counter_names, 0)
         # None: loop positives by position (the protocol's ground truth); loop_closure.py sets its verified
         # loops here, since odometry positions drift (memory.mining.select_positives)
         self.loop_gate = None
@@ -70,7 +71,7 @@ class Method:
         # The PairFormer never pairs frames of different environments, so it needs no reset here.
         self.env = env
         self.recent.clear()
-        self.counters = dict.fromkeys(COUNTERS, 0)
+        self.counters = dict.fromkeys(self.counter_names, 0)
 
     def end_env(self, env: int) -> None:
         pass

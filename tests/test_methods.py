@@ -354,13 +354,14 @@ def test_agem_step_applies_the_projected_gradient(conflict):
     g_ref = (-g if conflict else g) + r
     assert (float(g @ g_ref) < 0) == conflict
     m.reference_gradient = lambda: g_ref.clone()
-    n_reference, n_projected = m.n_reference, m.n_projected
+    before = dict(m.counters)
     m.train_step(batch)
     applied = m.flat_grad()  # Adam leaves the gradients it stepped with in p.grad
     expected = g - (g @ g_ref) / (g_ref @ g_ref) * g_ref if conflict else g
     assert torch.allclose(applied, expected, rtol=1e-4, atol=1e-7 * float(g.abs().max()))
     assert float(applied @ g_ref) >= -1e-5 * float(applied.norm() * g_ref.norm())
-    assert m.n_projected == n_projected + conflict and m.n_reference == n_reference + 1
+    assert m.counters['projected_steps'] == before['projected_steps'] + conflict
+    assert m.counters['reference_steps'] == before['reference_steps'] + 1
 
 
 def test_agem_reference_batch_comes_from_the_memory():

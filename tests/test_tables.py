@@ -134,8 +134,20 @@ def test_mechanisms_sum_each_runs_counters_over_its_environments(tmp_path, capsy
              'anchors_with_k_negatives': 4, 'pairs_pruned': 0}]
     (run / 'results.json').write_text(json.dumps({**rec, 'seed': 3, 'mechanisms': envs}))
     assert tables.main([str(tmp_path), '--mechanisms']) == 0
-    header, _, row = capsys.readouterr().out.strip().splitlines()
-    cells = dict(zip(header.strip('| ').split(' | '), row.strip('| ').split(' | ')))
+    assert 'A-GEM projected' not in capsys.readouterr().out  # no A-GEM run, no column
+    agem = tmp_path / 'agem_m500' / 's0'  # A-GEM also counts its reference and projected steps
+    shutil.copytree(RUNS / 'table2' / 'er_m100' / 's0', agem)
+    steps = [{'env': 'a', 'reference_steps': 10, 'projected_steps': 1}, {'env': 'b', 'reference_steps': 10,
+                                                                          'projected_steps': 4}]
+    (agem / 'results.json').write_text(json.dumps({**rec, 'seed': 0, 'mechanisms': steps}))
+    assert tables.main([str(tmp_path), '--mechanisms']) == 0
+    header, _, *rows = capsys.readouterr().out.strip().splitlines()
+    cells = {}
+    for row in rows:
+        row = dict(zip(header.strip('| ').split(' | '), row.strip('| ').split(' | ')))
+        cells[row['run']] = row
+    assert cells['agem_m500']['A-GEM projected %'] == '25' and cells['oclplace_m500']['A-GEM projected %'] == '–'
+    cells = cells['oclplace_m500']
     assert (cells['run'], cells['seed'], cells['frames'], cells['pairs pruned']) == ('oclplace_m500', '3', '15', '1')
     assert (cells['loop %'], cells['partner %'], cells['negatives / anchor'], cells['anchors with K %']) == \
         ('50', '50', '2.75', '75')
