@@ -268,7 +268,7 @@ def main(argv=None) -> None:
             gt = seq.poses[:, :3, 3]
             match = stream(online, seq, None if kiss else seq.poses, between(env, seq), 'OCLPlace online')
             odom = online.db.poses[:len(seq)].copy()  # the detector's odometry, reused by the other rows
-            drift[f'{env}/{seq.name}'] = error = odometry_error(odom, seq.poses)
+            drift[seq.name] = error = odometry_error(odom, seq.poses)  # name: '<env>/<sequence>'
             print(f'{seq.name}: odometry error {error["max_m"]:.1f} m at most', flush=True)
             score = lambda m: metrics.detection_scores(m, gt, seq.times, ev['revisit_radius_m'],  # noqa: E731
                                                        ev['exclusion_s'], ev['fp_radius_m'], ev['min_support'])

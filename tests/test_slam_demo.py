@@ -2,6 +2,7 @@
 optional map-closures package: which local maps are revisits, how the maps overlap, and which closures count
 as true."""
 import json
+import re
 import subprocess
 import sys
 import types
@@ -116,4 +117,6 @@ def test_slam_demo_runs_on_the_debug_world_and_writes_its_record(tmp_path):
     assert rec['scores']['Scan Context']['city']['f1'] > 0.0  # the debug city's revisits are closed
     assert set(rec['latency_ms']) == {*STAGES, 'query (BEV + descriptor + search)'}
     assert rec['lag']['learned'] + rec['lag']['skipped'] > 0 and rec['lag']['steps'] > 0
-    assert '| OCLPlace online |' in res.stdout and 'Odometry error' in res.stdout
+    assert list(rec['odometry_error_m']) == ['city/01']
+    assert '| OCLPlace online |' in res.stdout
+    assert re.search(r'Odometry error \(m, against the ground truth\): city/01 \d+\.\d at most', res.stdout)

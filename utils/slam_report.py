@@ -49,6 +49,7 @@ def markdown(rec: dict) -> str:
                   f'behind (p95 {lag["frames_behind_p95"]:.0f} scans), {lag["learn_ms_per_frame_mean"]:.0f} ms '
                   f'learning per scan, {lag["catch_up_s"]:.1f} s to catch up after the last scan.',
               '', 'Odometry error (m, against the ground truth): ' + ', '.join(
-                  f'{seq.split("/", 1)[-1]} {e["max_m"]:.1f} at most, {e["final_m"]:.1f} at the end'
-                  for seq, e in rec['odometry_error_m'].items()) + '.']  # keys: env/sequence name
+                  f'{"/".join(seq.split("/")[-2:])} {e["max_m"]:.1f} at most, {e["final_m"]:.1f} at the end'
+                  for seq, e in rec['odometry_error_m'].items()) + '.']  # keys: <env>/<sequence> (earlier
+                  # records: <env>/<env>/<sequence>)
     return '\n'.join(lines) + '\n'
