@@ -4,7 +4,8 @@ For each environment (default: every shifted one, i.e. not the pre-training envi
 images), with KISS-ICP odometry on the raw scans (`pip install kiss-icp`; without it the ground-truth poses
 stand in, and a line says so) and no ground truth in the loop. The world saves a scan every 2 m; the
 odometry also sees --odometry-substeps - 1 scans cast in between (datasets.synthetic.odometry_scans), as a
-front end sees every scan of its sensor, while only the saved scans are keyframes of the detector:
+front end sees every scan of its sensor (3 by default; 15 and a lighter KISS-ICP map in the handheld forest,
+HANDHELD below), while only the saved scans are keyframes of the detector:
   * OCLPlace online: the environment's training sequence streams first as an earlier session (learning only,
     not scored), then each test sequence as a session of its own, learning online (loop_closure.learning=sync
     here, so the numbers are reproducible; a SLAM system runs it in the background, see the lag below);
@@ -45,6 +46,12 @@ from utils.io import atomic_write_json, git_revision
 from utils.runtime import machine, script_main, set_threads
 
 PRESET = 'configs/cpu.yaml'
+# Odometry where the defaults (--odometry-substeps 4, loop_closure.kiss_icp) lose track: forest is a handheld
+# walk whose attitude jitters by degrees between scans 0.5 m apart (roll/pitch/yaw std 6/8/10 deg over 3 m),
+# which KISS-ICP follows only on every scan of its 10 Hz sensor (16 per 2 m frame at 1.2 m/s). Its map is
+# kept to 40 m and 5 points per voxel so that the 16 registrations of a frame take about a second on 1 thread
+# (REPRODUCE.md, Beyond the paper). --odometry-substeps given on the command line applies to every environment.
+HANDHELD = {'forest': (16, ['loop_closure.kiss_icp.max_range_m=40.0', 'loop_closure.kiss_icp.max_points_per_voxel=5'])}
 MAP_TRAVEL_M = 40.0  # MapClosures: a new local map this far from the last one's origin (the BEV's half width)
 SC_THRESHOLD = 0.4   # Scan Context distance accepted as a candidate (its usual operating point, 0.3-0.5)
 
@@ -56,10 +63,17 @@ def parse_args(argv=None):
     p.add_argument('--checkpoint', default='', help='offline model (default: train_offline.py into --out once)')
     p.add_argument('--envs', nargs='*', default=None, help='environments (default: every shifted one)')
     p.add_argument('--out', default='runs/slam_demo', help='folder for results.json and trajectories.png')
-    p.add_argument('--odometry-substeps', type=int, default=4, metavar='K',
+    p.add_argument('--odometry-substeps', type=int, default=None, metavar='K',
                    help='KISS-ICP sees K scans per saved 2 m frame: K - 1 cast in between (default 4: 0.5 m '
-                        'apart; 1: the saved frames only)')
+                        'apart, 16 in the handheld forest; 1: the saved frames only)')
     return p.parse_intermixed_args(argv)
+
+
+def odometry_settings(env: str, substeps: int | None) -> tuple[int, list[str]]:
+    """(scans per saved frame that KISS-ICP sees, config overrides of its settings) in env: HANDHELD's where it
+    lists env, else 4 and none; a given substeps (--odometry-substeps) wins."""
+    default, kiss_overrides = HANDHELD.get(env, (4, []))
+    return substeps or default, list(kiss_overrides)
 
 
 def offline_model(files: list[str], overrides: list[str], out: Path) -> Path:
@@ -224,18 +238,20 @@ def main(argv=None) -> None:
     ckpt = Path(args.checkpoint) if args.checkpoint else offline_model(files, overrides, out)
     block = cfg['synthetic']
     envs = args.envs or [e for e in block['order'][1:] if block['environments'][e]['aggregate'] == 1]
-    if args.odometry_substeps < 1:
+    if args.odometry_substeps is not None and args.odometry_substeps < 1:
         raise SystemExit(f'error: --odometry-substeps must be >= 1, got {args.odometry_substeps}')
+    substeps = {env: odometry_settings(env, args.odometry_substeps)[0] for env in envs}
     kiss = kiss_icp_available()
-    print(f'odometry: KISS-ICP on the raw scans, {args.odometry_substeps} per saved frame' if kiss else
-          'odometry: kiss-icp is not installed (pip install kiss-icp): the ground-truth poses stand in for it')
+    print('odometry: KISS-ICP on the raw scans, ' + ', '.join(f'{k} per saved frame in {e}'
+                                                              for e, k in substeps.items())
+          if kiss else 'odometry: kiss-icp is not installed (pip install kiss-icp): the ground-truth poses stand in')
     world = synthetic_source(cfg)['world']
 
     def between(env: str, seq):
         """The odometry's scans between saved frames of seq (session = its sequence number), or None."""
-        if not kiss or args.odometry_substeps == 1:
+        if not kiss or substeps[env] == 1:
             return None
-        return lambda i: odometry_scans(env, world, int(seq.seq), i, args.odometry_substeps)
+        return lambda i: odometry_scans(env, world, int(seq.seq), i, substeps[env])
     try:
         import models.scan_context as sc
     except ImportError:
@@ -249,14 +265,15 @@ def main(argv=None) -> None:
         print('MapClosures: not installed (pip install map-closures): its column is left out')
 
     rows = {'OCLPlace online': {}, 'frozen offline': {}, 'Scan Context': {}, 'MapClosures (per local map)': {}}
-    latency, panels, lag, drift = [], [], None, {}
+    latency, panels, lag, drift, kiss_settings = [], [], None, {}, {}
     t_start = time.time()
     for env in envs:
         ev = block['environments'][env]['eval']
-        config = [*files, *overrides, f'loop_closure.environment={env}',
+        config = [*files, *odometry_settings(env, None)[1], *overrides, f'loop_closure.environment={env}',
                   f'loop_closure.exclusion_s={ev["exclusion_s"]}']
         train, tests, _ = open_sequences(cfg, [env])[env]
         online = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=sync')
+        kiss_settings[env] = online.cfg['loop_closure']['kiss_icp']
         frozen = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=frozen')
         # an earlier session: learning only, not scored
         stream(online, train, None if kiss else train.poses, between(env, train), 'OCLPlace online (training)')
@@ -295,7 +312,7 @@ def main(argv=None) -> None:
     plot(out / 'trajectories.png', panels)
     record = {
         'checkpoint': str(ckpt), 'envs': envs, 'odometry': 'kiss_icp' if kiss else 'ground truth',
-        'odometry_substeps': args.odometry_substeps,
+        'odometry_substeps': substeps, 'kiss_icp': kiss_settings,
         'scores': rows, 'latency_ms': {s: {'p50': float(np.percentile(v, 50)), 'p95': float(np.percentile(v, 95))}
                                        for s, v in per_stage.items()},
         'lag': lag, 'odometry_error_m': drift, 'time_s': time.time() - t_start, 'git': git_revision(),

@@ -117,6 +117,19 @@ def test_slam_demo_runs_on_the_debug_world_and_writes_its_record(tmp_path):
     assert rec['scores']['Scan Context']['city']['f1'] > 0.0  # the debug city's revisits are closed
     assert set(rec['latency_ms']) == {*STAGES, 'query (BEV + descriptor + search)'}
     assert rec['lag']['learned'] + rec['lag']['skipped'] > 0 and rec['lag']['steps'] > 0
-    assert list(rec['odometry_error_m']) == ['city/01']
+    assert list(rec['odometry_error_m']) == ['city/01'] and rec['odometry_substeps'] == {'city': 4}
+    assert rec['kiss_icp']['city'] == {'max_range_m': 100.0, 'voxel_m': 1.0, 'max_points_per_voxel': 20}
     assert '| OCLPlace online |' in res.stdout
     assert re.search(r'Odometry error \(m, against the ground truth\): city/01 \d+\.\d at most', res.stdout)
+
+
+def test_forest_odometry_sees_every_scan_of_its_sensor_with_a_lighter_map():
+    """The handheld forest: 16 scans per 2 m frame (a 10 Hz sensor at 1.2 m/s) and a 40 m, 5-points-per-voxel
+    KISS-ICP map, overrides that the command line's config arguments follow (and so win over); elsewhere 4
+    and KISS-ICP's own settings; --odometry-substeps applies everywhere."""
+    from utils.config import load_config
+    substeps, overrides = slam_demo.odometry_settings('forest', None)
+    cfg = load_config(['configs/cpu.yaml'], overrides)['loop_closure']['kiss_icp']
+    assert substeps == 16 and (cfg['max_range_m'], cfg['max_points_per_voxel']) == (40.0, 5)
+    assert slam_demo.odometry_settings('campus', None) == (4, [])
+    assert slam_demo.odometry_settings('forest', 8)[0] == 8 and slam_demo.odometry_settings('city', 2) == (2, [])
