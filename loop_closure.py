@@ -47,7 +47,7 @@ from slam.icp import downsample, icp, yaw_pose
 from slam.learner import OnlineLearner
 from slam.odometry import KissOdometry, kiss_icp_available
 from slam.yaw import relative_yaw
-from utils.config import ConfigError, checkpoint_config, load_config, split_args
+from utils.config import ConfigError, checkpoint_config, load_config, split_args, stored_config
 from utils.io import CheckpointError, atomic_torch_save, torch_load
 from utils.runtime import resolve_device
 
@@ -363,7 +363,11 @@ class LoopDetector:
         sd = torch_load(path)
         if not isinstance(sd, dict) or sd.get('format') != FORMAT:
             raise CheckpointError(f'{path}: not a saved LoopDetector (format {FORMAT})')
-        detector = cls(sd['config'], sd['query_model'])
+        try:
+            cfg = stored_config(sd['config'], str(path))  # keys added since the save take their defaults
+        except ConfigError as e:
+            raise CheckpointError(f'{path}: saved with settings this repository no longer has ({e})') from None
+        detector = cls(cfg, sd['query_model'])
         detector.db.load_state_dict(numpy_tree(sd['db']))
         detector.last_pose = np.asarray(sd['last_pose'], dtype=np.float64)
         detector.session, detector.first_id = (int(v) for v in sd['session'])

@@ -39,7 +39,7 @@ from datasets.protocol import environment_names, load_environments, load_scan_co
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, load_weights, set_precision
-from utils.config import ConfigError, config_hash, load_config, split_args
+from utils.config import ConfigError, config_hash, load_config, split_args, stored_config
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
 from utils.runtime import machine, resolve_device, script_main, start_run, stream_blas_limits
@@ -119,7 +119,11 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
         raise CheckpointError(f'{last}: written by an older run_ocl.py (checkpoint format {state.get("format", 1)}, '
                               f'this one reads {CHECKPOINT_FORMAT}); rerun without --resume in a new run_dir')
     ignore = ('progress', 'num_threads', 'device')  # may differ between the killed and the resumed run
-    stored = state['config'] if isinstance(state['config'], dict) else {}
+    try:
+        stored = stored_config(state['config'], str(last)) if isinstance(state['config'], dict) else {}
+    except ConfigError as e:
+        raise CheckpointError(f'{last}: written with settings this repository no longer has ({e}); rerun without '
+                              '--resume in a new run_dir') from None
     changed = sorted(k for k in cfg if k not in ignore and cfg[k] != stored.get(k))
     if changed:
         raise ConfigError(f'{last}: --resume with a different config (changed: {", ".join(changed)}); use '

@@ -210,7 +210,8 @@ class Method:
         self.pairs.load_state_dict(numpy_tree(sd['pairs']))
         self.recent.load_state_dict(numpy_tree(sd['recent']))
         self.env, self.frames_seen, self.steps = sd['env'], sd['frames_seen'], sd['steps']
-        self.counters = {k: int(v) for k, v in sd['counters'].items()}
+        # a counter added since the checkpoint was written starts at 0
+        self.counters = {**dict.fromkeys(self.counter_names, 0), **{k: int(v) for k, v in sd['counters'].items()}}
         self.load_extra_state(sd['extra'])
 
     def extra_state(self) -> dict:

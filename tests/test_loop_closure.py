@@ -7,6 +7,7 @@ import types
 
 import numpy as np
 import pytest
+import torch
 
 from datasets.synthetic import sensor_scan, session_trajectory
 from loop_closure import LoopDetector
@@ -17,7 +18,7 @@ from slam.icp import downsample, icp, yaw_pose
 from slam.odometry import kiss_icp_available
 from slam.yaw import relative_yaw
 from utils.config import ConfigError, load_config
-from utils.io import atomic_torch_save
+from utils.io import CheckpointError, atomic_torch_save
 
 WORLD = {'length_scale': 0.025, 'azimuth_scale': 0.1}  # configs/debug.yaml's world
 EXCLUSION_S = 2.0  # debug.yaml's: route 'roads' (30 scans, 7 s) revisits its start from scan 16 on
@@ -82,6 +83,22 @@ def test_save_and_load_continue_with_the_same_closures(ckpt, scans, tmp_path):
     dist = lambda outs: [c.distance for per in outs for c in per]  # noqa: E731
     assert dist(rest) == pytest.approx(dist(whole[20:]), abs=1e-5)
     assert first.lag()['publishes'] >= 1  # the round trip covers refreshed query weights too
+
+
+def test_a_detector_saved_before_a_new_config_key_loads_with_its_default(ckpt, scans, tmp_path):
+    """A file saved by an earlier commit lacks keys added since (here loop_closure.kiss_icp.max_points_per_voxel):
+    they take their defaults; a key this repository no longer has is a one-line error naming it."""
+    det = detector(ckpt, 'loop_closure.learning=frozen')
+    feed(det, scans, range(3))
+    det.save(tmp_path / 'det.pth')
+    sd = torch.load(tmp_path / 'det.pth', weights_only=False)
+    del sd['config']['loop_closure']['kiss_icp']['max_points_per_voxel']
+    torch.save(sd, tmp_path / 'old.pth')
+    assert LoopDetector.load(tmp_path / 'old.pth').cfg['loop_closure']['kiss_icp']['max_points_per_voxel'] == 20
+    sd['config']['loop_closure']['retired_key'] = 1
+    torch.save(sd, tmp_path / 'alien.pth')
+    with pytest.raises(CheckpointError, match=r"alien.pth: saved with settings .*'loop_closure.retired_key'"):
+        LoopDetector.load(tmp_path / 'alien.pth')
 
 
 def test_learning_without_ground_truth_uses_only_verified_loops(ckpt, scans):

@@ -364,6 +364,20 @@ def test_agem_step_applies_the_projected_gradient(conflict):
     assert m.counters['reference_steps'] == before['reference_steps'] + 1
 
 
+def test_a_counter_added_since_a_checkpoint_starts_at_zero_when_it_loads():
+    """A-GEM's state from before it counted its projected steps: the counters it lacks start at 0, the others
+    keep their values."""
+    m = after_first_env('agem')
+    sd = m.state_dict()
+    sd['counters'] = {k: v for k, v in sd['counters'].items() if k not in ('reference_steps', 'projected_steps')}
+    fresh = make_method('agem')
+    fresh.load_state_dict(sd)
+    assert fresh.counters == {**m.counters, 'reference_steps': 0, 'projected_steps': 0}
+    assert fresh.counters['frames'] == 6
+    fresh.train_step(fresh.make_batch())  # counts on from there
+    assert fresh.counters['reference_steps'] == 1
+
+
 def test_agem_reference_batch_comes_from_the_memory():
     m = after_first_env('agem')
     g_ref = m.reference_gradient()

@@ -456,3 +456,32 @@ def test_sigkill_of_run_ocl_ends_its_pre_training_child(cache, tmp_path):
     while alive(child):
         assert time.time() < deadline, 'train_offline.py outlived its killed parent'
         time.sleep(0.05)
+
+
+def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path):
+    """A checkpoint whose stored config lacks a key added to default.yaml since (here
+    loop_closure.kiss_icp.max_points_per_voxel) resumes with the same settings; one naming a key this
+    repository no longer has stops with a line naming it, and a changed value still stops the resume."""
+    import run_ocl
+    from utils.config import ConfigError, load_config
+    from utils.io import CheckpointError
+    cfg = load_config(['configs/debug.yaml'], [f'run_dir={tmp_path}'])
+    last = tmp_path / 'checkpoints' / 'last.pth'
+    last.parent.mkdir()
+
+    def write(config):
+        torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': config},
+                   last)
+    old = json.loads(json.dumps(cfg))
+    del old['loop_closure']['kiss_icp']['max_points_per_voxel']
+    write(old)
+    assert run_ocl.check_before_work(cfg, resume=True)['config'] == old
+    old['loop_closure']['retired_key'] = 1
+    write(old)
+    with pytest.raises(CheckpointError, match=r"last.pth: written with settings .*'loop_closure.retired_key'"):
+        run_ocl.check_before_work(cfg, resume=True)
+    del old['loop_closure']['retired_key']
+    old['memory']['size'] = 30
+    write(old)
+    with pytest.raises(ConfigError, match=r'different config \(changed: memory\)'):
+        run_ocl.check_before_work(cfg, resume=True)

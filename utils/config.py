@@ -292,6 +292,13 @@ def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrid
     return cfg
 
 
+def stored_config(stored: dict, source: str) -> dict:
+    """A resolved config saved with a checkpoint, on today's default.yaml: keys added since it was written take
+    their defaults, so a new key alone does not stop a resume or a load; a key since removed or retyped is a
+    ConfigError naming it."""
+    return merge(load_config(), stored, source)
+
+
 def save_config(cfg: dict, path: Path) -> None:
     from utils.io import atomic_write_text
     atomic_write_text(path, yaml.safe_dump(cfg, sort_keys=False))
