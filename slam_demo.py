@@ -50,7 +50,8 @@ PRESET = 'configs/cpu.yaml'
 # walk whose attitude jitters by degrees between scans 0.5 m apart (roll/pitch/yaw std 6/8/10 deg over 3 m),
 # which KISS-ICP follows only on every scan of its 10 Hz sensor (16 per 2 m frame at 1.2 m/s). Its map is
 # kept to 40 m and 5 points per voxel so that the 16 registrations of a frame take about a second on 1 thread
-# (REPRODUCE.md, Beyond the paper). --odometry-substeps given on the command line applies to every environment.
+# (REPRODUCE.md, Beyond the paper). --odometry-substeps given on the command line applies to every environment;
+# key=value arguments win over these settings, config files do not (every file applies before every override).
 HANDHELD = {'forest': (16, ['loop_closure.kiss_icp.max_range_m=40.0', 'loop_closure.kiss_icp.max_points_per_voxel=5'])}
 MAP_TRAVEL_M = 40.0  # MapClosures: a new local map this far from the last one's origin (the BEV's half width)
 SC_THRESHOLD = 0.4   # Scan Context distance accepted as a candidate (its usual operating point, 0.3-0.5)
@@ -74,6 +75,13 @@ def odometry_settings(env: str, substeps: int | None) -> tuple[int, list[str]]:
     lists env, else 4 and none; a given substeps (--odometry-substeps) wins."""
     default, kiss_overrides = HANDHELD.get(env, (4, []))
     return substeps or default, list(kiss_overrides)
+
+
+def detector_config(files: list[str], overrides: list[str], env: str, env_eval: dict) -> list[str]:
+    """The config arguments of env's detectors: the files, env's odometry settings, the command line's
+    overrides (which win over them), then env's name and exclusion window."""
+    return [*files, *odometry_settings(env, None)[1], *overrides, f'loop_closure.environment={env}',
+            f'loop_closure.exclusion_s={env_eval["exclusion_s"]}']
 
 
 def offline_model(files: list[str], overrides: list[str], out: Path) -> Path:
@@ -269,8 +277,7 @@ def main(argv=None) -> None:
     t_start = time.time()
     for env in envs:
         ev = block['environments'][env]['eval']
-        config = [*files, *odometry_settings(env, None)[1], *overrides, f'loop_closure.environment={env}',
-                  f'loop_closure.exclusion_s={ev["exclusion_s"]}']
+        config = detector_config(files, overrides, env, ev)
         train, tests, _ = open_sequences(cfg, [env])[env]
         online = LoopDetector.from_checkpoint(ckpt, *config, 'loop_closure.learning=sync')
         kiss_settings[env] = online.cfg['loop_closure']['kiss_icp']

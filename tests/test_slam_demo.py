@@ -125,11 +125,16 @@ def test_slam_demo_runs_on_the_debug_world_and_writes_its_record(tmp_path):
 
 def test_forest_odometry_sees_every_scan_of_its_sensor_with_a_lighter_map():
     """The handheld forest: 16 scans per 2 m frame (a 10 Hz sensor at 1.2 m/s) and a 40 m, 5-points-per-voxel
-    KISS-ICP map, overrides that the command line's config arguments follow (and so win over); elsewhere 4
+    KISS-ICP map, which key=value arguments of the command line override; elsewhere 4
     and KISS-ICP's own settings; --odometry-substeps applies everywhere."""
-    from utils.config import load_config
+    from utils.config import load_config, split_args
     substeps, overrides = slam_demo.odometry_settings('forest', None)
     cfg = load_config(['configs/cpu.yaml'], overrides)['loop_closure']['kiss_icp']
     assert substeps == 16 and (cfg['max_range_m'], cfg['max_points_per_voxel']) == (40.0, 5)
     assert slam_demo.odometry_settings('campus', None) == (4, [])
     assert slam_demo.odometry_settings('forest', 8)[0] == 8 and slam_demo.odometry_settings('city', 2) == (2, [])
+    args = slam_demo.detector_config(['configs/cpu.yaml'], ['loop_closure.kiss_icp.max_range_m=60.0'], 'forest',
+                                     {'exclusion_s': 30.0})
+    cfg = load_config(*split_args(args))['loop_closure']
+    assert (cfg['kiss_icp']['max_range_m'], cfg['kiss_icp']['max_points_per_voxel']) == (60.0, 5)  # the user's wins
+    assert (cfg['environment'], cfg['exclusion_s']) == ('forest', 30.0)
