@@ -498,6 +498,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--only', nargs='+', metavar='SETTING',
                    help='with --steps, --mechanisms or --cost: only these settings (run folder names above the seed '
                         "folders; shell-style patterns, e.g. 'oclplace*' er_m500)")
+    p.add_argument('--seeds', nargs='+', type=int, metavar='SEED',
+                   help="only the runs of these seeds, e.g. --cost --seeds 0 1 2 for make quick's runs of a "
+                        'record that also holds later seeds')
     p.add_argument('--slam', action='store_true',
                    help="the roots are slam_demo.py results.json files: print each one's closure scores, "
                         'latency and learning lag instead of the tables')
@@ -538,6 +541,10 @@ def render(args: argparse.Namespace) -> str:
     table_flags = given_flags(args, ('table', 'paper', 'ablation_memory'))
     if reports and table_flags:
         raise RecordError(f'{reports[0]} prints no Table II or III: drop {", ".join(table_flags)}')
+    if args.seeds:
+        records = [r for r in records if r['seed'] in args.seeds]
+        if not records:
+            raise RecordError(f'--seeds {" ".join(map(str, args.seeds))}: no finished run of these seeds')
     if args.only:
         if not (args.mechanisms or args.steps or args.cost):
             raise RecordError('--only works with --steps, --mechanisms or --cost')

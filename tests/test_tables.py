@@ -433,6 +433,11 @@ def test_cost_sums_each_settings_run_time_over_its_seeds(tmp_path, capsys):
     assert '760 s of run time in all (0.21 h) on AMD EPYC × 2; 0.11 h on 2 one-thread workers' in text
     assert tables.main([str(tmp_path), '--cost', '--only', 'er*']) == 0
     assert 'joint' not in capsys.readouterr().out
+    assert tables.main([str(tmp_path), '--cost', '--seeds', '1', '2']) == 0  # e.g. make quick's seeds only
+    rows = _benchmark_rows(capsys.readouterr().out)
+    assert rows['er_m500'] == ['2', '1', '120-140', '260'] and 'joint' not in rows
+    with pytest.raises(tables.RecordError, match='--seeds 7: no finished run of these seeds'):
+        tables.main([str(tmp_path), '--cost', '--seeds', '7'])
     path = tmp_path / 'joint' / 's0' / 'results.json'  # a run on 2 threads: no one-thread-worker estimate
     path.write_text(json.dumps({**json.loads(path.read_text()), 'config': {'num_threads': 2}}))
     assert tables.main([str(tmp_path), '--cost']) == 0
