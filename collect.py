@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from utils.io import atomic_write_json
-from utils.records import RecordError, load_record_file, load_records, only, slim
+from utils.records import RecordError, load_record_file, load_records, only, only_seeds, slim
 
 
 def main(argv=None) -> None:
@@ -43,9 +43,7 @@ def main(argv=None) -> None:
     if args.only:
         records = only(records, args.only)
     if args.seeds:
-        records = [r for r in records if r['seed'] in args.seeds]
-        if not records:
-            raise RecordError(f'--seeds {" ".join(map(str, args.seeds))}: no finished run of these seeds')
+        records = only_seeds(records, args.seeds)
     new = [slim(r, args.sweep) for r in records]
     kept = []
     if args.add:

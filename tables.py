@@ -40,7 +40,7 @@ import numpy as np
 from utils import slam_report
 from utils.io import atomic_write_text
 from utils.records import (TABLE3_ROWS, RecordError, beyond_paper, f1_ci95, load_records, one_per_seed, only,
-                           setting, switches)
+                           only_seeds, setting, switches)
 
 TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'joint': 'Joint (upper bound)',
                   'finetune': 'Fine-tuning', 'lwf': 'LwF', 'ewcpp': 'EWC++', 'agem': 'A-GEM', 'er': 'ER',
@@ -542,9 +542,7 @@ def render(args: argparse.Namespace) -> str:
     if reports and table_flags:
         raise RecordError(f'{reports[0]} prints no Table II or III: drop {", ".join(table_flags)}')
     if args.seeds:
-        records = [r for r in records if r['seed'] in args.seeds]
-        if not records:
-            raise RecordError(f'--seeds {" ".join(map(str, args.seeds))}: no finished run of these seeds')
+        records = only_seeds(records, args.seeds)
     if args.only:
         if not (args.mechanisms or args.steps or args.cost):
             raise RecordError('--only works with --steps, --mechanisms or --cost')

@@ -279,7 +279,7 @@ def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrid
     from utils.io import CheckpointError
     defaults = load_config()
     try:
-        base = merge(defaults, trained, str(ckpt))
+        base = stored_config(trained, str(ckpt))
     except ConfigError as e:
         raise CheckpointError(f'{ckpt}: its config is not a config of this repository ({e})') from None
     base = {k: base[k] if k in CHECKPOINT_DATA_KEYS + ('model', 'bev') else defaults[k] for k in defaults}

@@ -38,6 +38,14 @@ def only(records: list[dict], patterns: list[str]) -> list[dict]:
     return kept
 
 
+def only_seeds(records: list[dict], seeds: list[int]) -> list[dict]:
+    """The records of these seeds (--seeds of collect.py and tables.py)."""
+    kept = [r for r in records if r['seed'] in seeds]
+    if not kept:
+        raise RecordError(f'--seeds {" ".join(map(str, seeds))}: no finished run of these seeds')
+    return kept
+
+
 def load_records(roots: list[Path]) -> list[dict]:
     """Every finished run below `roots` (folders: each results.json with a `done` beside it, sorted by path;
     or record files written by collect.py), with its folder under '_dir'."""
