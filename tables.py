@@ -12,13 +12,15 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/quick --steps --only 'er*'   # F1 after each step of some settings (--mechanisms too)
     python tables.py runs/quick --benchmark            # the embedded benchmark's design targets, met or not
     python tables.py runs/quick --cost                 # run time per setting and in all
+    python tables.py runs/quick --runs --only 'finetune*'   # every run's mF1, F, seed and commit, a row each
     python tables.py results/slam_demo_campus_cpu.json --slam   # the SLAM demo's closure scores and latency
     python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
 
 A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
 replaces what is between them by the output of `tables.py ARGS` (roots relative to the document's folder), so
 the docs' numbers come from committed records, never typed in. `--check` changes nothing and fails, naming the
-file and line, where a block differs from what its records print now.
+file and line, where a block differs from what its records print now. Both fail where the prose outside the
+blocks quotes a result that no block of its file prints (`typed_in`), so a quote goes stale loudly.
 
 Table II takes every Table II method at every M, OCLPlace only with its three components on, and the reference
 rows Scan Context (training-free) and source-only (the offline model, no memory), repeated under every M and
@@ -360,6 +362,19 @@ def cost(records: list[dict]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def per_run(records: list[dict]) -> str:
+    """Markdown: one row per finished run (setting, seed, mF1, F, time_s, commit), sorted by setting and
+    seed: the single seeds behind a table's mean ± std."""
+    rows = []
+    for rec in sorted(records, key=lambda r: (setting(r), r['seed'])):
+        memory = '–' if rec['method'] in REFERENCES else str(rec['memory_size'])
+        time_s = f'{rec["time_s"]:.0f}' if 'time_s' in rec else '–'
+        rows.append(f'| {setting(rec)} | {rec["seed"]} | {rec["method"]} | {memory} | {100 * rec["mf1"]:.2f} | '
+                    f'{100 * rec["forgetting"]:.2f} | {time_s} | {rec.get("git", "–")} |')
+    return '\n'.join(['| setting | seed | method | M | mF1 (%) | F (%) | time_s | commit |',
+                      '|---|---:|---|---:|---:|---:|---:|---|', *rows]) + '\n'
+
+
 # ==== the embedded benchmark's own checks (--benchmark) ====
 
 # Protocol v2's design targets (DESIGN.md, The synthetic world): what a world must give before its tables can
@@ -492,12 +507,14 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--cost', action='store_true',
                    help='print the run time of each setting (time_s over its seeds) and the total instead of the '
                         'tables')
+    p.add_argument('--runs', action='store_true',
+                   help="print every run's mF1, F, run time and commit, a row each, instead of the tables")
     p.add_argument('--benchmark', action='store_true',
                    help="check the embedded benchmark's design targets (Scan Context's range, the offline and "
                         'joint rows, fine-tuning\'s forgetting, stream length, seed noise) instead of the tables')
     p.add_argument('--only', nargs='+', metavar='SETTING',
-                   help='with --steps, --mechanisms or --cost: only these settings (run folder names above the seed '
-                        "folders; shell-style patterns, e.g. 'oclplace*' er_m500)")
+                   help='with --steps, --mechanisms, --cost or --runs: only these settings (run folder names above '
+                        "the seed folders; shell-style patterns, e.g. 'oclplace*' er_m500)")
     p.add_argument('--seeds', nargs='+', type=int, metavar='SEED',
                    help="only the runs of these seeds, e.g. --cost --seeds 0 1 2 for make quick's runs of a "
                         'record that also holds later seeds')
@@ -526,14 +543,15 @@ def render(args: argparse.Namespace) -> str:
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
     if args.slam:
-        others = given_flags(args, ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark', 'cost'))
+        others = given_flags(args, ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark', 'cost',
+                                    'runs'))
         if others:
             raise RecordError(f'--slam prints the SLAM demo report only; drop {", ".join(others)}')
         return '\n'.join(slam_report.markdown(slam_report.load(path)) for path in args.roots)
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
-    reports = [f'--{f}' for f in ('benchmark', 'cost', 'mechanisms', 'steps') if getattr(args, f)]
+    reports = [f'--{f}' for f in ('benchmark', 'cost', 'mechanisms', 'runs', 'steps') if getattr(args, f)]
     if len(reports) > 1:
         raise RecordError(f'{" and ".join(reports)} each print a report of their own: give one')
     if reports and args.latex:
@@ -544,11 +562,13 @@ def render(args: argparse.Namespace) -> str:
     if args.seeds:
         records = only_seeds(records, args.seeds)
     if args.only:
-        if not (args.mechanisms or args.steps or args.cost):
-            raise RecordError('--only works with --steps, --mechanisms or --cost')
+        if not (args.mechanisms or args.steps or args.cost or args.runs):
+            raise RecordError('--only works with --steps, --mechanisms, --cost or --runs')
         records = only(records, args.only)
     if args.cost:
         return cost(records)
+    if args.runs:
+        return per_run(records)
     if args.benchmark:
         other = sorted({r['protocol'] for r in records} - {'synthetic'})
         if other:
@@ -609,6 +629,33 @@ def refresh_docs(paths: list[Path], check: bool) -> list[str]:
     return stale
 
 
+# A quoted result in the prose: a number with two or more decimals (mF1 72.30, F1 0.690), unless a unit follows
+# it (a time, size or share measured outside the records) or it is a setting's value ('τ_hard = 0.15').
+QUOTE = re.compile(r'(?<!= )(?<![\w.=])(\d+\.\d{2,})(?![\w.])'
+                   r'(?!\s?(?:s|ms|min|h|m|mm|GB|GiB|MB|MiB|GFLOP)\b)(?!\s?[%×])')
+
+
+def _blank(m: re.Match) -> str:
+    """The match as spaces, its line breaks kept: later matches keep their line numbers."""
+    return re.sub(r'[^\n]', ' ', m[0])
+
+
+def typed_in(paths: list[Path]) -> list[str]:
+    """'file:line: N' for each result quoted in a file's prose (outside its generated blocks, code and inline
+    code) that no generated block of the same file prints: typed in by hand, or left stale by a new record."""
+    found = []
+    for path in paths:
+        text = path.read_text()
+        printed = {n for m in DOC_BLOCK.finditer(text) for n in re.findall(r'\d+\.\d+', m['body'])}
+        prose = DOC_BLOCK.sub(_blank, text)
+        prose = re.sub(r'^```.*?^```', _blank, prose, flags=re.S | re.M)
+        prose = re.sub(r'`[^`\n]*`', _blank, prose)
+        for m in QUOTE.finditer(prose):
+            if m[1] not in printed:
+                found.append(f'{path}:{prose.count(chr(10), 0, m.start()) + 1}: {m[1]}')
+    return found
+
+
 def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
     if args.check and not args.docs:
@@ -617,7 +664,10 @@ def main(argv: list[str] | None = None) -> int:
         stale = refresh_docs(args.docs, args.check)
         verb = 'out of date' if args.check else 'regenerated'
         print('\n'.join(f'{where}: {verb}' for where in stale) or 'every docs block is up to date')
-        return 1 if args.check and stale else 0
+        quotes = typed_in(args.docs)
+        for where in quotes:
+            print(f'{where} is quoted in the prose but printed by no tables.py block of the file')
+        return 1 if (args.check and stale) or quotes else 0
     text = render(args)
     if args.out:
         atomic_write_text(args.out, text)

@@ -207,6 +207,7 @@ def test_docs_tables_are_what_their_committed_records_print():
     docs = [REPO / 'README.md', REPO / 'REPRODUCE.md']
     assert all(tables.DOC_BLOCK.search(d.read_text()) for d in docs)
     assert tables.refresh_docs(docs, check=True) == []
+    assert tables.typed_in(docs) == []  # and their prose quotes only what the blocks print
 
 
 def test_docs_block_out_of_date_is_named_then_regenerated(tmp_path, capsys):
@@ -446,3 +447,43 @@ def test_cost_sums_each_settings_run_time_over_its_seeds(tmp_path, capsys):
     _write_run(tmp_path / 'untimed', 'er_m500', 0, 'er', [[0.8, 0.3, 0.2]] * 3, 0.0)  # no time_s
     with pytest.raises(tables.RecordError, match='records its time_s'):
         tables.main([str(tmp_path / 'untimed'), '--cost'])
+
+
+def test_runs_prints_every_runs_scores_time_and_commit_sorted(tmp_path, capsys):
+    for setting, method, seed, t in (('er_m500', 'er', 1, 120.0), ('er_m500', 'er', 0, 100.0),
+                                     ('source_only', 'source_only', 0, 7.0)):
+        _write_run(tmp_path, setting, seed, method, [[0.8, 0.3, 0.2], [0.7, 0.6, 0.2], [0.7, 0.5, 0.9]], 0.05)
+        path = tmp_path / setting / f's{seed}' / 'results.json'
+        path.write_text(json.dumps({**json.loads(path.read_text()), 'time_s': t, 'git': f'abc{seed}'}))
+    assert tables.main([str(tmp_path), '--runs', '--only', 'er*']) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith('| er')]
+    assert lines == ['| er_m500 | 0 | er | 500 | 70.00 | 5.00 | 100 | abc0 |',
+                     '| er_m500 | 1 | er | 500 | 70.00 | 5.00 | 120 | abc1 |']
+    assert tables.main([str(tmp_path), '--runs', '--seeds', '0']) == 0
+    rows = _benchmark_rows(capsys.readouterr().out)
+    assert rows['source_only'] == ['0', 'source_only', '–', '70.00', '5.00', '7', 'abc0']  # no M: a reference row
+    with pytest.raises(tables.RecordError, match='--runs and --steps each print a report of their own'):
+        tables.main([str(tmp_path), '--runs', '--steps'])
+
+
+def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp_path, capsys):
+    shutil.copytree(RUNS / 'table2', tmp_path / 'runs')
+    block = tables.render(tables.get_args_parser().parse_args([str(tmp_path / 'runs'), '--table', '2']))
+    assert '81.00' in block and '81.50' not in block
+    doc = tmp_path / 'doc.md'
+    prose = ('ER reaches 81.00 here (a quote of the block), in 12.25 s on 1.50 GiB, with `lr=0.25`,\n'
+             'tau_hard = 0.15 and 3.5 points to spare; a typo of it, 81.50, is not printed.\n'
+             '```\npython run.py  # 99.99 inside code\n```\n')
+    doc.write_text(f'{prose}\n<!-- tables.py runs --table 2 -->\n{block}\n<!-- end tables.py -->\n')
+    assert tables.typed_in([doc]) == [f'{doc}:2: 81.50']  # units, settings, code and one decimal pass
+    assert tables.main(['--docs', str(doc), '--check']) == 1
+    assert f'{doc}:2: 81.50 is quoted in the prose but printed by no tables.py block' in capsys.readouterr().out
+    doc.write_text(doc.read_text().replace('81.50, is', 'is'))
+    assert tables.main(['--docs', str(doc), '--check']) == 0
+    # A new record moves the block: regenerating it leaves the old quote stale, and --docs says so.
+    path = tmp_path / 'runs' / 'er_m100' / 's0' / 'results.json'
+    rec = json.loads(path.read_text())
+    rec['f1'][-1] = [v + 0.03 for v in rec['f1'][-1]]
+    path.write_text(json.dumps({**rec, 'mf1': float(np.mean(rec['f1'][-1]))}))
+    assert tables.main(['--docs', str(doc)]) == 1
+    assert f'{doc}:1: 81.00 is quoted in the prose' in capsys.readouterr().out
