@@ -19,8 +19,9 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
 A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
 replaces what is between them by the output of `tables.py ARGS` (roots relative to the document's folder), so
 the docs' numbers come from committed records, never typed in. `--check` changes nothing and fails, naming the
-file and line, where a block differs from what its records print now. Both fail where the prose outside the
-blocks quotes a result that no block of its file prints (`typed_in`), so a quote goes stale loudly.
+file and line, where a block differs from what its records print now. Both fail where the prose quotes a result
+(a number with a decimal point, with its ± std if any, and no unit; code and inline code are skipped) that no
+block of its file prints (`typed_in`), so a quote goes stale loudly.
 
 Table II takes every Table II method at every M, OCLPlace only with its three components on, and the reference
 rows Scan Context (training-free) and source-only (the offline model, no memory), repeated under every M and
@@ -363,8 +364,8 @@ def cost(records: list[dict]) -> str:
 
 
 def per_run(records: list[dict]) -> str:
-    """Markdown: one row per finished run (setting, seed, mF1, F, time_s, commit), sorted by setting and
-    seed: the single seeds behind a table's mean ± std."""
+    """Markdown: one row per finished run (setting, seed, method, M, mF1, F, time_s, commit), sorted by setting
+    and seed: the single seeds behind a table's mean ± std."""
     rows = []
     for rec in sorted(records, key=lambda r: (setting(r), r['seed'])):
         memory = '–' if rec['method'] in REFERENCES else str(rec['memory_size'])
@@ -629,10 +630,16 @@ def refresh_docs(paths: list[Path], check: bool) -> list[str]:
     return stale
 
 
-# A quoted result in the prose: a number with two or more decimals (mF1 72.30, F1 0.690), unless a unit follows
-# it (a time, size or share measured outside the records) or it is a setting's value ('τ_hard = 0.15').
-QUOTE = re.compile(r'(?<!= )(?<![\w.=])(\d+\.\d{2,})(?![\w.])'
-                   r'(?!\s?(?:s|ms|min|h|m|mm|GB|GiB|MB|MiB|GFLOP)\b)(?!\s?[%×])')
+# A quoted result in the prose: a number with a decimal point (mF1 72.30, F -0.66, F1 88.9), with its '± std'
+# where one follows (so a stale std fails too), unless a unit ends it or the list it heads (a time, size or
+# angle measured outside the records: '5.3 / 8.6 ms', '15.0 → 5.8 ms', '0-4.9 m'). A setting's value or a
+# version goes in inline code (`tau_hard = 0.15`, `numpy < 2.3`), which is skipped.
+UNIT = r'(?:(?:s|ms|min|h|m|mm|kB|KiB|MB|MiB|GB|GiB|GFLOPs?|GMAC)\b|[%×°])'
+QUOTE = re.compile(r'(?<![\w.,])(-?\d+\.\d+(?: ± \d+\.\d+)?)(?!\w)(?!\.\d)'
+                   rf'(?!(?:\s?(?:/|→|-)\s?-?\d+(?:\.\d+)?)*\s?{UNIT})')
+PRINTED = re.compile(r'(?<![\w.])-?\d+\.\d+(?: ± \d+\.\d+)?')  # a block's numbers, alone and with their std
+FENCE = re.compile(r'^[ \t]*(`{3,}|~{3,})[^\n]*\n.*?^[ \t]*\1[ \t]*$', re.S | re.M)  # fenced code, indented too
+INLINE_CODE = re.compile(r'`(?:[^`\n]|\n(?![ \t]*\n))*`')  # may wrap onto the next line, not across a paragraph
 
 
 def _blank(m: re.Match) -> str:
@@ -641,18 +648,22 @@ def _blank(m: re.Match) -> str:
 
 
 def typed_in(paths: list[Path]) -> list[str]:
-    """'file:line: N' for each result quoted in a file's prose (outside its generated blocks, code and inline
-    code) that no generated block of the same file prints: typed in by hand, or left stale by a new record."""
+    """'file:line: N' for each result quoted in a file's prose (QUOTE, outside its generated blocks, fenced
+    code and inline code) that no generated block of the same file prints: typed in by hand, or left stale by
+    a new record. A net, not a proof: a quote is matched by its text anywhere in the file's blocks, and
+    integers are not checked."""
     found = []
     for path in paths:
         text = path.read_text()
-        printed = {n for m in DOC_BLOCK.finditer(text) for n in re.findall(r'\d+\.\d+', m['body'])}
-        prose = DOC_BLOCK.sub(_blank, text)
-        prose = re.sub(r'^```.*?^```', _blank, prose, flags=re.S | re.M)
-        prose = re.sub(r'`[^`\n]*`', _blank, prose)
+        printed = set()
+        for m in DOC_BLOCK.finditer(text):
+            for n in PRINTED.findall(m['body']):
+                printed |= {n, *n.split(' ± ')}  # '72.30 ± 0.93', and 72.30 and 0.93 quoted alone
+        prose = INLINE_CODE.sub(_blank, FENCE.sub(_blank, DOC_BLOCK.sub(_blank, text)))
         for m in QUOTE.finditer(prose):
             if m[1] not in printed:
-                found.append(f'{path}:{prose.count(chr(10), 0, m.start()) + 1}: {m[1]}')
+                line = prose.count('\n', 0, m.start()) + 1
+                found.append(f'{path}:{line}: {m[1]}')
     return found
 
 
@@ -664,7 +675,7 @@ def main(argv: list[str] | None = None) -> int:
         stale = refresh_docs(args.docs, args.check)
         verb = 'out of date' if args.check else 'regenerated'
         print('\n'.join(f'{where}: {verb}' for where in stale) or 'every docs block is up to date')
-        quotes = typed_in(args.docs)
+        quotes = typed_in(args.docs)  # after refresh_docs: a regenerated block may leave a quote stale
         for where in quotes:
             print(f'{where} is quoted in the prose but printed by no tables.py block of the file')
         return 1 if (args.check and stale) or quotes else 0

@@ -303,6 +303,10 @@ def test_slam_prints_each_detectors_scores_latency_and_lag_from_a_slam_demo_reco
     assert 'Not installed for this run: MapClosures (per local map).' in out
     assert '| query (BEV + descriptor + search) | 9.0 | 23.5 |' in out
     assert '152 scans learned, 194 skipped' in out and 'campus/01 1.4 at most, 0.6 at the end' in out
+    assert 'The whole run' not in out  # a record without time_s
+    path.write_text(json.dumps({**json.loads(path.read_text()), 'time_s': 615.0, 'git': 'abc1234'}))
+    assert tables.main([str(path), '--slam']) == 0
+    assert 'The whole run: 10.2 min at commit abc1234.' in capsys.readouterr().out
     with pytest.raises(tables.RecordError, match=r'--slam prints the SLAM demo report only; drop --latex'):
         tables.main([str(path), '--slam', '--latex'])  # an option it would ignore
 
@@ -462,6 +466,9 @@ def test_runs_prints_every_runs_scores_time_and_commit_sorted(tmp_path, capsys):
     assert tables.main([str(tmp_path), '--runs', '--seeds', '0']) == 0
     rows = _benchmark_rows(capsys.readouterr().out)
     assert rows['source_only'] == ['0', 'source_only', '–', '70.00', '5.00', '7', 'abc0']  # no M: a reference row
+    _write_run(tmp_path, 'lwf_m100', 0, 'lwf', [[0.8, 0.3, 0.2]] * 3, 0.0, memory_size=100)  # no time_s, no git
+    assert tables.main([str(tmp_path), '--runs', '--only', 'lwf*']) == 0
+    assert _benchmark_rows(capsys.readouterr().out)['lwf_m100'] == ['0', 'lwf', '100', '43.33', '0.00', '–', '–']
     with pytest.raises(tables.RecordError, match='--runs and --steps each print a report of their own'):
         tables.main([str(tmp_path), '--runs', '--steps'])
 
@@ -469,16 +476,22 @@ def test_runs_prints_every_runs_scores_time_and_commit_sorted(tmp_path, capsys):
 def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp_path, capsys):
     shutil.copytree(RUNS / 'table2', tmp_path / 'runs')
     block = tables.render(tables.get_args_parser().parse_args([str(tmp_path / 'runs'), '--table', '2']))
-    assert '81.00' in block and '81.50' not in block
+    printed = {n for q in tables.PRINTED.findall(block) for n in (q, *q.split(' ± '))}
+    passing = ['12.25', '1.75', '5.3', '8.6', '15.0', '42.42', '1.25', '30.5', '99.99', '2.5', '7.5']
+    assert '81.00' in printed and not printed & {'81.50', '-81.00', '3.5', '81.00 ± 9.99', *passing}
     doc = tmp_path / 'doc.md'
-    prose = ('ER reaches 81.00 here (a quote of the block), in 12.25 s on 1.50 GiB, with `lr=0.25`,\n'
-             'tau_hard = 0.15 and 3.5 points to spare; a typo of it, 81.50, is not printed.\n'
-             '```\npython run.py  # 99.99 inside code\n```\n')
+    prose = ('ER reaches 81.00 here (a quote of the block), in 12.25 s on 1.75 GiB, 5.3 / 8.6 ms, 15.0 → 2.5 ms,\n'
+             'with `--lr 42.42` and `tau = 7.5`, 1.25× faster, 30.5° off; a typo of it, 81.50, is not printed,\n'
+             'nor -81.00, 81.00 ± 9.99 or 3.5.\n'
+             '```text\npython run.py  # 99.99 inside code\n```\n'
+             '- a list item\n\n  ```\n  99.99 indented code\n  ```\n')
     doc.write_text(f'{prose}\n<!-- tables.py runs --table 2 -->\n{block}\n<!-- end tables.py -->\n')
-    assert tables.typed_in([doc]) == [f'{doc}:2: 81.50']  # units, settings, code and one decimal pass
+    assert tables.typed_in([doc]) == [f'{doc}:2: 81.50', f'{doc}:3: -81.00', f'{doc}:3: 81.00 ± 9.99',
+                                      f'{doc}:3: 3.5']  # units, code and sentence ends as meant
     assert tables.main(['--docs', str(doc), '--check']) == 1
     assert f'{doc}:2: 81.50 is quoted in the prose but printed by no tables.py block' in capsys.readouterr().out
-    doc.write_text(doc.read_text().replace('81.50, is', 'is'))
+    doc.write_text(doc.read_text().replace('; a typo of it, 81.50, is not printed,\nnor -81.00, 81.00 ± 9.99 or 3.5.',
+                                           '.\n'))
     assert tables.main(['--docs', str(doc), '--check']) == 0
     # A new record moves the block: regenerating it leaves the old quote stale, and --docs says so.
     path = tmp_path / 'runs' / 'er_m100' / 's0' / 'results.json'
@@ -487,3 +500,4 @@ def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp
     path.write_text(json.dumps({**rec, 'mf1': float(np.mean(rec['f1'][-1]))}))
     assert tables.main(['--docs', str(doc)]) == 1
     assert f'{doc}:1: 81.00 is quoted in the prose' in capsys.readouterr().out
+    assert tables.refresh_docs([doc], check=True) == []  # the block was rewritten all the same

@@ -26,7 +26,7 @@ def load(path: Path) -> dict:
 
 def markdown(rec: dict) -> str:
     """Closure precision / recall / F1 per detector and environment, OCLPlace's latency per stage, the 10 Hz
-    background-learning lag and the odometry error of each test sequence."""
+    background-learning lag, the odometry error of each test sequence and the run time."""
     envs = rec['envs']
     lines = ['Closure precision / recall / F1 against the ground truth (mean over test sequences):', '',
              '| detector | ' + ' | '.join(f'{e} P / R / F1' for e in envs) + ' | mean F1 |',
@@ -52,4 +52,6 @@ def markdown(rec: dict) -> str:
                   f'{"/".join(seq.split("/")[-2:])} {e["max_m"]:.1f} at most, {e["final_m"]:.1f} at the end'
                   for seq, e in rec['odometry_error_m'].items()) + '.']  # keys: <env>/<sequence> (earlier
                   # records: <env>/<env>/<sequence>)
+    if 'time_s' in rec:
+        lines += ['', f'The whole run: {rec["time_s"] / 60:.1f} min at commit {rec.get("git", "?")}.']
     return '\n'.join(lines) + '\n'
