@@ -91,6 +91,28 @@ def test_bad_files_name_the_file_and_line(tmp_path):
     typo.write_text('memory: {sise: 100}\n')
     with pytest.raises(ConfigError, match=r"typo\.yaml: unknown key 'memory.sise'"):
         load_config([typo])
+    twice = tmp_path / 'twice.yaml'  # PyYAML would keep the last value silently
+    twice.write_text('memory:\n  size: 100\n  size: 200\n')
+    with pytest.raises(ConfigError, match=r"twice\.yaml line 3: invalid YAML \(key 'size' is given twice\)"):
+        load_config([twice])
+    binary = tmp_path / 'binary.yaml'
+    binary.write_bytes(b'\xff\xfe\x00')
+    with pytest.raises(ConfigError, match=r'binary\.yaml: not a text file'):
+        load_config([binary])
+
+
+NOT_A_NAME = 'must be a file name or a list of them, got '
+
+
+@pytest.mark.parametrize('base, words', [('5', NOT_A_NAME + '5'), ('', NOT_A_NAME + 'None'),
+                                         ('[ok.yaml, 3]', NOT_A_NAME + r"\['ok.yaml', 3\]"),
+                                         ('gone.yaml', "'gone.yaml' not found")])
+def test_a_bad_base_is_named_in_the_file_that_gives_it(tmp_path, base, words):
+    (tmp_path / 'ok.yaml').write_text('seed: 1\n')
+    child = tmp_path / 'child.yaml'
+    child.write_text(f'_base_: {base}\nseed: 2\n')
+    with pytest.raises(ConfigError, match=rf'child\.yaml: _base_ {words}'):
+        load_config([child])
 
 
 def test_split_args_and_saved_config_round_trip(tmp_path):

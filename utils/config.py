@@ -32,11 +32,27 @@ class ConfigError(ValueError):
     """A config file or override is invalid; the message names the file and the key."""
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """safe_load that refuses a key given twice in one mapping (PyYAML keeps the last one silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(None, None, f'key {key!r} is given twice',
+                                                        key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
 def _read_yaml(path: Path) -> dict:
     if not path.is_file():
         raise ConfigError(f'{path}: config file not found')
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)
+    except UnicodeDecodeError as e:
+        raise ConfigError(f'{path}: not a text file ({e.reason} at byte {e.start})') from None
     except yaml.YAMLError as e:
         mark = getattr(e, 'problem_mark', None)
         where = f' line {mark.line + 1}' if mark is not None else ''
@@ -102,7 +118,12 @@ def _apply_file(cfg: dict, path: Path, seen: tuple = ()) -> dict:
         raise ConfigError(f'{path}: _base_ cycle')
     data = _read_yaml(path)
     bases = data.pop('_base_', [])
-    for b in [bases] if isinstance(bases, str) else bases:
+    bases = [bases] if isinstance(bases, str) else bases
+    if not isinstance(bases, list) or not all(isinstance(b, str) and b for b in bases):
+        raise ConfigError(f'{path}: _base_ must be a file name or a list of them, got {bases!r}')
+    for b in bases:
+        if not (path.parent / b).is_file():
+            raise ConfigError(f'{path}: _base_ {b!r} not found (looked for {path.parent / b})')
         cfg = _apply_file(cfg, path.parent / b, seen + (path,))
     return merge(cfg, data, str(path))
 
