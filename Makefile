@@ -36,6 +36,7 @@ bench: $(STAMP)
 bench-gpu: $(STAMP)
 	$(PY) -m pytest tests/test_cuda.py -m cuda
 	$(PY) bench.py --only descriptor,online,loop_closure --out bench_gpu.json
+	rm -rf runs/bench_gpu  # timed from the start every time, never resumed
 	$(PY) run_ocl.py device=cuda synthetic.world.length_scale=0.07 run_dir=runs/bench_gpu progress=false
 
 # Quick mode (REPRODUCE.md): Table II at M = 500 x 3 seeds with the Scan Context, source-only and joint rows,

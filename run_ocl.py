@@ -35,10 +35,10 @@ import torch
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import environment_names, load_environments, load_scan_contexts, synthetic_source
+from datasets.protocol import environment_names, load_environments, load_scan_contexts, real_roots, synthetic_source
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
-from models.bevplace import build_model, load_weights, set_precision
+from models.bevplace import build_model, load_torchvision_resnet34, load_weights, set_precision
 from utils.config import ConfigError, config_hash, load_config, split_args, stored_config
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
@@ -111,8 +111,15 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     get_method(cfg['method']['name']).check_config(cfg)
     if cfg['pretrain']['checkpoint']:  # missing, unreadable or not this network: found now, not after the data
         load_weights(build_model(cfg['model']), cfg['pretrain']['checkpoint'])
+    elif cfg['model']['imagenet']:  # read when the offline model is trained: checked before the world is made
+        load_torchvision_resnet34(build_model(cfg['model']), cfg['model']['imagenet'])
+    if cfg['protocol'] == 'real':
+        real_roots(cfg, environment_names(cfg))
     last = Path(cfg['run_dir']) / 'checkpoints' / 'last.pth'
-    if not (resume and last.is_file()):
+    if last.is_file() and not resume:  # starting over would overwrite the checkpoints of a run in progress
+        raise ConfigError(f'{cfg["run_dir"]} holds an unfinished run ({last}): add --resume to continue it, or '
+                          'delete the folder (or use another run_dir) to start over')
+    if not last.is_file():
         return None
     state = load_checkpoint(last, ('method', 'rng', 'progress', 'config'))
     if state.get('format') != CHECKPOINT_FORMAT:
@@ -152,6 +159,8 @@ def write_results(run_dir: Path, cfg: dict, progress: dict, t_start: float) -> N
 def run_reference(cfg: dict) -> None:
     """A training-free reference row (Scan Context): every environment's test sequences are evaluated once,
     and that row stands for each step of the matrix (it scores the same after every step; forgetting 0)."""
+    if cfg['protocol'] == 'real':
+        real_roots(cfg, environment_names(cfg))  # before the run folder, as for the other methods
     run_dir = start_run(cfg, 'run_ocl.py')
     t_start, revision = time.time(), git_revision()
     rows = metrics.evaluate_scan_context(load_scan_contexts(cfg), cfg['methods']['scan_context']['num_candidates'])

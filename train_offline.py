@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import environment_names, load_environments
+from datasets.protocol import environment_names, load_environments, real_roots
 from models.bev import to_network_input
 from models.bevplace import build_model, init_netvlad_kmeans, load_torchvision_resnet34, load_weights
 from models.losses import active_share, lazy_triplet_loss
@@ -137,6 +137,10 @@ def main(argv=None) -> None:
     # files checked before the run folder and the data exist
     if pc['checkpoint']:
         load_weights(build_model(cfg['model']), pc['checkpoint'])
+    elif cfg['model']['imagenet']:
+        load_torchvision_resnet34(build_model(cfg['model']), cfg['model']['imagenet'])
+    if cfg['protocol'] == 'real':
+        real_roots(cfg, environment_names(cfg) if pc['environments'] == 'all' else environment_names(cfg)[:1])
     ckpt_path = Path(pc['run_dir']) / 'checkpoint.pth'
     ck = None
     if args.resume and ckpt_path.is_file():

@@ -68,6 +68,20 @@ def synthetic_source(cfg: dict) -> dict:
     return {'loader': 'synthetic', 'world': world, 'generator': GENERATOR_VERSION}
 
 
+def real_roots(cfg: dict, names: list[str]) -> dict[str, Path]:
+    """Each real environment's dataset folder (real.data_root / its path), DatasetError naming the first that is
+    unset or missing: cheap, so the scripts check it before they create a run folder."""
+    block = cfg['real']
+    if not block['data_root']:
+        raise DatasetError('real.data_root is empty: set it to the folder holding the datasets '
+                           '(e.g. real.data_root=/data)')
+    roots = {n: Path(block['data_root']) / block['environments'][n]['path'] for n in names}
+    for n, root in roots.items():
+        if not root.is_dir():
+            raise DatasetError(f'{root}: dataset folder not found (real.data_root / real.environments.{n}.path)')
+    return roots
+
+
 def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str, tuple]:
     """Raw sequences of environments `names`: name -> (train LidarSequence, [test LidarSequence], source).
 
@@ -87,14 +101,8 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
                       [KittiSequence(root, s) for s in layout[n]['test']] if tests else [],
                       {**source, 'env': n})
         return out
-    if not block['data_root']:
-        raise DatasetError('real.data_root is empty: set it to the folder holding the datasets '
-                           '(e.g. real.data_root=/data)')
-    for n in names:
+    for n, root in real_roots(cfg, names).items():
         e = block['environments'][n]
-        root = Path(block['data_root']) / e['path']
-        if not root.is_dir():
-            raise DatasetError(f'{root}: dataset folder not found (real.data_root / real.environments.{n}.path)')
         options = {k: e[k] for k in ('ground_truth', 'time_offset_s') if k in e}  # loader options (MARS-LVIG)
         out[n] = (_open_real(e['loader'], root, e['train'], e),
                   [_open_real(e['loader'], root, s, e) for s in e['test']] if tests else [],

@@ -355,6 +355,36 @@ def test_config_errors_come_before_the_run_folder(tmp_path):
     assert not (tmp_path / 'run').exists()
 
 
+def test_files_and_folders_a_run_needs_are_checked_before_its_run_folder(tmp_path):
+    import run_ocl
+    import train_offline
+    from datasets.base import DatasetError
+    from utils.config import ConfigError
+    from utils.io import CheckpointError
+    run, pre = tmp_path / 'run', tmp_path / 'pre'
+    with pytest.raises(CheckpointError, match=r'/nope\.pth: checkpoint not found'):  # read only when pre-training
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run}', 'model.imagenet=/nope.pth'])
+    with pytest.raises(CheckpointError, match=r'/nope\.pth: checkpoint not found'):
+        train_offline.main(['configs/debug.yaml', f'pretrain.run_dir={pre}', 'model.imagenet=/nope.pth'])
+    (tmp_path / 'data').mkdir()  # a data root without the datasets
+    with pytest.raises(DatasetError, match=r'data/kitti: dataset folder not found'):
+        run_ocl.main([f'run_dir={run}', 'protocol=real', f'real.data_root={tmp_path / "data"}'])
+    with pytest.raises(DatasetError, match=r'data/kitti: dataset folder not found'):
+        run_ocl.main([f'run_dir={run}', 'protocol=real', f'real.data_root={tmp_path / "data"}',
+                      'method.name=scan_context'])
+    with pytest.raises(DatasetError, match=r'data/kitti: dataset folder not found'):
+        train_offline.main([f'pretrain.run_dir={pre}', 'protocol=real', f'real.data_root={tmp_path / "data"}'])
+    assert not run.exists() and not pre.exists()
+    # A run in progress (last.pth, no done) is not started over without --resume: that would overwrite it.
+    (run / 'checkpoints').mkdir(parents=True)
+    (run / 'checkpoints' / 'last.pth').write_bytes(b'a checkpoint')
+    (run / 'config.yaml').write_text('seed: 0\n')
+    with pytest.raises(ConfigError, match=r'holds an unfinished run .*last\.pth\): add --resume to continue it'):
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run}'])
+    assert (run / 'checkpoints' / 'last.pth').read_bytes() == b'a checkpoint'
+    assert (run / 'config.yaml').read_text() == 'seed: 0\n' and not (run / 'log.txt').exists()
+
+
 def test_failures_and_ctrl_c_are_one_line(capsys, monkeypatch):
     from utils.runtime import script_main
 
