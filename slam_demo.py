@@ -38,6 +38,7 @@ import metrics
 from datasets.protocol import open_sequences, synthetic_source
 from datasets.synthetic import odometry_scans
 from loop_closure import STAGES, LoopDetector
+from models.bevplace import build_model, load_weights
 from slam.icp import downsample, icp, yaw_pose
 from slam.odometry import kiss_icp_available
 from utils import slam_report
@@ -243,11 +244,18 @@ def main(argv=None) -> None:
     cfg = load_config(files, overrides)
     set_threads(cfg['num_threads'])
     out = Path(args.out)
-    ckpt = Path(args.checkpoint) if args.checkpoint else offline_model(files, overrides, out)
     block = cfg['synthetic']
-    envs = args.envs or [e for e in block['order'][1:] if block['environments'][e]['aggregate'] == 1]
+    single = [e for e in block['order'] if block['environments'][e]['aggregate'] == 1]  # one scan per image
+    envs = args.envs or single[1:]  # default: every shifted environment
+    unknown = [e for e in envs if e not in single]
+    if unknown:  # checked, like the two below, before the offline model is trained
+        raise SystemExit(f'error: --envs {" ".join(unknown)}: not a single-scan environment of the protocol '
+                         f'(choose from {", ".join(single)})')
     if args.odometry_substeps is not None and args.odometry_substeps < 1:
         raise SystemExit(f'error: --odometry-substeps must be >= 1, got {args.odometry_substeps}')
+    if args.checkpoint:  # missing, unreadable or another network: CheckpointError names the file
+        load_weights(build_model(cfg['model']), args.checkpoint)
+    ckpt = Path(args.checkpoint) if args.checkpoint else offline_model(files, overrides, out)
     substeps = {env: odometry_settings(env, args.odometry_substeps)[0] for env in envs}
     kiss = kiss_icp_available()
     print('odometry: KISS-ICP on the raw scans, ' + ', '.join(f'{k} per saved frame in {e}'

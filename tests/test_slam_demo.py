@@ -138,3 +138,15 @@ def test_forest_odometry_sees_every_scan_of_its_sensor_with_a_lighter_map():
     cfg = load_config(*split_args(args))['loop_closure']
     assert (cfg['kiss_icp']['max_range_m'], cfg['kiss_icp']['max_points_per_voxel']) == (60.0, 5)  # the user's wins
     assert (cfg['environment'], cfg['exclusion_s']) == ('forest', 30.0)
+
+
+@pytest.mark.parametrize('extra, error', [(['--envs', 'nosuch'], 'SystemExit: error: --envs nosuch: not a '
+                                           'single-scan environment of the protocol'),
+                                          (['--odometry-substeps', '0'], 'must be >= 1, got 0'),
+                                          (['--checkpoint', '/nope.pth'], r'/nope\.pth: checkpoint not found')])
+def test_bad_arguments_fail_before_the_offline_model_is_trained(tmp_path, extra, error):
+    out = tmp_path / 'out'
+    with pytest.raises((SystemExit, ValueError)) as e:
+        slam_demo.main(['configs/debug.yaml', f'cache_dir={tmp_path / "cache"}', '--out', str(out), *extra])
+    assert re.search(error, f'{type(e.value).__name__}: {e.value}')
+    assert not (out / 'pretrain').exists() and not (tmp_path / 'cache').exists()
