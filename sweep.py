@@ -104,9 +104,12 @@ def plan(configs: list[Path], seeds: int, root: Path, presets: list[str], sets: 
 
 
 def check_configs(jobs: list[Job]) -> None:
-    """Resolve every job's config now, so a typo fails the sweep (ConfigError) before anything starts."""
+    """Resolve every job's config and run its method's own checks now, as run_ocl.py does first, so a typo or a
+    setting the method refuses fails the sweep (ConfigError) before anything starts."""
     for job in jobs:
-        load_config(job.configs, [f'seed={job.seed}', *job.sets])
+        cfg = load_config(job.configs, [f'seed={job.seed}', *job.sets])
+        if cfg['method']['name'] not in REFERENCE_ROWS:  # a training-free row has no method to check
+            get_method(cfg['method']['name']).check_config(cfg)
 
 
 def launch(job: Job, threads: int) -> int:

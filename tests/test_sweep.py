@@ -130,6 +130,9 @@ def test_bad_arguments_fail_before_anything_runs(tmp_path, fake_launch):
         sweep.main([CELLS[0], '--set', 'ocl.lrr=1', '--root', str(tmp_path)])
     with pytest.raises(sweep.SweepError, match='matches no file'):
         sweep.main(['configs/table9/*.yaml', '--root', str(tmp_path)])
+    with pytest.raises(ConfigError, match='ltm_share .* current_share .* must be <= 1'):  # the method's own check
+        sweep.main(['configs/table2/oclplace_m500.yaml', '--set', 'methods.oclplace.current_share=0.8',
+                    '--root', str(tmp_path), '--dry-run'])
     assert fake_launch == []
 
 
