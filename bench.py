@@ -25,7 +25,7 @@ import time
 
 import torch
 
-from utils.io import atomic_write_json, git_revision
+from utils.io import atomic_write_json, check_out_file, git_revision
 
 # eval first: with --quick it reports this process's peak RSS, which the online section's paper-preset
 # training batch (several GB of activations) would otherwise dominate
@@ -70,8 +70,13 @@ def main() -> None:
     args = p.parse_args()
     names = [n.strip() for n in args.only.split(',') if n.strip()]
     unknown = [n for n in names if n not in SECTIONS]
-    if unknown:
-        raise SystemExit(f'error: unknown section(s) {", ".join(unknown)}; valid: {", ".join(SECTIONS)}')
+    if unknown or not names:
+        raise SystemExit(f'error: --only {args.only!r}: unknown or no section(s) {", ".join(unknown)}; valid: '
+                         f'{", ".join(SECTIONS)}')
+    try:
+        check_out_file(args.out)
+    except ValueError as e:
+        raise SystemExit(f'error: {e}') from None
     report = {'machine': machine(), 'quick': args.quick, 'sections': {}}
     for n in names:
         t = time.time()

@@ -19,7 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from utils.io import atomic_write_json
+from utils.io import atomic_write_json, check_out_file
 from utils.records import RecordError, load_record_file, load_records, only, only_seeds, slim
 
 
@@ -37,6 +37,9 @@ def main(argv=None) -> None:
                    help='keep the records already in --out and add these (runs of a later session: a run folder '
                         'name that the file already holds is an error)')
     args = p.parse_args(argv)
+    check_out_file(args.out)
+    if not args.sweep.is_dir():
+        raise RecordError(f'{args.sweep}: folder not found')
     records = load_records([args.sweep])
     if not records:
         raise RecordError(f'{args.sweep}: no finished run (a run is finished when its folder has `done`)')
@@ -64,5 +67,5 @@ def main(argv=None) -> None:
 if __name__ == '__main__':
     try:
         main()
-    except (RecordError, OSError) as e:
+    except (ValueError, OSError) as e:  # RecordError is a ValueError
         sys.exit(f'error: {e}')

@@ -6,10 +6,13 @@ offline model unchanged), and prints their F1 rows, mF1 and forgetting side by s
 long as OCLPlace each on protocol v2 (6 500 stream frames); `make quick` runs them all.
 Every run is a plain `run_ocl.py` call, so any row can be re-run or resumed by hand:
 
-    python run_ocl.py configs/demo.yaml method.name=oclplace run_dir=runs/demo/oclplace
+    python run_ocl.py --resume configs/demo.yaml method.name=oclplace run_dir=runs/demo/oclplace
+
+It takes no arguments (`--help` describes it); a rerun skips the finished rows.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -21,7 +24,8 @@ CONFIG = 'configs/demo.yaml'
 OUT = Path('runs/demo')
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
     t0 = time.time()
     for name in METHODS:
         print(f'\n==== {name} ====', flush=True)

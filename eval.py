@@ -31,7 +31,7 @@ import metrics
 from datasets.protocol import load_environments, load_scan_contexts
 from models.bevplace import build_model, load_weights, set_precision
 from utils.config import checkpoint_config, load_config, split_args
-from utils.io import atomic_write_json, git_revision, torch_load
+from utils.io import atomic_write_json, check_out_file, git_revision, torch_load
 from utils.runtime import resolve_device, script_main
 
 
@@ -82,6 +82,8 @@ def scan_context_main(files: list[str], overrides: list[str], out: str | None) -
 def main(argv=None) -> None:
     args = parse_args(argv)
     files, overrides = split_args(args.args)
+    if args.out:
+        check_out_file(args.out)
     if args.scan_context:
         scan_context_main(files, overrides, args.out)
         return

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from datasets.base import DatasetError, aggregate
+from datasets.base import aggregate
 from datasets.protocol import bev_settings, open_sequences
 from models.bev import density_image, height_image
-from utils.records import SWITCHES, TABLE3_ROWS, RecordError, load_records, one_per_seed, switches
-from utils.config import ConfigError, load_config, split_args
+from utils.records import SWITCHES, TABLE3_ROWS, load_records, one_per_seed, switches
+from utils.config import load_config, split_args
 
 # Display names in the paper's row order (as tables.py's; entry scripts do not import each other).
 METHOD_NAMES = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 'joint': 'Joint', 'finetune': 'Fine-tuning',
@@ -254,6 +254,8 @@ def get_args_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
+    if args.out.exists() and not args.out.is_dir():
+        raise PlotError(f'--out {args.out}: is a file; give the folder the figures go to')
     written = []
     if args.figure == 'fig2':
         cfg = load_config(*split_args(args.args))
@@ -290,5 +292,5 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == '__main__':
     try:
         sys.exit(main())
-    except (PlotError, RecordError, ConfigError, DatasetError) as e:
+    except (ValueError, OSError) as e:  # PlotError, RecordError, ConfigError, DatasetError are ValueErrors
         sys.exit(f'error: {e}')

@@ -14,7 +14,7 @@ import argparse
 from datasets.protocol import environment_names, load_environments, open_sequences
 from datasets.revisits import environment_stats, format_stats
 from utils.config import load_config, split_args
-from utils.io import atomic_write_json
+from utils.io import atomic_write_json, check_out_file
 from utils.runtime import script_main
 
 
@@ -35,6 +35,10 @@ def main(argv=None) -> None:
     p.add_argument('--out', default=None, help='with --stats: also write the statistics as JSON here')
     a = p.parse_intermixed_args(argv)
     files, overrides = split_args(a.args)
+    if a.out and not a.stats:
+        raise ValueError('--out writes the statistics of --stats: add --stats')
+    if a.out:
+        check_out_file(a.out)
     cfg = load_config(files, overrides)
     if a.stats:
         stats = protocol_stats(cfg)

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from utils import slam_report
-from utils.io import atomic_write_text
+from utils.io import atomic_write_text, check_out_file
 from utils.records import (TABLE3_ROWS, RecordError, beyond_paper, f1_ci95, load_records, one_per_seed, only,
                            only_seeds, setting, switches)
 
@@ -669,6 +669,8 @@ def typed_in(paths: list[Path]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
+    if args.out:
+        check_out_file(args.out)
     if args.check and not args.docs:
         raise RecordError('--check compares docs blocks: give --docs FILE ...')
     if args.docs:
@@ -688,5 +690,5 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == '__main__':
     try:
         sys.exit(main())
-    except RecordError as e:
+    except (ValueError, OSError) as e:  # RecordError is a ValueError; OSError: a file that cannot be written
         sys.exit(f'error: {e}')

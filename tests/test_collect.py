@@ -76,3 +76,11 @@ def test_seeds_keep_only_those_seeds_so_a_later_seed_adds_to_a_file_that_holds_t
     assert {'er_m100/s0', 'er_m100/s1'} <= runs and {r.split('/')[1] for r in runs} == {'s0', 's1'}
     with pytest.raises(RecordError, match='--seeds 7: no finished run'):
         collect.main([str(RUNS / 'table2'), '--seeds', '7', '--out', str(tmp_path / 'x.json')])
+
+
+def test_bad_sweep_folder_and_out_path_are_named(tmp_path):
+    with pytest.raises(RecordError, match=r'nothere: folder not found'):
+        collect.main([str(tmp_path / 'nothere'), '--out', str(tmp_path / 'r.json')])
+    (tmp_path / 'file').write_text('x')
+    with pytest.raises(ValueError, match=r'--out .*file is a file, not a folder'):
+        collect.main([str(tmp_path), '--out', str(tmp_path / 'file' / 'r.json')])

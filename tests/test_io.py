@@ -5,7 +5,8 @@ import stat
 import pytest
 import torch
 
-from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, atomic_write_text, torch_load
+from utils.io import (CheckpointError, atomic_torch_save, atomic_write_json, atomic_write_text, check_out_file,
+                      torch_load)
 
 
 @pytest.mark.parametrize('umask, mode', [(0o022, 0o644), (0o077, 0o600)])
@@ -29,3 +30,14 @@ def test_torch_load_names_a_missing_or_broken_file(tmp_path):
         torch_load(tmp_path / 'junk.pth')
     with pytest.raises(CheckpointError, match=r'cannot be read'):
         torch_load(tmp_path)  # a folder
+
+
+def test_an_output_path_that_cannot_be_a_file_is_named_before_the_work(tmp_path):
+    (tmp_path / 'a.pth').write_bytes(b'x')
+    (tmp_path / 'folder').mkdir()
+    assert check_out_file(tmp_path / 'new' / 'deeper' / 'r.json') == tmp_path / 'new' / 'deeper' / 'r.json'
+    with pytest.raises(ValueError, match=r'--out .*a\.pth/x\.json: .*a\.pth is a file, not a folder'):
+        check_out_file(tmp_path / 'a.pth' / 'x.json')
+    with pytest.raises(ValueError, match=r'--stats-out .*folder: is a folder; give a file name'):
+        check_out_file(tmp_path / 'folder', '--stats-out')
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['a.pth', 'folder']  # nothing created

@@ -355,6 +355,25 @@ def test_config_errors_come_before_the_run_folder(tmp_path):
     assert not (tmp_path / 'run').exists()
 
 
+def test_bad_output_arguments_fail_before_the_work(tmp_path):
+    import eval as eval_script
+    import prepare
+    (tmp_path / 'a.pth').write_bytes(b'x')
+    with pytest.raises(ValueError, match=r'--out .*a\.pth is a file, not a folder'):  # before the evaluation
+        eval_script.main(['configs/debug.yaml', '--checkpoint', str(tmp_path / 'a.pth'),
+                          '--out', str(tmp_path / 'a.pth' / 'e.json')])
+    with pytest.raises(ValueError, match='--out writes the statistics of --stats: add --stats'):
+        prepare.main(['configs/debug.yaml', '--out', str(tmp_path / 's.json')])
+    res = subprocess.run([sys.executable, 'bench.py', '--only', ',', '--out', str(tmp_path / 'b.json')], cwd=REPO,
+                         capture_output=True, text=True)
+    assert res.returncode != 0 and "--only ',': unknown or no section(s)" in res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['a.pth']
+    import demo
+    with pytest.raises(SystemExit) as e:  # make demo's script takes no arguments: one it ignored ran the demo
+        demo.main(['--bogus'])
+    assert e.value.code == 2
+
+
 def test_files_and_folders_a_run_needs_are_checked_before_its_run_folder(tmp_path):
     import run_ocl
     import train_offline

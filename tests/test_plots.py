@@ -112,6 +112,9 @@ def test_missing_or_empty_run_folder_is_named(tmp_path, figure):
         plots.main([figure, str(tmp_path / 'nope'), '--out', str(tmp_path)])
     with pytest.raises(plots.PlotError, match=f'no finished runs .* under {tmp_path}'):
         plots.main([figure, str(tmp_path), '--out', str(tmp_path / 'figures')])
+    (tmp_path / 'a.png').write_bytes(b'x')
+    with pytest.raises(plots.PlotError, match=r'--out .*a\.png: is a file; give the folder the figures go to'):
+        plots.main([figure, str(tmp_path), '--out', str(tmp_path / 'a.png')])
 
 
 DEMO = Path(__file__).parent / 'fixtures' / 'demo_runs'  # 4 finished runs (seed 0, M = 500) of the first protocol

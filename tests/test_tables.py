@@ -75,6 +75,10 @@ def test_malformed_record_names_the_file(tmp_path):
     (run / 'results.json').write_text(json.dumps(rec))
     with pytest.raises(tables.RecordError, match=r'x/s0/results.json: missing keys \[.mf1.\]'):
         tables.load_records([tmp_path])
+    for key, value in (('mf1', 'x'), ('f1', 'oops'), ('f1', [[0.5, 0.4]]), ('seed', True), ('method', 3)):
+        (run / 'results.json').write_text(json.dumps({**rec, 'mf1': 0.5, key: value}))
+        with pytest.raises(tables.RecordError, match=rf"x/s0/results.json: key '{key}' has a value of the wrong type"):
+            tables.load_records([tmp_path])
 
 
 def test_a_seed_counts_once_per_cell(tmp_path):
@@ -92,6 +96,8 @@ def test_out_writes_the_printed_tables_and_a_failed_run_keeps_the_old_file(tmp_p
     with pytest.raises(tables.RecordError, match='no finished runs'):
         tables.main([str(tmp_path / 'empty'), '--latex', '--out', str(out)])
     assert out.read_text().startswith('% Table II')  # untouched by the failed run
+    with pytest.raises(ValueError, match=r'--out .*tables\.tex is a file, not a folder'):
+        tables.main([str(RUNS / 'table2'), '--out', str(out / 'x.md')])
 
 
 def test_missing_run_folder_is_named(tmp_path):

@@ -75,6 +75,20 @@ def _writer_alive(tmp: Path) -> bool:
     return True
 
 
+def check_out_file(path: Path | str, flag: str = '--out') -> Path:
+    """The output file `path` if it can be written there; ValueError naming `flag` if a folder stands at the
+    path or a file stands where one of its folders would be (found before the work, not after it)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f'{flag} {path}: is a folder; give a file name')
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f'{flag} {path}: {parent} is a file, not a folder')
+            break
+    return path
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     _atomic(path, lambda f: f.write(text.encode()))
 

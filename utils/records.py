@@ -46,6 +46,22 @@ def only_seeds(records: list[dict], seeds: list[int]) -> list[dict]:
     return kept
 
 
+def _check_values(rec: dict, where: str) -> None:
+    """RecordError naming `where` and the key when a value the tables read has the wrong type (a hand-edited or
+    foreign file): method a name, seed an int, mF1 and F numbers, f1 a square matrix of numbers."""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    f1 = rec['f1']
+    checks = {'method': isinstance(rec['method'], str),
+              'seed': isinstance(rec['seed'], int) and not isinstance(rec['seed'], bool),
+              'mf1': number(rec['mf1']), 'forgetting': number(rec.get('forgetting', 0.0)),
+              'f1': isinstance(f1, list) and all(isinstance(row, list) and len(row) == len(f1)
+                                                 and all(number(v) for v in row) for row in f1)}
+    bad = [k for k, ok in checks.items() if not ok]
+    if bad:
+        raise RecordError(f'{where}: key {bad[0]!r} has a value of the wrong type ({rec[bad[0]]!r:.60})')
+
+
 def load_records(roots: list[Path]) -> list[dict]:
     """Every finished run below `roots` (folders: each results.json with a `done` beside it, sorted by path;
     or record files written by collect.py), with its folder under '_dir'."""
@@ -64,6 +80,7 @@ def load_records(roots: list[Path]) -> list[dict]:
             raise RecordError(f'{path}: not a results object ({e})') from None
         if missing:
             raise RecordError(f'{path}: missing keys {missing}')
+        _check_values(rec, str(path))
         records.append({**rec, '_dir': str(path.parent)})
     return records
 
@@ -102,6 +119,8 @@ def load_record_file(path: Path) -> list[dict]:
         raise RecordError(f'{path}: not a record file of collect.py ({e})') from None
     if missing:
         raise RecordError(f'{path}: records miss keys {missing}')
+    for rec in records:
+        _check_values(rec, f'{path}: run {rec["run"]}')
     return [{**rec, '_dir': f'{path}:{rec["run"]}'} for rec in records]
 
 
