@@ -30,6 +30,10 @@ def test_torch_load_names_a_missing_or_broken_file(tmp_path):
         torch_load(tmp_path / 'junk.pth')
     with pytest.raises(CheckpointError, match=r'cannot be read'):
         torch_load(tmp_path)  # a folder
+    (tmp_path / 'random.pth').write_bytes(bytes(range(256)) * 8)  # unpickles into nonsense, not into tensors
+    with pytest.raises(CheckpointError, match=r'random\.pth: cannot be read: not a checkpoint of tensors') as e:
+        torch_load(tmp_path / 'random.pth')
+    assert 'weights_only=False' not in str(e.value)  # torch's advice: unsafe, and no fix for a foreign file
 
 
 def test_an_output_path_that_cannot_be_a_file_is_named_before_the_work(tmp_path):

@@ -126,9 +126,12 @@ def torch_load(path: Path) -> Any:
         return torch.load(path, map_location='cpu', weights_only=True)
     except FileNotFoundError:
         raise CheckpointError(f'{path}: checkpoint not found') from None
-    except (OSError, pickle.UnpicklingError, RuntimeError, EOFError) as e:
+    except pickle.UnpicklingError:  # torch's own message advises weights_only=False: unsafe, and not the fix
+        raise CheckpointError(f'{path}: cannot be read: not a checkpoint of tensors and plain data '
+                              '(torch.load, weights_only=True)') from None
+    except (OSError, RuntimeError, EOFError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f'{path}: cannot be read with torch.load(weights_only=True): {first}') from None
+        raise CheckpointError(f'{path}: cannot be read (truncated, or not a torch file): {first}') from None
 
 
 def load_checkpoint(path: Path, keys: tuple[str, ...]) -> dict:
