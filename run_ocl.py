@@ -38,7 +38,7 @@ import metrics
 from datasets.protocol import environment_names, load_environments, load_scan_contexts, real_roots, synthetic_source
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
-from models.bevplace import build_model, load_torchvision_resnet34, load_weights, set_precision
+from models.bevplace import build_model, check_initial_weights, load_weights, set_precision
 from utils.config import ConfigError, config_hash, load_config, split_args, stored_config
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
@@ -109,12 +109,7 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     """What the config and the files it names decide, checked before the run folder, the data and the offline
     pre-training (hours at paper scale) exist. Returns the checkpoint to resume from, if any."""
     get_method(cfg['method']['name']).check_config(cfg)
-    if cfg['pretrain']['checkpoint']:  # missing, unreadable or not this network: found now, not after the data
-        load_weights(build_model(cfg['model']), cfg['pretrain']['checkpoint'])
-    elif cfg['model']['imagenet']:  # read when the offline model is trained: checked before the world is made
-        load_torchvision_resnet34(build_model(cfg['model']), cfg['model']['imagenet'])
-    if cfg['protocol'] == 'real':
-        real_roots(cfg, environment_names(cfg))
+    check_initial_weights(cfg)
     last = Path(cfg['run_dir']) / 'checkpoints' / 'last.pth'
     if last.is_file() and not resume:  # starting over would overwrite the checkpoints of a run in progress
         raise ConfigError(f'{cfg["run_dir"]} holds an unfinished run ({last}): add --resume to continue it, or '
@@ -159,8 +154,6 @@ def write_results(run_dir: Path, cfg: dict, progress: dict, t_start: float) -> N
 def run_reference(cfg: dict) -> None:
     """A training-free reference row (Scan Context): every environment's test sequences are evaluated once,
     and that row stands for each step of the matrix (it scores the same after every step; forgetting 0)."""
-    if cfg['protocol'] == 'real':
-        real_roots(cfg, environment_names(cfg))  # before the run folder, as for the other methods
     run_dir = start_run(cfg, 'run_ocl.py')
     t_start, revision = time.time(), git_revision()
     rows = metrics.evaluate_scan_context(load_scan_contexts(cfg), cfg['methods']['scan_context']['num_candidates'])
@@ -180,6 +173,8 @@ def main(argv=None) -> None:
     if len(environment_names(cfg)) < 2:  # mF1 and F need two steps: fail now, not after the training
         raise ConfigError(f'key {cfg["protocol"]}.order: the protocol needs two or more environments (the first '
                           f'for the offline model, then the streams), got {environment_names(cfg)}')
+    if cfg['protocol'] == 'real':  # every method's data folders, before any run folder
+        real_roots(cfg, environment_names(cfg))
     if cfg['method']['name'] in REFERENCE_ROWS:
         run_reference(cfg)
         return

@@ -33,7 +33,8 @@ from tqdm import tqdm
 import metrics
 from datasets.protocol import environment_names, load_environments, real_roots
 from models.bev import to_network_input
-from models.bevplace import build_model, init_netvlad_kmeans, load_torchvision_resnet34, load_weights
+from models.bevplace import (build_model, check_initial_weights, init_netvlad_kmeans, load_torchvision_resnet34,
+                             load_weights)
 from models.losses import active_share, lazy_triplet_loss
 from utils.config import ConfigError, load_config, split_args
 from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
@@ -135,10 +136,7 @@ def main(argv=None) -> None:
         cfg['pretrain']['checkpoint'] = args.init
     pc = cfg['pretrain']
     # files checked before the run folder and the data exist
-    if pc['checkpoint']:
-        load_weights(build_model(cfg['model']), pc['checkpoint'])
-    elif cfg['model']['imagenet']:
-        load_torchvision_resnet34(build_model(cfg['model']), cfg['model']['imagenet'])
+    check_initial_weights(cfg)
     if cfg['protocol'] == 'real':
         real_roots(cfg, environment_names(cfg) if pc['environments'] == 'all' else environment_names(cfg)[:1])
     ckpt_path = Path(pc['run_dir']) / 'checkpoint.pth'

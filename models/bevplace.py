@@ -306,6 +306,16 @@ def load_torchvision_resnet34(model: BEVPlace, path: str | Path) -> None:
     model.rem.encoder.load_state_dict(trunk, strict=True)
 
 
+def check_initial_weights(cfg: dict) -> None:
+    """Read the weights a run starts from (pretrain.checkpoint, else model.imagenet) into a throwaway network:
+    CheckpointError now, naming the file, if one is missing, unreadable or not this network, not after the
+    world and the data are built."""
+    if cfg['pretrain']['checkpoint']:
+        load_weights(build_model(cfg['model']), cfg['pretrain']['checkpoint'])
+    elif cfg['model']['imagenet']:
+        load_torchvision_resnet34(build_model(cfg['model']), cfg['model']['imagenet'])
+
+
 def _kmeans(x: torch.Tensor, k: int, iters: int, generator: torch.Generator) -> torch.Tensor:
     """Lloyd's k-means of x (N, D) from k random samples -> (k, D) centroids; empty clusters keep theirs."""
     pick = torch.randperm(x.shape[0], generator=generator)[:k].to(x.device)
