@@ -5,7 +5,7 @@ import pytest
 import yaml
 
 from methods import REFERENCE_ROWS, get_method
-from utils.config import RANGES, ConfigError, _find, _in_range, load_config, save_config, split_args
+from utils.config import DEFAULT_PATH, RANGES, ConfigError, _find, _in_range, load_config, save_config, split_args
 
 
 def test_defaults_load_and_are_typed():
@@ -55,6 +55,22 @@ def test_bad_overrides_are_one_line_errors(override, words):
         load_config(None, [override])
     msg = str(e.value)
     assert '\n' not in msg and all(w in msg for w in words), msg
+    assert msg.startswith('command line'), msg  # where the bad value came from
+
+
+def test_a_bad_value_names_the_file_or_override_that_set_it(tmp_path):
+    (tmp_path / 'preset.yaml').write_text('memory: {size: 7}\nsynthetic: {order: [roads, moon]}\n')
+    (tmp_path / 'exp.yaml').write_text('_base_: preset.yaml\nmemory: {tau_min_m: 9}\n')
+    preset, exp = str((tmp_path / 'preset.yaml').resolve()), str((tmp_path / 'exp.yaml').resolve())
+    with pytest.raises(ConfigError) as e:
+        load_config([tmp_path / 'exp.yaml'], ['synthetic.order=[roads]'])
+    assert str(e.value).startswith(f"{preset}: key 'memory.size' must be >= 2 and even"), e.value
+    with pytest.raises(ConfigError) as e:  # a later file mends the size; the order is still the preset's
+        load_config([tmp_path / 'exp.yaml'], ['memory.size=8', 'memory.tau_min_m=1'])
+    assert str(e.value).startswith(f"{preset}: key synthetic.order names 'moon'"), e.value
+    with pytest.raises(ConfigError) as e:  # a cross-key rule names every source of its keys
+        load_config([tmp_path / 'exp.yaml'], ['memory.size=8', 'synthetic.order=[roads]'])
+    assert str(e.value).startswith(f'{exp} and {DEFAULT_PATH}: keys memory.tau_min_m'), e.value
 
 
 def test_every_range_rule_names_existing_keys_and_the_defaults_obey_it():

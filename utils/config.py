@@ -99,8 +99,9 @@ def _check_type(default: Any, value: Any, key: str, source: str) -> Any:
     return value
 
 
-def merge(base: dict, delta: dict, source: str, prefix: str = '') -> dict:
-    """Return base updated by delta; every key of delta must exist in base with a matching type."""
+def merge(base: dict, delta: dict, source: str, prefix: str = '', origins: dict | None = None) -> dict:
+    """Return base updated by delta; every key of delta must exist in base with a matching type. `origins`, if
+    given, records source as the origin of every dotted key that delta sets."""
     out = copy.deepcopy(base)
     for k, v in delta.items():
         key = f'{prefix}{k}'
@@ -108,11 +109,28 @@ def merge(base: dict, delta: dict, source: str, prefix: str = '') -> dict:
             valid = ', '.join(sorted(base)) or '(none)'
             raise ConfigError(f'{source}: unknown key {key!r} (valid here: {valid})')
         v = _check_type(base[k], v, key, source)
-        out[k] = merge(base[k], v, source, key + '.') if isinstance(base[k], dict) else v
+        if isinstance(base[k], dict):
+            out[k] = merge(base[k], v, source, key + '.', origins)
+        else:
+            out[k] = v
+            if origins is not None:
+                origins[key] = source
     return out
 
 
-def _apply_file(cfg: dict, path: Path, seen: tuple = ()) -> dict:
+def _origin(origins: dict, *keys: str) -> str:
+    """Where the dotted keys got their values (the file or 'command line'), for a value error's prefix; a key
+    that no file set has the origin of its nearest set parent, else origins['']."""
+    found = []
+    for key in keys:
+        parts = key.split('.')
+        where = next((origins[p] for p in ('.'.join(parts[:i]) for i in range(len(parts), -1, -1)) if p in origins))
+        if where not in found:
+            found.append(where)
+    return ' and '.join(found)
+
+
+def _apply_file(cfg: dict, path: Path, origins: dict, seen: tuple = ()) -> dict:
     path = path.resolve()
     if path in seen:
         raise ConfigError(f'{path}: _base_ cycle')
@@ -124,8 +142,8 @@ def _apply_file(cfg: dict, path: Path, seen: tuple = ()) -> dict:
     for b in bases:
         if not (path.parent / b).is_file():
             raise ConfigError(f'{path}: _base_ {b!r} not found (looked for {path.parent / b})')
-        cfg = _apply_file(cfg, path.parent / b, seen + (path,))
-    return merge(cfg, data, str(path))
+        cfg = _apply_file(cfg, path.parent / b, origins, seen + (path,))
+    return merge(cfg, data, str(path), origins=origins)
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:
@@ -226,11 +244,15 @@ def _in_range(value: float, rule: str) -> bool:
     return True
 
 
-def _check_values(cfg: dict) -> None:
+def _check_values(cfg: dict, origins: dict) -> None:
+    """Choices, ranges, folders and cross-key rules; each error starts with where the bad value was set."""
+    def bad(keys: tuple, text: str) -> ConfigError:
+        return ConfigError(f'{_origin(origins, *keys)}: {text}')
+
     for pattern, allowed in CHOICES.items():
         for key, node, leaf in _find(cfg, pattern):
             if node[leaf] not in allowed:
-                raise ConfigError(f'key {key!r} must be one of {", ".join(allowed)}, got {node[leaf]!r}')
+                raise bad((key,), f'key {key!r} must be one of {", ".join(allowed)}, got {node[leaf]!r}')
     for pattern, rule in RANGES.items():
         for key, node, leaf in _find(cfg, pattern):
             value = node[leaf]
@@ -238,29 +260,30 @@ def _check_values(cfg: dict) -> None:
                 try:
                     value = node[leaf] = float(value)
                 except ValueError:
-                    raise ConfigError(f'key {key!r} must be a number ({rule}), got {node[leaf]!r}') from None
+                    raise bad((key,), f'key {key!r} must be a number ({rule}), got {node[leaf]!r}') from None
             if value is not None and not _in_range(value, rule):
-                raise ConfigError(f'key {key!r} must be {rule}, got {node[leaf]!r}')
+                raise bad((key,), f'key {key!r} must be {rule}, got {node[leaf]!r}')
     for pattern in FOLDERS:
         for key, node, leaf in _find(cfg, pattern):
             if not node[leaf].strip():
-                raise ConfigError(f'key {key!r} must name a folder, got {node[leaf]!r}')
-    if cfg['memory']['tau_min_m'] > cfg['memory']['tau_pos_m']:
-        raise ConfigError(f'keys memory.tau_min_m ({cfg["memory"]["tau_min_m"]}) and memory.tau_pos_m '
-                          f'({cfg["memory"]["tau_pos_m"]}) must satisfy tau_min_m <= tau_pos_m')
+                raise bad((key,), f'key {key!r} must name a folder, got {node[leaf]!r}')
+    mem = cfg['memory']
+    if mem['tau_min_m'] > mem['tau_pos_m']:
+        raise bad(('memory.tau_min_m', 'memory.tau_pos_m'), f'keys memory.tau_min_m ({mem["tau_min_m"]}) and '
+                  f'memory.tau_pos_m ({mem["tau_pos_m"]}) must satisfy tau_min_m <= tau_pos_m')
     env = cfg['loop_closure']['environment']
     if env and env not in cfg[cfg['protocol']]['environments']:
-        raise ConfigError(f'key loop_closure.environment names {env!r}, which is not in '
-                          f'{cfg["protocol"]}.environments')
+        raise bad(('loop_closure.environment', 'protocol'), f'key loop_closure.environment names {env!r}, which '
+                  f'is not in {cfg["protocol"]}.environments')
     for name in ('synthetic', 'real'):
-        order = cfg[name]['order']
+        order, where = cfg[name]['order'], (f'{name}.order',)
         if not order:
-            raise ConfigError(f'key {name}.order must name at least one environment')
+            raise bad(where, f'key {name}.order must name at least one environment')
         for i, env in enumerate(order):
             if env not in cfg[name]['environments']:
-                raise ConfigError(f'key {name}.order names {env!r}, which is not in {name}.environments')
+                raise bad(where, f'key {name}.order names {env!r}, which is not in {name}.environments')
             if env in order[:i]:
-                raise ConfigError(f'key {name}.order names {env!r} twice')
+                raise bad(where, f'key {name}.order names {env!r} twice')
 
 
 def split_args(items: list[str]) -> tuple[list[str], list[str]]:
@@ -268,19 +291,21 @@ def split_args(items: list[str]) -> tuple[list[str], list[str]]:
     return [i for i in items if '=' not in i], [i for i in items if '=' in i]
 
 
-def load_config(paths: str | Path | list | None = None, overrides: list[str] = (), base: dict | None = None) -> dict:
-    """default.yaml (or `base`, a config that load_config made), then each delta file (with its _base_ chain) in
-    order, then dotted overrides."""
+def load_config(paths: str | Path | list | None = None, overrides: list[str] = (), base: dict | None = None,
+                base_source: str = 'the stored config') -> dict:
+    """default.yaml (or `base`, a config that load_config made, named base_source in errors), then each delta
+    file (with its _base_ chain) in order, then dotted overrides."""
     cfg = copy.deepcopy(base) if base is not None else _read_yaml(DEFAULT_PATH)
+    origins = {'': base_source if base is not None else str(DEFAULT_PATH)}  # dotted key -> where it was set
     for path in [paths] if isinstance(paths, (str, Path)) else (paths or []):
-        cfg = _apply_file(cfg, Path(path))
+        cfg = _apply_file(cfg, Path(path), origins)
     for item in overrides:
         keys, value = parse_override(item)
         delta: Any = value
         for k in reversed(keys):
             delta = {k: delta}
-        cfg = merge(cfg, delta, 'command line')
-    _check_values(cfg)
+        cfg = merge(cfg, delta, 'command line', origins=origins)
+    _check_values(cfg, origins)
     return cfg
 
 
@@ -304,7 +329,7 @@ def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrid
     except ConfigError as e:
         raise CheckpointError(f'{ckpt}: its config is not a config of this repository ({e})') from None
     base = {k: base[k] if k in CHECKPOINT_DATA_KEYS + ('model', 'bev') else defaults[k] for k in defaults}
-    cfg = load_config(files, overrides, base=base)
+    cfg = load_config(files, overrides, base=base, base_source=f'the config stored in {ckpt}')
     cfg['model'], cfg['bev'] = base['model'], base['bev']
     for name, env in cfg[cfg['protocol']]['environments'].items():
         old = base[cfg['protocol']]['environments'].get(name)
