@@ -52,8 +52,8 @@ def main(argv=None) -> None:
     if args.add:
         if not args.out.is_file():
             raise RecordError(f'{args.out}: --add adds to an existing record file; there is none')
-        # as tables.py reads it (a bad file is an error here too), less the '_dir' that the loader adds
-        kept = [{k: v for k, v in r.items() if k != '_dir'} for r in load_record_file(args.out)]
+        # as tables.py reads it (a bad file is an error here too), less the '_dir' and '_from' that the loader adds
+        kept = [{k: v for k, v in r.items() if k not in ('_dir', '_from')} for r in load_record_file(args.out)]
         clash = sorted({r['run'] for r in kept} & {r['run'] for r in new})
         if clash:
             raise RecordError(f'{args.out} already holds {", ".join(clash)}: leave --add out to replace the file')

@@ -365,15 +365,21 @@ def cost(records: list[dict]) -> str:
 
 def per_run(records: list[dict]) -> str:
     """Markdown: one row per finished run (setting, seed, method, M, mF1, F, time_s, commit), sorted by setting
-    and seed: the single seeds behind a table's mean ± std."""
+    and seed: the single seeds behind a table's mean ± std. Runs read from several record files or folders get
+    a column naming which (the same seed of one setting may stand in two records)."""
+    sources = sorted({rec['_from'] for rec in records})
     rows = []
-    for rec in sorted(records, key=lambda r: (setting(r), r['seed'])):
+    for rec in sorted(records, key=lambda r: (setting(r), r['seed'], sources.index(r['_from']))):
         memory = '–' if rec['method'] in REFERENCES else str(rec['memory_size'])
         time_s = f'{rec["time_s"]:.0f}' if 'time_s' in rec else '–'
+        source = f' {Path(rec["_from"]).name} |' if len(sources) > 1 else ''
         rows.append(f'| {setting(rec)} | {rec["seed"]} | {rec["method"]} | {memory} | {100 * rec["mf1"]:.2f} | '
-                    f'{100 * rec["forgetting"]:.2f} | {time_s} | {rec.get("git", "–")} |')
-    return '\n'.join(['| setting | seed | method | M | mF1 (%) | F (%) | time_s | commit |',
-                      '|---|---:|---|---:|---:|---:|---:|---|', *rows]) + '\n'
+                    f'{100 * rec["forgetting"]:.2f} | {time_s} | {rec.get("git", "–")} |{source}')
+    head = '| setting | seed | method | M | mF1 (%) | F (%) | time_s | commit |'
+    rule = '|---|---:|---|---:|---:|---:|---:|---|'
+    if len(sources) > 1:
+        head, rule = head + ' from |', rule + '---|'
+    return '\n'.join([head, rule, *rows]) + '\n'
 
 
 # ==== the embedded benchmark's own checks (--benchmark) ====

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import collect
 import tables
 
 FIXTURES = Path(__file__).parent / 'fixtures'
@@ -477,6 +478,21 @@ def test_runs_prints_every_runs_scores_time_and_commit_sorted(tmp_path, capsys):
     assert _benchmark_rows(capsys.readouterr().out)['lwf_m100'] == ['0', 'lwf', '100', '43.33', '0.00', '–', '–']
     with pytest.raises(tables.RecordError, match='--runs and --steps each print a report of their own'):
         tables.main([str(tmp_path), '--runs', '--steps'])
+
+
+def test_runs_names_the_record_of_each_row_when_there_are_several(tmp_path, capsys):
+    # The same seed of one setting in two sweeps (a rerun at a later commit) would print two rows that differ
+    # only in their commit; a 'from' column says which record each comes from.
+    for sweep, git in (('first', 'abc1'), ('rerun', 'def2')):
+        _write_run(tmp_path / sweep, 'er_m500', 0, 'er', [[0.8, 0.3, 0.2]] * 3, 0.0)
+        path = tmp_path / sweep / 'er_m500' / 's0' / 'results.json'
+        path.write_text(json.dumps({**json.loads(path.read_text()), 'git': git}))
+    collect.main([str(tmp_path / 'rerun'), '--out', str(tmp_path / 'rerun.json')])
+    assert tables.main([str(tmp_path / 'first'), str(tmp_path / 'rerun.json'), '--runs']) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith('| ')]
+    assert lines[0].endswith('| commit | from |')
+    assert lines[1:] == ['| er_m500 | 0 | er | 500 | 43.33 | 0.00 | – | abc1 | first |',
+                         '| er_m500 | 0 | er | 500 | 43.33 | 0.00 | – | def2 | rerun.json |']
 
 
 def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp_path, capsys):

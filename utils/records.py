@@ -64,12 +64,14 @@ def _check_values(rec: dict, where: str) -> None:
 
 def load_records(roots: list[Path]) -> list[dict]:
     """Every finished run below `roots` (folders: each results.json with a `done` beside it, sorted by path;
-    or record files written by collect.py), with its folder under '_dir'."""
+    or record files written by collect.py), with its folder under '_dir' and the root it was found in under
+    '_from'."""
     records = []
     for root in (Path(r) for r in roots):
         if root.is_file():
             records += load_record_file(root)
-    for path in sorted(p for root in roots if not Path(root).is_file() for p in Path(root).rglob('results.json')):
+    found = sorted((p, root) for root in map(Path, roots) if not root.is_file() for p in root.rglob('results.json'))
+    for path, root in found:
         if not (path.parent / 'done').is_file():
             continue  # unfinished (or crashed) run: never reported
         try:
@@ -81,7 +83,7 @@ def load_records(roots: list[Path]) -> list[dict]:
         if missing:
             raise RecordError(f'{path}: missing keys {missing}')
         _check_values(rec, str(path))
-        records.append({**rec, '_dir': str(path.parent)})
+        records.append({**rec, '_dir': str(path.parent), '_from': str(root)})
     return records
 
 
@@ -110,7 +112,8 @@ def one_per_seed(records: list[dict]) -> list[dict]:
 
 
 def load_record_file(path: Path) -> list[dict]:
-    """The records of a sweep saved by collect.py: {'sweep', 'records': [...]}; '_dir' is their run folder."""
+    """The records of a sweep saved by collect.py: {'sweep', 'records': [...]}; '_dir' is their run folder,
+    '_from' the file."""
     try:
         data = json.loads(Path(path).read_text())
         records = data['records']
@@ -121,7 +124,7 @@ def load_record_file(path: Path) -> list[dict]:
         raise RecordError(f'{path}: records miss keys {missing}')
     for rec in records:
         _check_values(rec, f'{path}: run {rec["run"]}')
-    return [{**rec, '_dir': f'{path}:{rec["run"]}'} for rec in records]
+    return [{**rec, '_dir': f'{path}:{rec["run"]}', '_from': str(path)} for rec in records]
 
 
 def f1_ci95(rec: dict) -> list | None:
