@@ -37,17 +37,18 @@ def mine_triplets(pool: Items, anchors: np.ndarray, tau_pos_m: float, tau_neg_m:
                   gamma_s: float, loop_aware: bool, source: str, loop_gate: LoopGate | None = None
                   ) -> TripletBatch | None:
     """Mine (positive, K negatives) for pool rows `anchors`; anchors without a positive are dropped.
-    loop_gate: see memory.mining.select_positives and mine_negatives (None: loops by position, the protocol's
-    ground truth)."""
+    loop_gate: which anchor-pool pairs are verified loops (memory.mining.LoopGate; asked once, its answer used
+    by select_positives and mine_negatives; None: loops by position, the protocol's ground truth)."""
     anchors = np.asarray(anchors, dtype=np.int64)
     if len(anchors) == 0:
         return None
-    pos, branch = select_positives(anchors, pool, tau_pos_m, gamma_s, loop_aware=loop_aware, loop_gate=loop_gate)
+    loops = None if loop_gate is None else loop_gate(pool.frame_id[anchors], pool.frame_id)  # (B, n) bool
+    pos, branch = select_positives(anchors, pool, tau_pos_m, gamma_s, loop_aware=loop_aware, loops=loops)
     keep = pos >= 0
     anchors, pos, branch = anchors[keep], pos[keep], branch[keep]
     if len(anchors) == 0:
         return None
-    neg, valid = mine_negatives(anchors, pos, pool, tau_neg_m, k, loop_gate)
+    neg, valid = mine_negatives(anchors, pos, pool, tau_neg_m, k, None if loops is None else loops[keep])
     neg = np.where(valid, neg, anchors[:, None])  # padding points at the anchor; the loss masks it out
     used, inverse = np.unique(np.concatenate([anchors, pos, neg.ravel()]), return_inverse=True)
     b = len(anchors)

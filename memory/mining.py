@@ -26,12 +26,13 @@ BRANCH_PARTNER = 2  # the stored partner i ^ 1
 BRANCH_NEAREST = 3  # nearest spatial candidate in C+(i)
 BRANCH_NAMES = ("none", "loop", "partner", "nearest")
 
-# loop_gate(anchor frame ids (B,), pool frame ids (n,)) -> (B, n) bool: which pairs are verified loops.
+# loop_gate(anchor frame ids (B,), pool frame ids (n,)) -> (B, n) bool: which pairs are verified loops. The
+# miner (memory.batches.mine_triplets) calls it once per batch and hands the matrix to both functions below.
 LoopGate = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 def select_positives(anchor_idx: np.ndarray, pool: Items, tau_pos_m: float, gamma_s: float,
-                     loop_aware: bool = True, loop_gate: LoopGate | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     loop_aware: bool = True, loops: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Positive item for each anchor (Eq. 14-16): returns pos int64 (B,) (-1: none) and branch int8 (B,).
 
     anchor_idx (B,) rows of `pool`. C+(i) = {j: another frame than i, same env, |p_i - p_j|^2 <= tau_pos_m^2};
@@ -40,9 +41,9 @@ def select_positives(anchor_idx: np.ndarray, pool: Items, tau_pos_m: float, gamm
     (BRANCH_NEAREST), else -1 (BRANCH_NONE). loop_aware=False is the ablation without loop-aware mining
     (plain pair replay): the positive is the stored partner whenever there is one, else -1.
 
-    loop_gate (SLAM, `loop_closure.py`: positions are odometry, which drifts): pairs of frames at least
-    gamma_s apart in time are in C+(i) exactly when loop_gate(anchor frame ids (B,), pool frame ids (n,))
-    marks them (a (B, n) bool of geometrically verified loops), whatever their positions say; pairs closer
+    loops (SLAM, `loop_closure.py`: positions are odometry, which drifts): a (B, n) bool of geometrically
+    verified loops between the anchors and the pool rows (a LoopGate's answer). Pairs of frames at least
+    gamma_s apart in time are in C+(i) exactly when it marks them, whatever their positions say; pairs closer
     in time keep the position rule. So every loop positive is a verified loop.
     """
     anchor_idx = np.asarray(anchor_idx, dtype=np.int64)
@@ -60,9 +61,8 @@ def select_positives(anchor_idx: np.ndarray, pool: Items, tau_pos_m: float, gamm
     d_pos[np.equal.outer(pool.frame_id[anchor_idx], pool.frame_id)] = np.inf  # j is another frame than i
     in_c = d_pos <= tau_pos_m ** 2  # C+(i), Eq. 14
     revisit = np.abs(np.subtract.outer(pool.times[anchor_idx], pool.times)) >= gamma_s
-    if loop_gate is not None:
-        verified = loop_gate(pool.frame_id[anchor_idx], pool.frame_id) & np.isfinite(d_pos)  # same env, other frame
-        in_c = np.where(revisit, verified, in_c)
+    if loops is not None:
+        in_c = np.where(revisit, loops & np.isfinite(d_pos), in_c)  # finite: same env, other frame
     in_loop = in_c & revisit  # L(i), Eq. 15
 
     has_loop = in_loop.any(axis=1)
@@ -78,7 +78,7 @@ def select_positives(anchor_idx: np.ndarray, pool: Items, tau_pos_m: float, gamm
 
 
 def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, pool: Items, tau_neg_m: float,
-                   k: int, loop_gate: LoopGate | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   k: int, loops: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The k hardest valid negatives per anchor, k distinct frames: returns neg int64 (B, k), valid bool (B, k).
 
     Valid negatives of anchor i: rows of other frames than i and its positive pos_idx[i] (-1: none) that are
@@ -87,7 +87,7 @@ def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, pool: Items, tau
     that copy's row is returned. Rows with fewer than k valid frames are padded with neg = -1,
     valid = False; mask the loss with `valid`.
 
-    loop_gate (see select_positives): a frame that a verified loop joins to the anchor is never its negative,
+    loops (B, n) bool (see select_positives): a frame that a verified loop joins to the anchor is never its negative,
     however far apart odometry puts the two (drift would otherwise teach the network to tell a place from
     itself).
     """
@@ -116,8 +116,8 @@ def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, pool: Items, tau
     excluded[has_pos] |= np.equal.outer(fid[pos_idx[has_pos]], fid)  # copies of the positive
     excluded |= position_sq_dists(pool.positions[anchor_idx], pool.env[anchor_idx], pool.positions,
                                   pool.env) <= tau_neg_m ** 2
-    if loop_gate is not None:
-        excluded |= loop_gate(fid[anchor_idx], fid)
+    if loops is not None:
+        excluded |= loops
     d_feat[excluded] = np.inf
 
     # One column per frame: the distance of its closest copy and that copy's row.

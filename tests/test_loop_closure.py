@@ -11,8 +11,9 @@ import torch
 
 from datasets.synthetic import sensor_scan, session_trajectory
 from loop_closure import LoopDetector
+from memory.batches import mine_triplets
 from memory.items import Items
-from memory.mining import BRANCH_LOOP, BRANCH_NEAREST, mine_negatives, select_positives
+from memory.mining import BRANCH_LOOP, BRANCH_NEAREST, BRANCH_PARTNER, mine_negatives, select_positives
 from metrics import detection_scores
 from slam.icp import downsample, icp, yaw_pose
 from slam.odometry import kiss_icp_available
@@ -143,15 +144,15 @@ def test_a_checkpoint_brings_its_network_and_data_not_the_run_that_wrote_it(scan
 
 
 def test_loop_gate_decides_revisits_whatever_the_positions_say():
-    """memory.mining with a gate: a pair far apart in time is a positive exactly when the gate says so."""
+    """memory.mining with verified loops: a pair far apart in time is a positive exactly when a loop joins it."""
     items = Items.empty(3, (4, 4), 2)
     items.positions[:] = [[0, 0, 0], [1, 0, 0], [30, 0, 0]]  # frame 2: the same place, 30 m of drift
     items.times[:] = [0.0, 1.0, 100.0]
     items.frame_id[:] = [0, 1, 2]
-    pos, branch = select_positives(np.array([0]), items, 5.0, 10.0, loop_gate=lambda a, b: np.isin(b, [2])[None])
+    pos, branch = select_positives(np.array([0]), items, 5.0, 10.0, loops=np.array([[False, False, True]]))
     assert pos[0] == 2 and branch[0] == BRANCH_LOOP
     items.positions[2] = [0.5, 0, 0]  # close in position but never verified: not a loop positive
-    pos, branch = select_positives(np.array([0]), items, 5.0, 10.0, loop_gate=lambda a, b: np.zeros((1, 3), bool))
+    pos, branch = select_positives(np.array([0]), items, 5.0, 10.0, loops=np.zeros((1, 3), bool))
     assert pos[0] == 1 and branch[0] == BRANCH_NEAREST
     assert select_positives(np.array([0]), items, 5.0, 10.0)[1][0] == BRANCH_LOOP  # without a gate: positions
 
@@ -165,8 +166,31 @@ def test_loop_gate_keeps_a_verified_loop_out_of_the_negatives():
     items.desc[:] = [[0, 0], [0.1, 0], [0.2, 0], [1.0, 0]]
     assert mine_negatives(np.array([0]), np.array([1]), items, 10.0, 1)[0][0, 0] == 2  # by odometry alone
     neg, valid = mine_negatives(np.array([0]), np.array([1]), items, 10.0, 2,
-                                loop_gate=lambda a, b: np.isin(b, [2])[None])
+                                loops=np.array([[False, False, True, False]]))
     assert neg[0].tolist() == [3, -1] and valid[0].tolist() == [True, False]
+
+
+def test_the_miner_asks_the_loop_gate_once_per_batch():
+    """mine_triplets hands one answer of the gate to positive selection and negative mining alike."""
+    items = Items.empty(4, (4, 4), 2)
+    items.positions[:] = [[0, 0, 0], [1, 0, 0], [30, 0, 0], [60, 0, 0]]  # frame 2: frame 0's place, drifted
+    items.times[:] = [0.0, 1.0, 100.0, 200.0]
+    items.frame_id[:] = [0, 1, 2, 3]
+    items.partner[:] = [1, 0, 3, 2]
+    items.desc[:] = [[0, 0], [0.1, 0], [0.2, 0], [1.0, 0]]
+    calls = []
+
+    def gate(a, b):  # frames 0 and 2 are joined by a verified loop
+        calls.append((a.tolist(), b.tolist()))
+        a, b = a[:, None], b[None, :]
+        return ((a == 0) & (b == 2)) | ((a == 2) & (b == 0))
+
+    batch = mine_triplets(items, np.array([0, 1]), 5.0, 0.5, 1, 10.0, True, 'stm', gate)
+    assert calls == [([0, 1], [0, 1, 2, 3])]
+    frame = batch.items.frame_id
+    assert frame[batch.anchor].tolist() == [0, 1] and frame[batch.positive].tolist() == [2, 0]  # loop; partner
+    assert frame[batch.negatives[:, 0]].tolist() == [1, 2] and batch.valid.all()
+    assert batch.branch.tolist() == [BRANCH_LOOP, BRANCH_PARTNER]
 
 
 def test_background_learning_reports_its_lag(ckpt, scans):
