@@ -5,7 +5,8 @@ runs never re-parse scans or bags. Optional: the scripts also build missing cach
     python prepare.py configs/cpu.yaml                  # synthetic world, CPU preset
     python prepare.py protocol=real real.data_root=/data
     python prepare.py --stats [CONFIG.yaml] [key=value]  # revisit structure and stream pairs only (no BEVs):
-                                                         # a Markdown table, and JSON with --out FILE
+                                                         # a Markdown table, and a record with --out FILE
+                                                         # (`tables.py FILE --world` prints it for the docs)
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import argparse
 from datasets.protocol import environment_names, load_environments, open_sequences
 from datasets.revisits import environment_stats, format_stats
 from utils.config import load_config, split_args
-from utils.io import atomic_write_json, check_out_file
+from utils.io import atomic_write_json, check_out_file, git_revision
 from utils.runtime import script_main
 
 
@@ -32,7 +33,9 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value')
     p.add_argument('--stats', action='store_true', help='print the revisit structure; build no BEV cache')
-    p.add_argument('--out', default=None, help='with --stats: also write the statistics as JSON here')
+    p.add_argument('--out', default=None, help='with --stats: also write them as a JSON record here (the '
+                                              'statistics per environment under "environments", with the '
+                                              'command line and commit)')
     a = p.parse_intermixed_args(argv)
     files, overrides = split_args(a.args)
     if a.out and not a.stats:
@@ -44,7 +47,8 @@ def main(argv=None) -> None:
         stats = protocol_stats(cfg)
         print(format_stats(stats))
         if a.out:
-            atomic_write_json(a.out, stats)
+            atomic_write_json(a.out, {'args': a.args, 'git': git_revision(), 'protocol': cfg['protocol'],
+                                      'environments': stats})
         return
     for env in load_environments(cfg):
         seqs = [env.train, *env.tests]

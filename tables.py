@@ -14,6 +14,7 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/quick --cost                 # run time per setting and in all
     python tables.py runs/quick --runs --only 'finetune*'   # every run's mF1, F, seed and commit, a row each
     python tables.py results/slam_demo_campus_cpu.json --slam   # the SLAM demo's closure scores and latency
+    python tables.py results/v6_world_cpu.json --world # a world's revisit structure (prepare.py --stats --out)
     python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
 
 A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
@@ -40,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datasets.revisits import format_stats, load_stats
 from utils import slam_report
 from utils.io import atomic_write_text, check_out_file
 from utils.records import (TABLE3_ROWS, RecordError, beyond_paper, f1_ci95, load_records, one_per_seed, only,
@@ -528,6 +530,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--slam', action='store_true',
                    help="the roots are slam_demo.py results.json files: print each one's closure scores, "
                         'latency and learning lag instead of the tables')
+    p.add_argument('--world', action='store_true',
+                   help="the roots are records of prepare.py --stats --out: print each one's revisit structure "
+                        'and stream pairs per environment instead of the tables')
     p.add_argument('--out', type=Path, help='also write the tables to this file (atomically: a failed run '
                                             'leaves an older file as it was)')
     p.add_argument('--docs', nargs='+', type=Path, metavar='FILE',
@@ -549,12 +554,17 @@ def render(args: argparse.Namespace) -> str:
     missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
-    if args.slam:
-        others = given_flags(args, ('table', 'latex', 'paper', 'mechanisms', 'steps', 'only', 'benchmark', 'cost',
-                                    'runs'))
+    modes = {'slam': 'the SLAM demo report', 'world': 'the revisit structure'}  # roots other than run records
+    for mode in (m for m in modes if getattr(args, m)):
+        others = [f for f in given_flags(args, ('table', 'latex', 'paper', 'ablation_memory', 'mechanisms', 'steps',
+                                               'only', 'seeds', 'benchmark', 'cost', 'runs', *modes))
+                  if f != f'--{mode}']
         if others:
-            raise RecordError(f'--slam prints the SLAM demo report only; drop {", ".join(others)}')
+            raise RecordError(f'--{mode} prints {modes[mode]} only; drop {", ".join(others)}')
+    if args.slam:
         return '\n'.join(slam_report.markdown(slam_report.load(path)) for path in args.roots)
+    if args.world:
+        return '\n\n'.join(format_stats(load_stats(path)) for path in args.roots) + '\n'
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')

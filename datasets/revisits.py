@@ -17,14 +17,19 @@ reports what decides the statistical power of its max-F1 score:
     stream pairs      frames of the training stream that get a query-positive partner (PairFormer rule:
                       an earlier frame of the last `window` within [tau_min, tau_pos]): what fills a memory
 
-    python prepare.py --stats                     # the configured protocol, printed and written as JSON
+    python prepare.py --stats --out FILE          # the configured protocol, printed and written as a record
+    python tables.py FILE --world                 # the record's table again, for the docs
 """
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from metrics import marginal_revisits, searchable_count
+from utils.records import RecordError
 
 
 def _heading(poses: np.ndarray) -> np.ndarray:
@@ -125,3 +130,20 @@ def format_stats(stats: dict[str, dict]) -> str:
                      f"{s['revisit_queries']} | {s['segments']} | {s['same_direction']} / "
                      f"{s['opposite_direction']} | {lat} | {s['min_support']} | {s['marginal']} |")
     return '\n'.join(lines)
+
+
+TABLE_KEYS = ('train_frames', 'stream_pairs', 'test_frames', 'revisit_queries', 'segments', 'same_direction',
+              'opposite_direction', 'lateral_offset_m', 'min_support', 'marginal')  # what format_stats reads
+
+
+def load_stats(path: Path) -> dict[str, dict]:
+    """The statistics per environment of a `prepare.py --stats --out` record; a RecordError naming the file
+    (and what it lacks) for any other file."""
+    try:
+        envs = json.loads(Path(path).read_text())['environments']
+        missing = sorted({k for s in envs.values() for k in TABLE_KEYS if k not in s})
+    except (OSError, json.JSONDecodeError, TypeError, KeyError, AttributeError) as e:
+        raise RecordError(f'{path}: not a prepare.py --stats record ({type(e).__name__}: {e})') from None
+    if missing or not envs:
+        raise RecordError(f'{path}: not a prepare.py --stats record (missing {", ".join(missing) or "environments"})')
+    return envs

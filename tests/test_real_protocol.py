@@ -281,8 +281,14 @@ def test_prepare_stats_count_the_revisits_the_evaluation_scores(data_root, cache
     out = tmp_path / 'stats.json'
     res = run('prepare.py', '--stats', '--out', out, f'real.data_root={data_root}', f'cache_dir={tmp_path / "c"}',
               *OVERRIDES)
-    stats = json.loads(out.read_text())
+    record = json.loads(out.read_text())
+    stats = record['environments']
     assert list(stats) == ENVS and not (tmp_path / 'c' / 'bev').exists()
+    assert record['protocol'] == 'real' and f'real.data_root={data_root}' in record['args'] and record['git']
+    world = subprocess.run([sys.executable, 'tables.py', str(out), '--world'], cwd=REPO, capture_output=True,
+                           text=True, check=True).stdout  # the record as the docs show it: the same table
+    assert [line for line in world.splitlines() if line.startswith('| ')] == \
+        [line for line in res.stdout.splitlines() if line.startswith('| ')]
     for env, s in stats.items():
         n_tests = len(SEQUENCES[env]) - 1
         assert s['revisit_queries'] == REVISITS.get(env, SCANS_PER_LAP) * n_tests, env

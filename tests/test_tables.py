@@ -329,6 +329,27 @@ def test_slam_names_a_file_that_is_not_a_slam_demo_record(tmp_path):
         tables.main([str(run), '--slam'])
 
 
+def test_world_prints_a_prepare_stats_record_and_names_any_other_file(tmp_path, capsys):
+    stats = {'train_frames': 1093, 'stream_pairs': 1092, 'test_frames': 1067, 'revisit_queries': 372, 'segments': 4,
+             'same_direction': 240, 'opposite_direction': 132, 'lateral_offset_m': [0.01, 3.46], 'min_support': 3,
+             'marginal': 9}
+    path = tmp_path / 'world.json'
+    path.write_text(json.dumps({'args': ['configs/cpu.yaml'], 'git': 'abc1234', 'environments': {'roads': stats}}))
+    assert tables.main([str(path), '--world']) == 0
+    assert '| roads | 1093 | 1092 | 1067 | 372 | 4 | 240 / 132 | 0.0-3.5 | 3 | 9 |' in capsys.readouterr().out
+    with pytest.raises(tables.RecordError, match=r'--world prints the revisit structure only; drop --seeds'):
+        tables.main([str(path), '--world', '--seeds', '0'])
+    with pytest.raises(tables.RecordError, match=r'--slam prints the SLAM demo report only; drop --world'):
+        tables.main([str(path), '--world', '--slam'])
+    del stats['segments']
+    path.write_text(json.dumps({'environments': {'roads': stats}}))
+    with pytest.raises(tables.RecordError, match=r'world.json: not a prepare.py --stats record \(missing segments\)'):
+        tables.main([str(path), '--world'])
+    path.write_text(json.dumps({'roads': stats}))  # the statistics alone, without the record around them
+    with pytest.raises(tables.RecordError, match=r'world.json: not a prepare.py --stats record \(KeyError'):
+        tables.main([str(path), '--world'])
+
+
 def _write_run(root: Path, setting: str, seed: int, method: str, f1: list, forgetting: float, memory_size: int = 500,
                pairs: int | None = None, protocol: str = 'synthetic') -> None:
     run = root / setting / f's{seed}'
