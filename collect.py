@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from utils.io import atomic_write_json, check_out_file
-from utils.records import RecordError, load_record_file, load_records, only, only_seeds, slim
+from utils.records import LOADER_KEYS, RecordError, load_record_file, load_records, only, only_seeds, slim
 
 
 def main(argv=None) -> None:
@@ -52,8 +52,8 @@ def main(argv=None) -> None:
     if args.add:
         if not args.out.is_file():
             raise RecordError(f'{args.out}: --add adds to an existing record file; there is none')
-        # as tables.py reads it (a bad file is an error here too), less the '_dir' and '_from' that the loader adds
-        kept = [{k: v for k, v in r.items() if k not in ('_dir', '_from')} for r in load_record_file(args.out)]
+        # as tables.py reads it (a bad file is an error here too), less the keys that the loader adds
+        kept = [{k: v for k, v in r.items() if k not in LOADER_KEYS} for r in load_record_file(args.out)]
         clash = sorted({r['run'] for r in kept} & {r['run'] for r in new})
         if clash:
             raise RecordError(f'{args.out} already holds {", ".join(clash)}: leave --add out to replace the file')

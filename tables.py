@@ -14,7 +14,7 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/quick --cost                 # run time per setting and in all
     python tables.py runs/quick --runs --only 'finetune*'   # every run's mF1, F, seed and commit, a row each
     python tables.py results/slam_demo_campus_cpu.json --slam   # the SLAM demo's closure scores and latency
-    python tables.py results/v6_world_cpu.json --world # a world's revisit structure (prepare.py --stats --out)
+    python tables.py results/v6_world_cpu.json --world    # a world's revisits (prepare.py --stats --out)
     python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
 
 A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
@@ -370,11 +370,14 @@ def per_run(records: list[dict]) -> str:
     and seed: the single seeds behind a table's mean ± std. Runs read from several record files or folders get
     a column naming which (the same seed of one setting may stand in two records)."""
     sources = sorted({rec['_from'] for rec in records})
+    names = {src: Path(src).name for src in sources}  # a file or folder name; the path where names are ambiguous
+    if len(set(names.values())) < len(names) or '' in names.values():
+        names = {src: src for src in sources}
     rows = []
     for rec in sorted(records, key=lambda r: (setting(r), r['seed'], sources.index(r['_from']))):
         memory = '–' if rec['method'] in REFERENCES else str(rec['memory_size'])
         time_s = f'{rec["time_s"]:.0f}' if 'time_s' in rec else '–'
-        source = f' {Path(rec["_from"]).name} |' if len(sources) > 1 else ''
+        source = f' {names[rec["_from"]]} |' if len(sources) > 1 else ''
         rows.append(f'| {setting(rec)} | {rec["seed"]} | {rec["method"]} | {memory} | {100 * rec["mf1"]:.2f} | '
                     f'{100 * rec["forgetting"]:.2f} | {time_s} | {rec.get("git", "–")} |{source}')
     head = '| setting | seed | method | M | mF1 (%) | F (%) | time_s | commit |'
@@ -517,7 +520,8 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help='print the run time of each setting (time_s over its seeds) and the total instead of the '
                         'tables')
     p.add_argument('--runs', action='store_true',
-                   help="print every run's mF1, F, run time and commit, a row each, instead of the tables")
+                   help="print every run's mF1, F, run time and commit, a row each (and which record or folder "
+                        'it comes from, where there are several), instead of the tables')
     p.add_argument('--benchmark', action='store_true',
                    help="check the embedded benchmark's design targets (Scan Context's range, the offline and "
                         'joint rows, fine-tuning\'s forgetting, stream length, seed noise) instead of the tables')

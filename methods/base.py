@@ -57,7 +57,7 @@ class Method:
         self.env, self.frames_seen, self.steps = 0, 0, 0  # frames_seen also numbers the frames (frame_id)
         self.counters = dict.fromkeys(self.counter_names, 0)
         # None: loop positives by position (the protocol's ground truth); loop_closure.py sets its verified
-        # loops here, since odometry positions drift (memory.mining.select_positives)
+        # loops here, since odometry positions drift (memory.mining.LoopGate)
         self.loop_gate = None
         # wall seconds per phase of observe(), for logs and bench.py (not part of the state)
         self.timers = dict.fromkeys(('embed', 'refresh', 'memory', 'mining', 'train'), 0.0)

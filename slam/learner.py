@@ -11,8 +11,9 @@ scan count as frame id (`Method.frames_seen` numbers the frames).
 No ground truth: frames carry odometry positions, so pair formation and mining see only odometry. A verified
 closure (slam/icp.py) becomes a loop pair: the query and the matched database frame, placed where the
 registration puts it relative to the query, enter the STM as a pair, and `VerifiedLoops` is the method's
-loop gate (memory.mining.select_positives): frames far apart in time are positives of each other only when
-a verified closure joined them, so odometry drift cannot teach a wrong loop positive.
+loop gate (memory.mining.LoopGate, asked by memory.batches.mine_triplets): frames far apart in time are
+positives of each other only when a verified closure joined them, so odometry drift cannot teach a wrong loop
+positive.
 """
 from __future__ import annotations
 

@@ -5,7 +5,8 @@ import pytest
 import yaml
 
 from methods import REFERENCE_ROWS, get_method
-from utils.config import DEFAULT_PATH, RANGES, ConfigError, _find, _in_range, load_config, save_config, split_args
+from utils.config import (DEFAULT_PATH, RANGES, ConfigError, _find, _in_range, checkpoint_config, load_config,
+                          save_config, split_args)
 
 
 def test_defaults_load_and_are_typed():
@@ -65,7 +66,7 @@ def test_a_bad_value_names_the_file_or_override_that_set_it(tmp_path):
     with pytest.raises(ConfigError) as e:
         load_config([tmp_path / 'exp.yaml'], ['synthetic.order=[roads]'])
     assert str(e.value).startswith(f"{preset}: key 'memory.size' must be >= 2 and even"), e.value
-    with pytest.raises(ConfigError) as e:  # a later file mends the size; the order is still the preset's
+    with pytest.raises(ConfigError) as e:  # an override mends the size; the order is still the preset's
         load_config([tmp_path / 'exp.yaml'], ['memory.size=8', 'memory.tau_min_m=1'])
     assert str(e.value).startswith(f"{preset}: key synthetic.order names 'moon'"), e.value
     with pytest.raises(ConfigError) as e:  # a cross-key rule names every source of its keys
@@ -115,6 +116,17 @@ def test_bad_files_name_the_file_and_line(tmp_path):
     binary.write_bytes(b'\xff\xfe\x00')
     with pytest.raises(ConfigError, match=r'binary\.yaml: not a text file'):
         load_config([binary])
+
+
+def test_a_bad_value_of_a_checkpoint_names_the_checkpoint_only_for_the_keys_it_gives():
+    stored = load_config()
+    stored['synthetic']['environments']['roads']['eval']['revisit_radius_m'] = -1.0  # an old, looser rule
+    with pytest.raises(ConfigError) as e:
+        checkpoint_config('x.pth', stored, [], [])
+    assert str(e.value).startswith("the config stored in x.pth: key 'synthetic.environments.roads.eval."), e.value
+    with pytest.raises(ConfigError) as e:  # memory is not taken from a checkpoint: tau_pos_m is default.yaml's
+        checkpoint_config('x.pth', load_config(), [], ['memory.tau_min_m=100'])
+    assert str(e.value).startswith(f'command line and {DEFAULT_PATH}: keys memory.tau_min_m'), e.value
 
 
 NOT_A_NAME = 'must be a file name or a list of them, got '

@@ -171,26 +171,30 @@ def test_loop_gate_keeps_a_verified_loop_out_of_the_negatives():
 
 
 def test_the_miner_asks_the_loop_gate_once_per_batch():
-    """mine_triplets hands one answer of the gate to positive selection and negative mining alike."""
-    items = Items.empty(4, (4, 4), 2)
-    items.positions[:] = [[0, 0, 0], [1, 0, 0], [30, 0, 0], [60, 0, 0]]  # frame 2: frame 0's place, drifted
-    items.times[:] = [0.0, 1.0, 100.0, 200.0]
-    items.frame_id[:] = [0, 1, 2, 3]
-    items.partner[:] = [1, 0, 3, 2]
-    items.desc[:] = [[0, 0], [0.1, 0], [0.2, 0], [1.0, 0]]
+    """mine_triplets hands one answer of the gate to positive selection and negative mining alike, its rows
+    following the anchors that keep a positive."""
+    items = Items.empty(5, (4, 4), 2)
+    items.positions[:] = [[0, 0, 0], [1, 0, 0], [30, 0, 0], [60, 0, 0], [90, 0, 0]]  # 2 and 4: frame 0's place
+    items.times[:] = [0.0, 1.0, 100.0, 200.0, 300.0]                               # again, drifted
+    items.frame_id[:] = [0, 1, 2, 3, 4]
+    items.partner[:] = [1, 0, 3, 2, -1]
+    items.desc[:] = [[0, 0], [0.1, 0], [0.2, 0], [1.0, 0], [0.05, 0]]
     calls = []
 
-    def gate(a, b):  # frames 0 and 2 are joined by a verified loop
+    def gate(a, b):  # frame 0 and frames 2 and 4 are joined by verified loops
         calls.append((a.tolist(), b.tolist()))
         a, b = a[:, None], b[None, :]
-        return ((a == 0) & (b == 2)) | ((a == 2) & (b == 0))
+        return ((a == 0) & np.isin(b, [2, 4])) | (np.isin(a, [2, 4]) & (b == 0))
 
-    batch = mine_triplets(items, np.array([0, 1]), 5.0, 0.5, 1, 10.0, True, 'stm', gate)
-    assert calls == [([0, 1], [0, 1, 2, 3])]
+    batch = mine_triplets(items, np.array([3, 0, 1]), 5.0, 0.5, 1, 10.0, True, 'stm', gate)
+    assert calls == [([3, 0, 1], [0, 1, 2, 3, 4])]  # once, for every anchor
     frame = batch.items.frame_id
-    assert frame[batch.anchor].tolist() == [0, 1] and frame[batch.positive].tolist() == [2, 0]  # loop; partner
-    assert frame[batch.negatives[:, 0]].tolist() == [1, 2] and batch.valid.all()
+    # 3 has no positive (its partner lies 30 m away, and no loop joins it) and is dropped; 0's positive is its
+    # nearest loop, 1's its partner
+    assert frame[batch.anchor].tolist() == [0, 1] and frame[batch.positive].tolist() == [2, 0]
     assert batch.branch.tolist() == [BRANCH_LOOP, BRANCH_PARTNER]
+    # frame 4 is the hardest candidate of both, but a loop of 0: never 0's negative (the gate's row of 0, not 3's)
+    assert frame[batch.negatives[:, 0]].tolist() == [1, 4] and batch.valid.all()
 
 
 def test_background_learning_reports_its_lag(ckpt, scans):

@@ -514,6 +514,11 @@ def test_runs_names_the_record_of_each_row_when_there_are_several(tmp_path, caps
     assert lines[0].endswith('| commit | from |')
     assert lines[1:] == ['| er_m500 | 0 | er | 500 | 43.33 | 0.00 | – | abc1 | first |',
                          '| er_m500 | 0 | er | 500 | 43.33 | 0.00 | – | def2 | rerun.json |']
+    (tmp_path / 'b').mkdir()
+    shutil.move(tmp_path / 'rerun', tmp_path / 'b' / 'first')  # two roots of one name: their paths tell them apart
+    assert tables.main([str(tmp_path / 'first'), str(tmp_path / 'b' / 'first'), '--runs']) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith('| er')]
+    assert [r.split(' | ')[-1] for r in rows] == [f'{tmp_path / "b" / "first"} |', f'{tmp_path / "first"} |']
 
 
 def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp_path, capsys):

@@ -292,11 +292,12 @@ def split_args(items: list[str]) -> tuple[list[str], list[str]]:
 
 
 def load_config(paths: str | Path | list | None = None, overrides: list[str] = (), base: dict | None = None,
-                base_source: str = 'the stored config') -> dict:
-    """default.yaml (or `base`, a config that load_config made, named base_source in errors), then each delta
-    file (with its _base_ chain) in order, then dotted overrides."""
+                base_origins: dict | None = None) -> dict:
+    """default.yaml (or `base`, a config that load_config made, whose keys' origins errors name from
+    base_origins: dotted key -> source, '' for the rest), then each delta file (with its _base_ chain) in order,
+    then dotted overrides."""
     cfg = copy.deepcopy(base) if base is not None else _read_yaml(DEFAULT_PATH)
-    origins = {'': base_source if base is not None else str(DEFAULT_PATH)}  # dotted key -> where it was set
+    origins = dict(base_origins or {'': str(DEFAULT_PATH)})  # dotted key -> where it was set
     for path in [paths] if isinstance(paths, (str, Path)) else (paths or []):
         cfg = _apply_file(cfg, Path(path), origins)
     for item in overrides:
@@ -329,7 +330,8 @@ def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrid
     except ConfigError as e:
         raise CheckpointError(f'{ckpt}: its config is not a config of this repository ({e})') from None
     base = {k: base[k] if k in CHECKPOINT_DATA_KEYS + ('model', 'bev') else defaults[k] for k in defaults}
-    cfg = load_config(files, overrides, base=base, base_source=f'the config stored in {ckpt}')
+    stored = {k: f'the config stored in {ckpt}' for k in CHECKPOINT_DATA_KEYS + ('model', 'bev')}
+    cfg = load_config(files, overrides, base=base, base_origins={'': str(DEFAULT_PATH), **stored})
     cfg['model'], cfg['bev'] = base['model'], base['bev']
     for name, env in cfg[cfg['protocol']]['environments'].items():
         old = base[cfg['protocol']]['environments'].get(name)

@@ -1,7 +1,8 @@
 """Finished runs as records: every reporting script (tables.py, plots.py) reads runs only through here.
 
-A record is a finished run's results.json (written by run_ocl.py; `done` marks it finished) plus '_dir', its
-folder. Nothing here reloads a model.
+A record is a finished run's results.json (written by run_ocl.py; `done` marks it finished) plus the
+LOADER_KEYS: '_dir', its folder, and '_from', the root (folder or collect.py record file) it was found in.
+Nothing here reloads a model.
 """
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ TABLE3_ROWS = {'[a]': (False, False, False), '[b]': (True, False, False), '[c]':
 class RecordError(ValueError):
     """The runs cannot make a table: a malformed results.json (the message names it), or no run at all."""
 
+
+LOADER_KEYS = ('_dir', '_from')  # what load_records adds to a results.json; never written back
 
 # Keys a committed record keeps of results.json: what tables and figures read (the per-sequence
 # 'evaluations' are left out: they are most of the bytes).
