@@ -15,6 +15,7 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py runs/quick --runs --only 'finetune*'   # every run's mF1, F, seed and commit, a row each
     python tables.py results/slam_demo_campus_cpu.json --slam   # the SLAM demo's closure scores and latency
     python tables.py results/v6_world_cpu.json --world    # a world's revisits (prepare.py --stats --out)
+    python tables.py results/bench_cpu.json --bench       # the performance targets of a bench.py report
     python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
 
 A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
@@ -41,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import report as bench_report
 from datasets.revisits import format_stats, load_stats
 from utils import slam_report
 from utils.io import atomic_write_text, check_out_file
@@ -537,6 +539,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument('--world', action='store_true',
                    help="the roots are records of prepare.py --stats --out: print each one's revisit structure "
                         'and stream pairs per environment instead of the tables')
+    p.add_argument('--bench', action='store_true',
+                   help="the roots are bench.py reports (bench.json): print each one's performance targets, "
+                        'measured, instead of the tables')
     p.add_argument('--out', type=Path, help='also write the tables to this file (atomically: a failed run '
                                             'leaves an older file as it was)')
     p.add_argument('--docs', nargs='+', type=Path, metavar='FILE',
@@ -558,7 +563,8 @@ def render(args: argparse.Namespace) -> str:
     missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
         raise RecordError(f'run folder not found: {", ".join(missing)}')
-    modes = {'slam': 'the SLAM demo report', 'world': 'the revisit structure'}  # roots other than run records
+    # roots other than run records
+    modes = {'slam': 'the SLAM demo report', 'world': 'the revisit structure', 'bench': 'the performance summary'}
     for mode in (m for m in modes if getattr(args, m)):
         others = [f for f in given_flags(args, ('table', 'latex', 'paper', 'ablation_memory', 'mechanisms', 'steps',
                                                'only', 'seeds', 'benchmark', 'cost', 'runs', *modes))
@@ -569,6 +575,8 @@ def render(args: argparse.Namespace) -> str:
         return '\n'.join(slam_report.markdown(slam_report.load(path)) for path in args.roots)
     if args.world:
         return '\n\n'.join(format_stats(load_stats(path)) for path in args.roots) + '\n'
+    if args.bench:
+        return '\n'.join(bench_report.summary(bench_report.load(path), str(path)) for path in args.roots)
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
@@ -654,9 +662,9 @@ def refresh_docs(paths: list[Path], check: bool) -> list[str]:
 # where one follows (so a stale std fails too), unless a unit ends it or the list it heads (a time, size or
 # angle measured outside the records: '5.3 / 8.6 ms', '15.0 → 5.8 ms', '0-4.9 m'). A setting's value or a
 # version goes in inline code (`tau_hard = 0.15`, `numpy < 2.3`), which is skipped.
-UNIT = r'(?:(?:s|ms|min|h|m|mm|kB|KiB|MB|MiB|GB|GiB|GFLOPs?|GMAC)\b|[%×°])'
+UNIT = r'(?:(?:s|ms|min|h|m|mm|km|kB|KiB|MB|MiB|GB|GiB|GFLOPs?|GMAC)\b|[%×°])'
 QUOTE = re.compile(r'(?<![\w.,])(-?\d+\.\d+(?: ± \d+\.\d+)?)(?!\w)(?!\.\d)'
-                   rf'(?!(?:\s?(?:/|→|-)\s?-?\d+(?:\.\d+)?)*\s?{UNIT})')
+                   rf'(?!(?:\s?(?:/|→|-|–)\s?-?\d+(?:\.\d+)?)*\s?{UNIT})')
 PRINTED = re.compile(r'(?<![\w.])-?\d+\.\d+(?: ± \d+\.\d+)?')  # a block's numbers, alone and with their std
 FENCE = re.compile(r'^[ \t]*(`{3,}|~{3,})[^\n]*\n.*?^[ \t]*\1[ \t]*$', re.S | re.M)  # fenced code, indented too
 INLINE_CODE = re.compile(r'`(?:[^`\n]|\n(?![ \t]*\n))*`')  # may wrap onto the next line, not across a paragraph

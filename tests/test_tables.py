@@ -350,6 +350,41 @@ def test_world_prints_a_prepare_stats_record_and_names_any_other_file(tmp_path, 
         tables.main([str(path), '--world'])
 
 
+def test_bench_prints_each_target_of_a_bench_report_and_names_any_other_file(tmp_path, capsys):
+    # tests/fixtures/bench_quick.json: a real `bench.py --quick` report (2-core CPU, 1 torch thread)
+    report = json.loads((FIXTURES / 'bench_quick.json').read_text())
+    assert tables.main([str(FIXTURES / 'bench_quick.json'), '--bench']) == 0
+    out = capsys.readouterr().out
+    assert out.startswith('`bench.py --quick` on AMD EPYC (2 cores, 1 torch thread), torch 2.13.0+cpu, commit')
+    rows = {line.split(' | ')[0][2:]: line.split(' | ')[1:] for line in out.splitlines() if line.startswith('| ')}
+    assert rows['density BEV, 120 000-point scan, 1 core'] == [
+        '2.3 ms (reference pipeline: 11.8 ms; height image 2.81 ms)', '≤ 5 ms ✓, identical output ✓ |']
+    cpu = 'OCLPlace step, cpu preset (M = 1000, D = 512, K = 3, batch 8), cpu'
+    assert rows[cpu] == ['163 ms train, 4.65 ms embed, 18.7 ms memory work (10.1 %), 5.37 scans/s at one step '
+                         'per scan', 'memory ≤ 10 % ✗ |']  # 10.05 % of a step: just over
+    assert rows['max-F1 evaluation, N = 4541 × 8192-D'] == ['4.04 s', '≤ 5 s ✓ |']
+    assert rows['M: one forgetting pass'] == ['5.01 / 12.6 / 29.1 / 44.5 ms |']
+    paper = next(v for k, v in rows.items() if k.startswith('descriptor, paper preset'))
+    assert paper[-1] == '≥ 3× ✗ |' and paper[0].startswith('batch 1: 4.7 vs 3.56 img/s (1.32×), channels_last 5.96')
+    assert not any('30000' in k for k in rows)  # --quick runs no N = 30 000: no memory row
+    only = {**report, 'sections': {'eval': report['sections']['eval']}}  # a report of one section
+    path = tmp_path / 'bench.json'
+    path.write_text(json.dumps(only))
+    assert tables.main([str(path), '--bench']) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith('| ')]
+    assert [r.split(' | ')[0] for r in rows if 'what' not in r and 'grows' not in r and '---' not in r] == \
+        ['| max-F1 evaluation, N = 4541 × 8192-D', '| N: max-F1 evaluation at N = 1000 / 4541 (8192-D)']
+    del only['sections']['eval']['time_target']
+    path.write_text(json.dumps(only))
+    with pytest.raises(tables.RecordError, match=r"bench.json: not a bench.py report \(KeyError: 'time_target'\)"):
+        tables.main([str(path), '--bench'])
+    path.write_text('{"machine": ')
+    with pytest.raises(tables.RecordError, match=r'bench.json: not a bench.py report'):
+        tables.main([str(path), '--bench'])
+    with pytest.raises(tables.RecordError, match=r'--bench prints the performance summary only; drop --latex'):
+        tables.main([str(FIXTURES / 'bench_quick.json'), '--bench', '--latex'])
+
+
 def _write_run(root: Path, setting: str, seed: int, method: str, f1: list, forgetting: float, memory_size: int = 500,
                pairs: int | None = None, protocol: str = 'synthetic') -> None:
     run = root / setting / f's{seed}'
@@ -525,11 +560,11 @@ def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp
     shutil.copytree(RUNS / 'table2', tmp_path / 'runs')
     block = tables.render(tables.get_args_parser().parse_args([str(tmp_path / 'runs'), '--table', '2']))
     printed = {n for q in tables.PRINTED.findall(block) for n in (q, *q.split(' ± '))}
-    passing = ['12.25', '1.75', '5.3', '8.6', '15.0', '42.42', '1.25', '30.5', '99.99', '2.5', '7.5']
+    passing = ['12.25', '1.75', '5.3', '8.6', '15.0', '42.42', '1.25', '30.5', '99.99', '2.5', '7.5', '0.25', '1.5']
     assert '81.00' in printed and not printed & {'81.50', '-81.00', '3.5', '81.00 ± 9.99', *passing}
     doc = tmp_path / 'doc.md'
-    prose = ('ER reaches 81.00 here (a quote of the block), in 12.25 s on 1.75 GiB, 5.3 / 8.6 ms, 15.0 → 2.5 ms,\n'
-             'with `--lr 42.42` and `tau = 7.5`, 1.25× faster, 30.5° off; a typo of it, 81.50, is not printed,\n'
+    prose = ('ER reaches 81.00 here (a quote of the block), in 12.25 s on 1.75 GiB, 5.3 / 8.6 ms, 15.0 → 2.5 ms, '
+             '0.25–1.5 km,\nwith `--lr 42.42` and `tau = 7.5`, 1.25× faster, 30.5° off; a typo of it, 81.50, is not printed,\n'
              'nor -81.00, 81.00 ± 9.99 or 3.5.\n'
              '```text\npython run.py  # 99.99 inside code\n```\n'
              '- a list item\n\n  ```\n  99.99 indented code\n  ```\n')
