@@ -336,13 +336,15 @@ def recall_at_1(outcomes: LoopClosureOutcomes) -> float:
 
 
 def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: int = 10,
-                     seed: int = 0) -> np.ndarray:
+                     seed: int = 0, chunk_elements: int = 1 << 22) -> np.ndarray:
     """max F1 of `draws` bootstrap resamples of the queries (draws,), float64.
 
     Neighbouring frames see the same place, so queries are resampled in blocks of `block` consecutive
     queries (a moving-block bootstrap; block = 1 resamples queries one by one). A resample is a vector of
-    multiplicities over the queries, and all draws share one weighted exact sweep (`_weighted_sweep`). Seeded: the
-    same outcomes give the same draws.
+    multiplicities over the queries, and the draws share weighted exact sweeps (`_weighted_sweep`), as many
+    draws at a time as keep a (draws, queries) array within chunk_elements (4M: 32 MB of float64; all
+    1000 draws at once cost 2 GiB at 30 000 queries). Seeded: the same outcomes give the same draws, however
+    they are chunked.
     """
     o = outcomes
     q = o.dist.size
@@ -352,13 +354,17 @@ def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: in
         raise ValueError(f"bootstrap_max_f1: need draws >= 1 and block >= 1, got {draws}, {block}")
     rng = np.random.default_rng(seed)
     block = min(block, q)
-    starts = rng.integers(0, q - block + 1, size=(draws, -(-q // block)))  # block starts of each draw
-    rows = (starts[:, :, None] + np.arange(block)).reshape(draws, -1)[:, :q]  # (draws, q) query indices
-    flat = (rows + q * np.arange(draws)[:, None]).ravel()
-    weight = np.bincount(flat, minlength=draws * q).reshape(draws, q).astype(np.float64)  # multiplicities
-    _, tp, fp, fn = _weighted_sweep(o, weight)
-    f1 = np.where(tp > 0, 2 * tp / np.maximum(2 * tp + fp + fn, 1e-12), 0.0)
-    return f1.max(axis=1)
+    starts = rng.integers(0, q - block + 1, size=(draws, -(-q // block)))  # block starts of every draw
+    best = np.empty(draws)
+    step = max(1, chunk_elements // q)
+    for a in range(0, draws, step):
+        n = len(part := starts[a:a + step])
+        rows = (part[:, :, None] + np.arange(block)).reshape(n, -1)[:, :q]  # (n, q) query indices
+        flat = (rows + q * np.arange(n)[:, None]).ravel()
+        weight = np.bincount(flat, minlength=n * q).reshape(n, q).astype(np.float64)  # multiplicities
+        _, tp, fp, fn = _weighted_sweep(o, weight)
+        best[a:a + n] = np.where(tp > 0, 2 * tp / np.maximum(2 * tp + fp + fn, 1e-12), 0.0).max(axis=1)
+    return best
 
 
 def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray, revisit_radius_m: float,
