@@ -16,7 +16,7 @@ protocol (synthetic, real) found in the runs. A cell of one seed shows its value
     python tables.py results/slam_demo_campus_cpu.json --slam   # the SLAM demo's closure scores and latency
     python tables.py results/v6_world_cpu.json --world    # a world's revisits (prepare.py --stats --out)
     python tables.py results/bench_cpu.json --bench       # the performance targets of a bench.py report
-    python tables.py --docs README.md REPRODUCE.md     # regenerate their marked tables (--check: compare)
+    python tables.py --docs README.md REPRODUCE.md DESIGN.md   # regenerate their marked tables (--check: compare)
 
 A table in the docs stands between `<!-- tables.py ARGS -->` and `<!-- end tables.py -->` lines; `--docs`
 replaces what is between them by the output of `tables.py ARGS` (roots relative to the document's folder), so

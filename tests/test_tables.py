@@ -210,8 +210,9 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def test_docs_tables_are_what_their_committed_records_print():
-    # README's and REPRODUCE's numbers of ours come from results/ through tables.py (--docs), never typed in.
-    docs = [REPO / 'README.md', REPO / 'REPRODUCE.md']
+    # README's, REPRODUCE's and DESIGN's numbers of ours come from results/ through tables.py (--docs), never
+    # typed in.
+    docs = [REPO / 'README.md', REPO / 'REPRODUCE.md', REPO / 'DESIGN.md']
     assert all(tables.DOC_BLOCK.search(d.read_text()) for d in docs)
     assert tables.refresh_docs(docs, check=True) == []
     assert tables.typed_in(docs) == []  # and their prose quotes only what the blocks print
