@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import argparse
 
-from datasets.protocol import environment_names, load_environments, open_sequences
+from datasets.protocol import environment_names, load_environments, open_sequences, synthetic_source
 from datasets.revisits import environment_stats, format_stats
-from utils.config import load_config, split_args
+from utils.config import config_hash, load_config, split_args
 from utils.io import atomic_write_json, check_out_file, git_revision
 from utils.runtime import script_main
 
@@ -29,13 +29,24 @@ def protocol_stats(cfg: dict) -> dict[str, dict]:
     return out
 
 
+def stats_key(cfg: dict) -> str:
+    """Hash of what protocol_stats depends on: the environments and their evaluation rules, the pair radii and
+    the raw data (the synthetic world's settings and generator version; a real protocol's folders, not their
+    contents). A committed record whose key differs from its config's is stale."""
+    block, names = cfg[cfg['protocol']], environment_names(cfg)
+    data = synthetic_source(cfg) if cfg['protocol'] == 'synthetic' else \
+        {'data_root': block['data_root'], 'paths': {n: block['environments'][n]['path'] for n in names}}
+    return config_hash({'data': data, 'eval': {n: block['environments'][n]['eval'] for n in names},
+                        'pairs': [cfg['memory']['tau_min_m'], cfg['memory']['tau_pos_m']]})
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value')
     p.add_argument('--stats', action='store_true', help='print the revisit structure; build no BEV cache')
     p.add_argument('--out', default=None, help='with --stats: also write them as a JSON record here (the '
                                               'statistics per environment under "environments", with the '
-                                              'command line and commit)')
+                                              'command line, commit and stats_key)')
     a = p.parse_intermixed_args(argv)
     files, overrides = split_args(a.args)
     if a.out and not a.stats:
@@ -48,7 +59,7 @@ def main(argv=None) -> None:
         print(format_stats(stats))
         if a.out:
             atomic_write_json(a.out, {'args': a.args, 'git': git_revision(), 'protocol': cfg['protocol'],
-                                      'environments': stats})
+                                      'key': stats_key(cfg), 'environments': stats})
         return
     for env in load_environments(cfg):
         seqs = [env.train, *env.tests]

@@ -285,6 +285,7 @@ def test_prepare_stats_count_the_revisits_the_evaluation_scores(data_root, cache
     stats = record['environments']
     assert list(stats) == ENVS and not (tmp_path / 'c' / 'bev').exists()
     assert record['protocol'] == 'real' and f'real.data_root={data_root}' in record['args'] and record['git']
+    assert len(record['key']) == 8  # prepare.stats_key: what the statistics depend on
     world = subprocess.run([sys.executable, 'tables.py', str(out), '--world'], cwd=REPO, capture_output=True,
                            text=True, check=True).stdout  # the record as the docs show it: the same table
     assert [line for line in world.splitlines() if line.startswith('| ')] == \
