@@ -218,6 +218,21 @@ def test_docs_tables_are_what_their_committed_records_print():
     assert tables.typed_in(docs) == []  # and their prose quotes only what the blocks print
 
 
+def test_the_committed_world_records_match_their_configs():
+    # A world record (prepare.py --stats --out) goes stale when the world, its evaluation rules or the pair
+    # radii change; its stats_key says so without generating the world.
+    import prepare
+    from utils.config import load_config, split_args
+    records = sorted((REPO / 'results').glob('*_world_*.json'))
+    assert records
+    for path in records:
+        rec = json.loads(path.read_text())
+        files, overrides = split_args(rec['args'])
+        cfg = load_config([REPO / f for f in files], overrides)
+        rerun = f'python prepare.py --stats {" ".join(rec["args"])} --out results/{path.name}'
+        assert prepare.stats_key(cfg) == rec['key'], f'{path.name} is stale: rerun {rerun}'
+
+
 def test_docs_block_out_of_date_is_named_then_regenerated(tmp_path, capsys):
     shutil.copytree(RUNS / 'table2', tmp_path / 'runs')
     good = tables.render(tables.get_args_parser().parse_args([str(tmp_path / 'runs'), '--table', '2']))
