@@ -342,16 +342,17 @@ def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: in
     Neighbouring frames see the same place, so queries are resampled in blocks of `block` consecutive
     queries (a moving-block bootstrap; block = 1 resamples queries one by one). A resample is a vector of
     multiplicities over the queries, and the draws share weighted exact sweeps (`_weighted_sweep`), as many
-    draws at a time as keep a (draws, queries) array within chunk_elements (4M: 32 MB of float64; all
-    1000 draws at once cost 2 GiB at 30 000 queries). Seeded: the same outcomes give the same draws, however
-    they are chunked.
+    draws at a time as keep each (draws, queries) array of a sweep within chunk_elements (4M: 32 MB of float64;
+    a sweep holds several, and one draw at a time when queries > chunk_elements); all 1000 draws at once took
+    2 GiB at 30 000 queries. Seeded: the same outcomes give the same draws, however they are chunked.
     """
     o = outcomes
     q = o.dist.size
     if q == 0:
         return np.zeros(draws)
-    if draws < 1 or block < 1:
-        raise ValueError(f"bootstrap_max_f1: need draws >= 1 and block >= 1, got {draws}, {block}")
+    if draws < 1 or block < 1 or chunk_elements < 1:
+        raise ValueError(f"bootstrap_max_f1: need draws, block and chunk_elements >= 1, got {draws}, {block}, "
+                         f"{chunk_elements}")
     rng = np.random.default_rng(seed)
     block = min(block, q)
     starts = rng.integers(0, q - block + 1, size=(draws, -(-q // block)))  # block starts of every draw

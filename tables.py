@@ -42,9 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks import report as bench_report
 from datasets.revisits import format_stats, load_stats
-from utils import slam_report
+from utils import bench_report, slam_report
 from utils.io import atomic_write_text, check_out_file
 from utils.records import (TABLE3_ROWS, RecordError, beyond_paper, f1_ci95, load_records, one_per_seed, only,
                            only_seeds, setting, switches)

@@ -8,7 +8,7 @@ cache_dir: .cache            # str; synthetic world, BEV caches and shared pre-t
 num_threads: 0               # int >= 0; torch CPU threads, 0 = torch's default
 progress: true               # bool; tqdm progress bars
 precision: fp32              # fp32 | tf32 | bf16: CUDA TF32 products, or bf16 autocast of every forward (GPU;
-                             # CPUs with AVX512_BF16/AMX: 1.4x faster training, DESIGN.md Performance)
+                             # CPUs with AVX512_BF16/AMX: faster training steps, DESIGN.md Performance)
 channels_last: false         # bool; NHWC network inputs and weights (faster convolutions on GPUs and oneDNN)
 
 protocol: synthetic          # synthetic | real: which environment block below the run uses

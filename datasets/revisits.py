@@ -31,6 +31,10 @@ from scipy.spatial import cKDTree
 from metrics import marginal_revisits, searchable_count
 from utils.records import RecordError
 
+# Bump when a change here changes what environment_stats computes: committed world records
+# (results/*_world_*.json) carry it in their prepare.stats_key, so the tests then ask for a rerun.
+STATS_VERSION = 1
+
 
 def _heading(poses: np.ndarray) -> np.ndarray:
     return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])

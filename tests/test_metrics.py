@@ -364,6 +364,8 @@ def test_bootstrap_draws_are_the_max_f1_of_the_resampled_queries():
     for per_chunk in (1, 3):  # draws swept a few at a time (as at 30 000 queries) are the same draws
         assert np.array_equal(draws, metrics.bootstrap_max_f1(o, draws=20, block=7, seed=3,
                                                               chunk_elements=per_chunk * q))
+    with pytest.raises(ValueError, match='chunk_elements >= 1'):
+        metrics.bootstrap_max_f1(o, chunk_elements=0)
     wide = metrics.bootstrap_max_f1(o, draws=400)
     best = metrics.max_f1(o).f1
     assert np.percentile(wide, 2.5) < best < np.percentile(wide, 97.5) and wide.std() > 0

@@ -380,8 +380,10 @@ def test_bench_prints_each_target_of_a_bench_report_and_names_any_other_file(tmp
                          'per scan', 'memory ≤ 10 % ✗ |']  # 10.05 % of a step: just over
     assert rows['max-F1 evaluation, N = 4541 × 8192-D'] == ['4.04 s', '≤ 5 s ✓ |']
     assert rows['M: one forgetting pass'] == ['5.01 / 12.6 / 29.1 / 44.5 ms |']
-    paper = next(v for k, v in rows.items() if k.startswith('descriptor, paper preset'))
-    assert paper[-1] == '≥ 3× ✗ |' and paper[0].startswith('batch 1: 4.7 vs 3.56 img/s (1.32×), channels_last 5.96')
+    paper = rows['descriptor, paper preset (201², 8 rot., D = 8192), cpu, fast vs official forward, median of 3']
+    assert paper[-1] == '≥ 3× in fp32 ✗ |'
+    assert paper[0].startswith('batch 1: 4.7 vs 3.56 img/s (1.32×), channels_last')
+    assert rows['descriptor, bf16 + channels_last against fp32, smallest cosine'][1] == '≥ 0.999 ✓ |'
     assert not any('30000' in k for k in rows)  # --quick runs no N = 30 000: no memory row
     only = {**report, 'sections': {'eval': report['sections']['eval']}}  # a report of one section
     path = tmp_path / 'bench.json'
@@ -397,8 +399,46 @@ def test_bench_prints_each_target_of_a_bench_report_and_names_any_other_file(tmp
     path.write_text('{"machine": ')
     with pytest.raises(tables.RecordError, match=r'bench.json: not a bench.py report'):
         tables.main([str(path), '--bench'])
+    path.write_text(json.dumps({**report, 'machine': None}))
+    with pytest.raises(tables.RecordError, match=r'bench.json: not a bench.py report \(TypeError'):
+        tables.main([str(path), '--bench'])
     with pytest.raises(tables.RecordError, match=r'--bench prints the performance summary only; drop --latex'):
         tables.main([str(FIXTURES / 'bench_quick.json'), '--bench', '--latex'])
+
+
+def test_bench_adds_the_gpu_rows_and_targets_of_a_gpu_report(tmp_path, capsys):
+    # The quick CPU report with the keys a CUDA run adds (benchmarks/descriptor.py, online.py, loop_closure.py).
+    report = json.loads((FIXTURES / 'bench_quick.json').read_text())
+    report['machine']['gpu'] = 'NVIDIA H100'
+    desc = report['sections']['descriptor']
+    desc['device'] = 'NVIDIA H100'
+    for preset in desc['presets'].values():
+        for key in [k for k in preset if k.startswith('batch_')]:
+            preset[key].update(fast_tf32_img_s_median=3000.0, fast_bf16_img_s_median=2500.0)
+    desc['presets']['paper']['batch_32'] = desc['presets']['paper'].pop('batch_4')
+    desc['paper_bf16_batch32_ge_2000_img_s'] = True
+    online = report['sections']['online']
+    online['rows'] = [dict(r, device='cuda') for r in online['rows'] if r['precision'] == 'fp32']
+    online['rows'][0]['scans_per_s'] = 12.5  # the paper preset
+    lc = report['sections']['loop_closure']
+    lc['lag_cuda'], lc['targets'] = dict(lc['lag_cpu'], skipped=3), {'cuda_keeps_up_10hz': False}
+    path = tmp_path / 'bench_gpu.json'
+    path.write_text(json.dumps(report))
+    assert tables.main([str(path), '--bench']) == 0
+    out = capsys.readouterr().out
+    rows = {line.split(' | ')[0][2:]: line.split(' | ')[1:] for line in out.splitlines() if line.startswith('| ')}
+    assert '(2 cores, 1 torch thread, NVIDIA H100)' in out.splitlines()[0]
+    paper = rows['descriptor, paper preset (201², 8 rot., D = 8192), NVIDIA H100, fast vs official forward, '
+                 'median of 3']
+    assert ', tf32 3000, bf16 2500, bf16 + channels_last' in paper[0]
+    assert paper[1] == '≥ 3× in fp32 ✗ |'  # TF32 and bf16 do not count: other numbers than the official forward
+    assert rows['descriptor, paper preset, bf16, batch 32, GPU'] == ['2500 img/s', '≥ 2000 img/s ✓ |']
+    gpu = rows['OCLPlace step, paper preset (M = 1000, D = 8192, K = 3, batch 8), cuda']
+    assert gpu[0].endswith('12.5 scans/s at one step per scan')
+    assert gpu[1] == 'memory ≤ 10 % ✓; ≥ 10 scans/s ✓ |'
+    assert rows['OCLPlace step, cpu preset (M = 1000, D = 512, K = 3, batch 8), cuda'][1] == 'memory ≤ 10 % ✗ |'
+    assert rows['background learning against a 10 Hz stream, GPU'] == [
+        '50 scans learned, 3 skipped, at most 1 frame behind', 'none skipped ✗ |']
 
 
 def _write_run(root: Path, setting: str, seed: int, method: str, f1: list, forgetting: float, memory_size: int = 500,
@@ -579,9 +619,9 @@ def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp
     passing = ['12.25', '1.75', '5.3', '8.6', '15.0', '42.42', '1.25', '30.5', '99.99', '2.5', '7.5', '0.25', '1.5']
     assert '81.00' in printed and not printed & {'81.50', '-81.00', '3.5', '81.00 ± 9.99', *passing}
     doc = tmp_path / 'doc.md'
-    prose = ('ER reaches 81.00 here (a quote of the block), in 12.25 s on 1.75 GiB, 5.3 / 8.6 ms, 15.0 → 2.5 ms, '
-             '0.25–1.5 km,\nwith `--lr 42.42` and `tau = 7.5`, 1.25× faster, 30.5° off; a typo of it, 81.50, is not printed,\n'
-             'nor -81.00, 81.00 ± 9.99 or 3.5.\n'
+    prose = ('ER reaches 81.00 here (a quote of the block), in 12.25 s on 1.75 GiB, 5.3 / 8.6 ms, 15.0 → 2.5 ms,\n'
+             'with `--lr 42.42` and `tau = 7.5`, 1.25× faster, 30.5° off, 0.25–1.5 km; a typo of it, 81.50, is\n'
+             'not printed, nor -81.00, 81.00 ± 9.99 or 3.5.\n'
              '```text\npython run.py  # 99.99 inside code\n```\n'
              '- a list item\n\n  ```\n  99.99 indented code\n  ```\n')
     doc.write_text(f'{prose}\n<!-- tables.py runs --table 2 -->\n{block}\n<!-- end tables.py -->\n')
@@ -589,7 +629,7 @@ def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp
                                       f'{doc}:3: 3.5']  # units, code and sentence ends as meant
     assert tables.main(['--docs', str(doc), '--check']) == 1
     assert f'{doc}:2: 81.50 is quoted in the prose but printed by no tables.py block' in capsys.readouterr().out
-    doc.write_text(doc.read_text().replace('; a typo of it, 81.50, is not printed,\nnor -81.00, 81.00 ± 9.99 or 3.5.',
+    doc.write_text(doc.read_text().replace('; a typo of it, 81.50, is\nnot printed, nor -81.00, 81.00 ± 9.99 or 3.5.',
                                            '.\n'))
     assert tables.main(['--docs', str(doc), '--check']) == 0
     # A new record moves the block: regenerating it leaves the old quote stale, and --docs says so.

@@ -1,7 +1,8 @@
 """The performance summary of a bench.py report (bench.json): one row per target, with what was measured.
 
 `tables.py BENCH.json --bench` prints it, so DESIGN.md's Performance table comes from a committed report
-(`results/bench_*.json`), never typed in. Only the sections the report holds give rows.
+(`results/bench_*.json`), never typed in. Only the sections the report holds give rows; a GPU report
+(`make bench-gpu`) adds its CUDA rows and targets.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 from utils.records import RecordError
 
 MARK = {True: '✓', False: '✗', None: '–'}
+GPU_SCANS_PER_S = 10.0  # the paper-settings OCLPlace step on a GPU (benchmarks/online.py's docstring)
 
 
 def _met(ok) -> str:
@@ -18,7 +20,7 @@ def _met(ok) -> str:
 
 
 def _num(v: float) -> str:
-    """3 significant digits, without an exponent: 0.015, 4.65, 163, 1090."""
+    """About 3 significant digits, whole numbers from 100 on: 0.015, 4.65, 163, 1090."""
     return f'{v:.0f}' if abs(v) >= 100 else f'{v:.3g}'
 
 
@@ -39,31 +41,39 @@ def _bev(s: dict) -> list[tuple[str, str, str]]:
              f'{_met(s["identical_to_reference"])}')]
 
 
+def _batches(preset: dict) -> list[tuple[str, dict]]:
+    keys = sorted((k for k in preset if k.startswith('batch_')), key=lambda k: int(k.split('_')[1]))
+    return [(k.replace('_', ' '), preset[k]) for k in keys]
+
+
 def _descriptor(s: dict) -> list[tuple[str, str, str]]:
+    """images/s of the fast forward (fp32 NCHW, channels_last, and on GPUs or bf16 CPUs the lower-precision
+    forwards) against the official forward. The paper preset's 3× target counts fp32 forwards only: bf16 and
+    TF32 compute other numbers than the official fp32 forward."""
     rows = []
     for name, p in s['presets'].items():
         cells = []
-        for key in sorted((k for k in p if k.startswith('batch_')), key=lambda k: int(k.split('_')[1])):
-            r = p[key]
-            cell = (f'{key.replace("_", " ")}: {_num(r["fast_img_s_median"])} vs {_num(r["official_img_s_median"])} '
-                    f'img/s ({r["fast_speedup_median"]:.2f}×), channels_last '
-                    f'{_num(r["fast_channels_last_img_s_median"])} ({r["fast_channels_last_speedup_median"]:.2f}×)')
+        for batch, r in _batches(p):
+            cell = (f'{batch}: {_num(r["fast_img_s_median"])} vs {_num(r["official_img_s_median"])} img/s '
+                    f'({r["fast_speedup_median"]:.2f}×), channels_last {_num(r["fast_channels_last_img_s_median"])} '
+                    f'({r["fast_channels_last_speedup_median"]:.2f}×)')
             for mode in ('tf32', 'bf16', 'bf16_channels_last'):
                 if f'fast_{mode}_img_s_median' in r:
                     cell += f', {mode.replace("_", " + ", 1)} {_num(r[f"fast_{mode}_img_s_median"])}'
             cells.append(cell)
-        best = max(r[f'{mode}_speedup_median'] for k, r in p.items() if k.startswith('batch_')
-                   for mode in ('fast', 'fast_channels_last'))
+        fp32 = max(r[f'{mode}_speedup_median'] for _, r in _batches(p) for mode in ('fast', 'fast_channels_last'))
         rows.append((f'descriptor, {name} preset ({p["image"]}², {p["rotations"]} rot., D = {p["descriptor_dim"]}), '
-                     f'fast vs official forward, median of {s["repeats"]}', '; '.join(cells),
-                     f'≥ 3× {_met(best >= 3.0)}' if name == 'paper' else '–'))
+                     f'{s["device"]}, fast vs official forward, median of {s["repeats"]}', '; '.join(cells),
+                     f'≥ 3× in fp32 {_met(fp32 >= 3.0)}' if name == 'paper' else '–'))
     rows.append(('descriptor, fast vs official forward, largest absolute difference', f'{s["max_abs_diff"]:.1g}',
                  f'≤ 1e-4 {_met(s["within_1e-4"])}'))
-    if 'bf16_cosine_ge_0.999' in s:
-        rows.append(('descriptor, bf16 + channels_last against fp32, smallest cosine', '–',
+    cosines = [r['bf16_min_cosine'] for p in s['presets'].values() for _, r in _batches(p) if 'bf16_min_cosine' in r]
+    if cosines:
+        rows.append(('descriptor, bf16 + channels_last against fp32, smallest cosine', f'{min(cosines):.6f}',
                      f'≥ 0.999 {_met(s["bf16_cosine_ge_0.999"])}'))
     if 'paper_bf16_batch32_ge_2000_img_s' in s:
-        rows.append(('descriptor, paper preset, bf16, batch 32, GPU', '–',
+        rate = s['presets']['paper'].get('batch_32', {}).get('fast_bf16_img_s_median')
+        rows.append(('descriptor, paper preset, bf16, batch 32, GPU', '–' if rate is None else f'{_num(rate)} img/s',
                      f'≥ 2000 img/s {_met(s["paper_bf16_batch32_ge_2000_img_s"])}'))
     return rows
 
@@ -73,10 +83,12 @@ def _online(s: dict) -> list[tuple[str, str, str]]:
     for r in s['rows']:
         what = (f'OCLPlace step, {r["preset"]} preset (M = {r["M"]}, D = {r["D"]}, K = {r["K"]}, batch '
                 f'{r["batch_size"]}), {r["device"]}' + (f', {r["precision"]}' if r['precision'] != 'fp32' else ''))
+        target = f'memory ≤ 10 % {_met(r["targets"]["memory_share_le_0.10"])}'
+        if r['preset'] == 'paper' and r['device'].startswith('cuda'):
+            target += f'; ≥ {GPU_SCANS_PER_S:g} scans/s {_met(r["scans_per_s"] >= GPU_SCANS_PER_S)}'
         rows.append((what, f'{_ms(r["ms_train"])} train, {_ms(r["ms_embed"])} embed, {_ms(r["ms_memory"])} '
                            f'memory work ({100 * r["memory_share"]:.1f} %), {_num(r["scans_per_s"])} scans/s at '
-                           'one step per scan',
-                     f'memory ≤ 10 % {_met(r["targets"]["memory_share_le_0.10"])}'))
+                           'one step per scan', target))
     return rows
 
 
@@ -112,7 +124,7 @@ def _loop_closure(s: dict) -> list[tuple[str, str, str]]:
             rows.append((f'background learning against a 10 Hz stream, {where}',
                          f'{lag["learned"]} scans learned, {lag["skipped"]} skipped, at most '
                          f'{_plural(lag["frames_behind_max"], "frame")} behind',
-                         f'none skipped {_met(lag["skipped"] == 0)}' if key == 'lag_cuda' else '–'))
+                         f'none skipped {_met(s["targets"]["cuda_keeps_up_10hz"])}' if key == 'lag_cuda' else '–'))
     return rows
 
 
@@ -126,7 +138,8 @@ def _series(rows: list[dict], key: str, fmt=None) -> str:
 
 
 def _scaling(sections: dict) -> list[str]:
-    """| grows with | values | rows: BEV time over scan size, evaluation over N, memory work over M."""
+    """| grows with | values | rows: BEV time over scan size, evaluation over N, memory work over M (all on
+    the CPU, in a GPU report too)."""
     rows = []
     if 'bev' in sections:
         sc = sections['bev']['scaling']
@@ -139,7 +152,7 @@ def _scaling(sections: dict) -> list[str]:
     if 'online' in sections:
         sm = sections['online']['scaling_M']
         share = _series(sm, 'memory_share', lambda v: f'{100 * v:.1f}')
-        rows += [(f'M: OCLPlace memory work per frame, CPU preset, M = {_series(sm, "M", str)}',
+        rows += [(f'M: OCLPlace memory work per frame, CPU preset on the CPU, M = {_series(sm, "M", str)}',
                   f'{_series(sm, "ms_memory")} ms, which is {share} % of a step'),
                  ('M: insertion + mining per step', f'{_series(sm, "ms_insert_and_mining")} ms'),
                  ('M: one forgetting pass', f'{_series(sm, "ms_forgetting_pass")} ms'),
@@ -160,15 +173,14 @@ def summary(report: dict, source: str) -> str:
     costs grow (scan size, N, M) where the report measured it."""
     try:
         m, sections = report['machine'], report['sections']
+        head = (f'`bench.py{" --quick" if report.get("quick") else ""}` on {m["cpu"]} ({m["cores"]} cores, '
+                f'{_plural(m["torch_threads"], "torch thread")}{", " + m["gpu"] if m.get("gpu") else ""}), '
+                f'torch {m["torch"]}, commit {m["git"]}, {m["date"]}:')
         rows = [row for name, fn in SECTIONS.items() if name in sections for row in fn(sections[name])]
         scaling = _scaling(sections)
-    except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, AttributeError) as e:
         raise RecordError(f'{source}: not a bench.py report ({type(e).__name__}: {e})') from None
     if not rows:
         raise RecordError(f'{source}: a bench.py report without any section')
-    head = (f'`bench.py{" --quick" if report.get("quick") else ""}` on {m["cpu"]} ({m["cores"]} cores, '
-            f'{_plural(m["torch_threads"], "torch thread")}{", " + m["gpu"] if m.get("gpu") else ""}), '
-            f'torch {m["torch"]}, '
-            f'commit {m["git"]}, {m["date"]}:')
     lines = [head, '', '| what | measured | target |', '|---|---|---|', *(f'| {w} | {v} | {t} |' for w, v, t in rows)]
     return '\n'.join(lines + (['', 'How the costs grow:', '', *scaling] if scaling else [])) + '\n'
