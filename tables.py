@@ -561,7 +561,8 @@ def render(args: argparse.Namespace) -> str:
         raise RecordError('give run folders or record files (or --docs FILE ...)')
     missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
-        raise RecordError(f'run folder not found: {", ".join(missing)}')
+        what = 'file' if args.slam or args.world or args.bench else 'run folder'  # modes that read one file each
+        raise RecordError(f'{what} not found: {", ".join(missing)}')
     # roots other than run records
     modes = {'slam': 'the SLAM demo report', 'world': 'the revisit structure', 'bench': 'the performance summary'}
     for mode in (m for m in modes if getattr(args, m)):

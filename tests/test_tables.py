@@ -402,6 +402,8 @@ def test_bench_prints_each_target_of_a_bench_report_and_names_any_other_file(tmp
     path.write_text(json.dumps({**report, 'machine': None}))
     with pytest.raises(tables.RecordError, match=r'bench.json: not a bench.py report \(TypeError'):
         tables.main([str(path), '--bench'])
+    with pytest.raises(tables.RecordError, match=f'file not found: {tmp_path / "gone.json"}'):
+        tables.main([str(tmp_path / 'gone.json'), '--bench'])
     with pytest.raises(tables.RecordError, match=r'--bench prints the performance summary only; drop --latex'):
         tables.main([str(FIXTURES / 'bench_quick.json'), '--bench', '--latex'])
 
