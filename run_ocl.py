@@ -39,7 +39,7 @@ from datasets.protocol import environment_names, load_environments, load_scan_co
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, check_initial_weights, load_weights, set_precision
-from utils.config import ConfigError, config_hash, load_config, split_args, stored_config
+from utils.config import ConfigError, config_hash, load_config, origin, split_args, stored_config
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.locks import build_once
 from utils.runtime import machine, resolve_device, script_main, start_run, stream_blas_limits
@@ -166,13 +166,15 @@ def run_reference(cfg: dict) -> None:
 def main(argv=None) -> None:
     args = parse_args(argv)
     files, overrides = split_args(args.args)
-    cfg = load_config(files, overrides)
+    origins: dict = {}  # where each key was set, for the checks below to name
+    cfg = load_config(files, overrides, origins_out=origins)
     if (Path(cfg['run_dir']) / 'done').is_file():  # checked first: a finished run's files stay untouched
         print(f'{cfg["run_dir"]} is finished already (delete its done file to run again)')
         return
     if len(environment_names(cfg)) < 2:  # mF1 and F need two steps: fail now, not after the training
-        raise ConfigError(f'key {cfg["protocol"]}.order: the protocol needs two or more environments (the first '
-                          f'for the offline model, then the streams), got {environment_names(cfg)}')
+        order = f'{cfg["protocol"]}.order'
+        raise ConfigError(f'{origin(origins, order)}: key {order}: the protocol needs two or more environments '
+                          f'(the first for the offline model, then the streams), got {environment_names(cfg)}')
     if cfg['protocol'] == 'real':  # every method's data folders, before any run folder
         real_roots(cfg, environment_names(cfg))
     if cfg['method']['name'] in REFERENCE_ROWS:

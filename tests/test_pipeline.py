@@ -352,6 +352,11 @@ def test_config_errors_come_before_the_run_folder(tmp_path):
         run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', 'method.name=nope'])
     with pytest.raises(ConfigError, match="'memory.size' must be >= 2 and even"):
         run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', 'memory.size=5'])
+    one = tmp_path / 'one.yaml'
+    one.write_text('synthetic: {order: [roads]}\n')
+    with pytest.raises(ConfigError) as e:  # run_ocl's own check names the file that set the key, too
+        run_ocl.main(['configs/debug.yaml', str(one), f'run_dir={tmp_path / "run"}'])
+    assert str(e.value).startswith(f'{one.resolve()}: key synthetic.order: the protocol needs two or more'), e.value
     assert not (tmp_path / 'run').exists()
 
 

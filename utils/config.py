@@ -118,7 +118,7 @@ def merge(base: dict, delta: dict, source: str, prefix: str = '', origins: dict 
     return out
 
 
-def _origin(origins: dict, *keys: str) -> str:
+def origin(origins: dict, *keys: str) -> str:
     """Where the dotted keys got their values (the file or 'command line'), for a value error's prefix; a key
     that no file set has the origin of its nearest set parent, else origins['']."""
     found = []
@@ -247,7 +247,7 @@ def _in_range(value: float, rule: str) -> bool:
 def _check_values(cfg: dict, origins: dict) -> None:
     """Choices, ranges, folders and cross-key rules; each error starts with where the bad value was set."""
     def bad(keys: tuple, text: str) -> ConfigError:
-        return ConfigError(f'{_origin(origins, *keys)}: {text}')
+        return ConfigError(f'{origin(origins, *keys)}: {text}')
 
     for pattern, allowed in CHOICES.items():
         for key, node, leaf in _find(cfg, pattern):
@@ -292,10 +292,11 @@ def split_args(items: list[str]) -> tuple[list[str], list[str]]:
 
 
 def load_config(paths: str | Path | list | None = None, overrides: list[str] = (), base: dict | None = None,
-                base_origins: dict | None = None) -> dict:
+                base_origins: dict | None = None, origins_out: dict | None = None) -> dict:
     """default.yaml (or `base`, a config that load_config made, whose keys' origins errors name from
     base_origins: dotted key -> source, '' for the rest), then each delta file (with its _base_ chain) in order,
-    then dotted overrides."""
+    then dotted overrides. origins_out, if given, receives where each key was set, for a script's own checks
+    of the config to name (`origin`)."""
     cfg = copy.deepcopy(base) if base is not None else _read_yaml(DEFAULT_PATH)
     origins = dict(base_origins or {'': str(DEFAULT_PATH)})  # dotted key -> where it was set
     for path in [paths] if isinstance(paths, (str, Path)) else (paths or []):
@@ -307,6 +308,8 @@ def load_config(paths: str | Path | list | None = None, overrides: list[str] = (
             delta = {k: delta}
         cfg = merge(cfg, delta, 'command line', origins=origins)
     _check_values(cfg, origins)
+    if origins_out is not None:
+        origins_out.update(origins)
     return cfg
 
 
