@@ -497,7 +497,7 @@ def benchmark(records: list[dict]) -> str:
         checks.append((f'{label} std of mF1 ≤ {SEED_STD_MAX:.1f} at M = {BENCHMARK_M}, {SEEDS_NEEDED} seeds',
                        spread(runs, 'mf1') if runs else f'no {label} run',
                        None if std is None else seeded(bool(std <= SEED_STD_MAX), len(runs))))
-    mark = {True: '✓', False: '✗', None: '–'}
+    mark = bench_report.MARK  # met, missed, nothing to tell
     lines += ['', '| target | measured | met |', '|---|---|---|']
     lines += [f'| {t} | {m} | {ok if isinstance(ok, str) else mark[ok]} |' for t, m, ok in checks]
     return '\n'.join(lines) + '\n'
@@ -555,28 +555,30 @@ def given_flags(args: argparse.Namespace, names: tuple[str, ...]) -> list[str]:
     return [f'--{n.replace("_", "-")}' for n in names if getattr(args, n) != defaults.get_default(n)]
 
 
+# Options whose roots are files other than run records: what each prints, and how, one Markdown text per file.
+FILE_REPORTS = {
+    'slam': ('the SLAM demo report', lambda path: slam_report.markdown(slam_report.load(path))),
+    'world': ('the revisit structure', lambda path: format_stats(load_stats(path)) + '\n'),
+    'bench': ('the performance summary', lambda path: bench_report.summary(bench_report.load(path), str(path))),
+}
+
+
 def render(args: argparse.Namespace) -> str:
     """The text that `tables.py` prints for parsed arguments (every mode but --docs)."""
     if not args.roots:
         raise RecordError('give run folders or record files (or --docs FILE ...)')
+    mode = next((m for m in FILE_REPORTS if getattr(args, m)), None)  # roots that are files of another kind
     missing = [str(r) for r in args.roots if not r.exists()]  # run folders or collect.py record files
     if missing:
-        what = 'file' if args.slam or args.world or args.bench else 'run folder'  # modes that read one file each
-        raise RecordError(f'{what} not found: {", ".join(missing)}')
-    # roots other than run records
-    modes = {'slam': 'the SLAM demo report', 'world': 'the revisit structure', 'bench': 'the performance summary'}
-    for mode in (m for m in modes if getattr(args, m)):
+        raise RecordError(f'{"file" if mode else "run folder"} not found: {", ".join(missing)}')
+    if mode:
+        what, report = FILE_REPORTS[mode]
         others = [f for f in given_flags(args, ('table', 'latex', 'paper', 'ablation_memory', 'mechanisms', 'steps',
-                                               'only', 'seeds', 'benchmark', 'cost', 'runs', *modes))
+                                               'only', 'seeds', 'benchmark', 'cost', 'runs', *FILE_REPORTS))
                   if f != f'--{mode}']
         if others:
-            raise RecordError(f'--{mode} prints {modes[mode]} only; drop {", ".join(others)}')
-    if args.slam:
-        return '\n'.join(slam_report.markdown(slam_report.load(path)) for path in args.roots)
-    if args.world:
-        return '\n\n'.join(format_stats(load_stats(path)) for path in args.roots) + '\n'
-    if args.bench:
-        return '\n'.join(bench_report.summary(bench_report.load(path), str(path)) for path in args.roots)
+            raise RecordError(f'--{mode} prints {what} only; drop {", ".join(others)}')
+        return '\n'.join(report(path) for path in args.roots)
     records = load_records(args.roots)
     if not records:
         raise RecordError(f'no finished runs (results.json next to done) under {", ".join(map(str, args.roots))}')
