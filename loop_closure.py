@@ -47,7 +47,7 @@ from slam.icp import downsample, icp, yaw_pose
 from slam.learner import OnlineLearner
 from slam.odometry import KissOdometry, kiss_icp_available
 from slam.yaw import relative_yaw
-from utils.config import ConfigError, checkpoint_config, load_config, split_args, stored_config
+from utils.config import ConfigError, checkpoint_config, load_config, origin, split_args, stored_config
 from utils.io import CheckpointError, atomic_torch_save, torch_load
 from utils.runtime import resolve_device
 
@@ -114,14 +114,18 @@ class Database:
 
 
 class LoopDetector:
-    def __init__(self, cfg: dict, weights: dict):
+    def __init__(self, cfg: dict, weights: dict, origins: dict | None = None):
+        """origins: where each key of cfg was set (load_config's origins_out), for a config error to name."""
         self.cfg, self.lc = cfg, cfg['loop_closure']
         self.device = resolve_device(cfg)
         env = self.lc['environment'] or cfg[cfg['protocol']]['order'][0]
         bev = bev_settings(cfg, cfg[cfg['protocol']]['environments'][env])
         if bev['aggregate'] > 1:
-            raise ConfigError(f'key loop_closure.environment: {env!r} aggregates {bev["aggregate"]} scans per '
-                              'image; the detector takes one scan per add (choose another environment)')
+            keys = ('loop_closure.environment' if self.lc['environment'] else f'{cfg["protocol"]}.order',
+                    f'{cfg["protocol"]}.environments.{env}.aggregate')
+            where = f'{origin(origins, *keys)}: ' if origins else ''
+            raise ConfigError(f'{where}key loop_closure.environment: {env!r} aggregates {bev["aggregate"]} scans '
+                              'per image; the detector takes one scan per add (choose another environment)')
         self.geometry = {'kind': bev['kind'], 'range_m': bev['range_m'], 'z_range_m': bev['z_range_m'],
                          'voxel_m': bev['voxel_m'], 'pixel_m': bev['pixel_m'],
                          **({'cap': bev['density_cap']} if bev['kind'] == 'density'
@@ -160,11 +164,12 @@ class LoopDetector:
         files, overrides = split_args(list(config))
         stored = torch_load(path)
         trained = stored.get('config') if isinstance(stored, dict) else None
-        cfg = checkpoint_config(path, trained, files, overrides) if isinstance(trained, dict) \
-            else load_config(files, overrides)
+        origins: dict = {}
+        cfg = checkpoint_config(path, trained, files, overrides, origins) if isinstance(trained, dict) \
+            else load_config(files, overrides, origins_out=origins)
         model = build_model(cfg['model'])
         load_weights(model, path)
-        return cls(cfg, model.state_dict())
+        return cls(cfg, model.state_dict(), origins)
 
     def _make_odometry(self, origin: np.ndarray) -> KissOdometry:
         k = self.lc['kiss_icp']

@@ -251,6 +251,20 @@ def test_loop_closure_config_is_strict():
         load_config(overrides=['loop_closure.environment=moon'])
 
 
+def test_an_aggregated_environment_is_refused_naming_where_it_was_chosen(ckpt, tmp_path):
+    """The detector takes one scan per add: an environment whose images aggregate scans (aerial) is refused
+    with the file or override that chose it and the checkpoint whose config fixes the aggregation."""
+    chosen = tmp_path / 'aerial.yaml'
+    chosen.write_text('loop_closure: {environment: aerial}\n')
+    with pytest.raises(ConfigError, match=rf"^{chosen} and the config stored in {ckpt}: key "
+                                          r"loop_closure.environment: 'aerial' aggregates 10 scans per image"):
+        LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', str(chosen))
+    # the checkpoint's aggregation stands, whatever a file says: the override is not named as its source
+    with pytest.raises(ConfigError, match=rf"^command line and the config stored in {ckpt}: key "):
+        LoopDetector.from_checkpoint(ckpt, 'loop_closure.environment=aerial',
+                                     'synthetic.environments.aerial.aggregate=2')
+
+
 @pytest.fixture
 def no_extras(monkeypatch):
     """kiss_icp and map_closures not importable, whether installed or not."""

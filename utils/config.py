@@ -321,11 +321,12 @@ def load_config(paths: str | Path | list | None = None, overrides: list[str] = (
 CHECKPOINT_DATA_KEYS = ('protocol', 'synthetic', 'real', 'cache_dir')
 
 
-def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrides: list[str]) -> dict:
+def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrides: list[str],
+                      origins_out: dict | None = None) -> dict:
     """default.yaml with the data keys of a checkpoint's stored config (`trained`; CHECKPOINT_DATA_KEYS), then
     files and overrides. The network and the images it was trained on (global BEV geometry and each
     environment's kind, z crop and aggregation) always stay the checkpoint's: other images would not fit its
-    weights."""
+    weights. origins_out: as load_config's, with those kept keys the checkpoint's."""
     from utils.io import CheckpointError
     defaults = load_config()
     try:
@@ -333,13 +334,22 @@ def checkpoint_config(ckpt: str | Path, trained: dict, files: list[str], overrid
     except ConfigError as e:
         raise CheckpointError(f'{ckpt}: its config is not a config of this repository ({e})') from None
     base = {k: base[k] if k in CHECKPOINT_DATA_KEYS + ('model', 'bev') else defaults[k] for k in defaults}
-    stored = {k: f'the config stored in {ckpt}' for k in CHECKPOINT_DATA_KEYS + ('model', 'bev')}
-    cfg = load_config(files, overrides, base=base, base_origins={'': str(DEFAULT_PATH), **stored})
+    source = f'the config stored in {ckpt}'
+    stored = {k: source for k in CHECKPOINT_DATA_KEYS + ('model', 'bev')}
+    origins: dict = {}
+    cfg = load_config(files, overrides, base=base, base_origins={'': str(DEFAULT_PATH), **stored},
+                      origins_out=origins)
     cfg['model'], cfg['bev'] = base['model'], base['bev']
+    kept = ['model', 'bev']
     for name, env in cfg[cfg['protocol']]['environments'].items():
         old = base[cfg['protocol']]['environments'].get(name)
         if old:
             env.update({k: old[k] for k in ('bev', 'z_range_m', 'aggregate')})
+            kept += [f'{cfg["protocol"]}.environments.{name}.{k}' for k in ('bev', 'z_range_m', 'aggregate')]
+    if origins_out is not None:  # a kept key, and all below it, comes from the checkpoint whatever a file said
+        below = tuple(p + '.' for p in kept)
+        origins_out.update({k: v for k, v in origins.items() if k not in kept and not k.startswith(below)})
+        origins_out.update(dict.fromkeys(kept, source))
     return cfg
 
 
