@@ -4,7 +4,8 @@ runs never re-parse scans or bags. Optional: the scripts also build missing cach
     python prepare.py                                   # synthetic world, paper geometry
     python prepare.py configs/cpu.yaml                  # synthetic world, CPU preset
     python prepare.py protocol=real real.data_root=/data
-    python prepare.py --stats [CONFIG.yaml] [key=value]  # revisit structure and stream pairs only (no BEVs):
+    python prepare.py --stats [CONFIG.yaml] [key=value]  # revisit structure and stream pairs from the
+                                                         # poses alone (no world generated, no BEVs):
                                                          # a Markdown table, and a record with --out FILE
                                                          # (`tables.py FILE --world` prints it for the docs)
 """
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from datasets.protocol import environment_names, load_environments, open_sequences, synthetic_source
+from datasets.protocol import environment_names, load_environments, open_trajectories, synthetic_source
 from datasets.revisits import STATS_VERSION, environment_stats, format_stats
 from utils.config import config_hash, load_config, split_args
 from utils.io import atomic_write_json, check_out_file, git_revision
@@ -20,13 +21,11 @@ from utils.runtime import script_main
 
 
 def protocol_stats(cfg: dict) -> dict[str, dict]:
-    """datasets.revisits.environment_stats of every environment of the configured protocol."""
+    """datasets.revisits.environment_stats of every environment of the configured protocol, from the poses alone
+    (the synthetic world is not generated for them)."""
     block = cfg[cfg['protocol']]
-    out = {}
-    for name, (train, tests, _) in open_sequences(cfg, environment_names(cfg)).items():
-        out[name] = environment_stats((train.poses, train.times), [(s.poses, s.times) for s in tests],
-                                      block['environments'][name]['eval'], cfg['memory'])
-    return out
+    return {name: environment_stats(train, tests, block['environments'][name]['eval'], cfg['memory'])
+            for name, (train, tests) in open_trajectories(cfg, environment_names(cfg)).items()}
 
 
 def stats_key(cfg: dict) -> str:
@@ -45,7 +44,7 @@ def stats_key(cfg: dict) -> str:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value')
-    p.add_argument('--stats', action='store_true', help='print the revisit structure; build no BEV cache')
+    p.add_argument('--stats', action='store_true', help='print the revisit structure (from the poses: no world generated, no BEV cache built)')
     p.add_argument('--out', default=None, help='with --stats: also write them as a JSON record here (the '
                                               'statistics per environment under "environments", with the '
                                               'command line, commit and stats_key)')

@@ -184,6 +184,21 @@ def _matrix_line(key: str, m34: np.ndarray) -> str:
     return f'{key}: ' + ' '.join(f'{v:.12e}' for v in np.asarray(m34, np.float64).reshape(12))
 
 
+def read_back(lidar_poses: np.ndarray, times: np.ndarray, tr: np.ndarray = KITTI_TR_00
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The (N, 4, 4) LiDAR poses and (N,) times that KittiSequence reads from the files write_sequence writes
+    for them, without writing: the text keeps 13 significant digits (poses, Tr) and 10 (times), and the poses
+    go through the camera frame and back. So statistics of a world that is not written (prepare.py --stats)
+    equal those of the written one to the bit."""
+    def as_text(a: np.ndarray, fmt: str) -> np.ndarray:
+        return np.array([float(fmt % v) for v in a.ravel()]).reshape(a.shape)
+    tr4 = _homogeneous(np.asarray(tr, np.float64)[:3])
+    cam = tr4 @ np.asarray(lidar_poses, np.float64) @ np.linalg.inv(tr4)
+    tr_read = _homogeneous(as_text(tr4[:3], '%.12e'))
+    poses = np.linalg.inv(tr_read) @ _homogeneous(as_text(cam[:, :3, :], '%.12e')) @ tr_read
+    return poses, as_text(np.asarray(times, np.float64), '%.9e')
+
+
 def write_sequence(root: str | Path, seq: str | int, scans: Iterable[np.ndarray], lidar_poses: np.ndarray,
                    times: np.ndarray, tr: np.ndarray = KITTI_TR_00,
                    projections: Mapping[str, np.ndarray] = KITTI_P_00) -> Path:

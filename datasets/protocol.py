@@ -110,6 +110,23 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
     return out
 
 
+def open_trajectories(cfg: dict, names: list[str]) -> dict[str, tuple]:
+    """Poses and times of environments `names`, as the sequences read them: name -> (train (poses, times),
+    [test (poses, times)]); (N, 4, 4) world <- LiDAR poses, (N,) times in s. The synthetic world is not
+    generated for this: its trajectories are drawn without ray casting and rounded as their files round them."""
+    if cfg['protocol'] != 'synthetic':
+        return {n: ((train.poses, train.times), [(s.poses, s.times) for s in tests])
+                for n, (train, tests, _) in open_sequences(cfg, names).items()}
+    from datasets.kitti import read_back
+    from datasets.synthetic import session_trajectories
+    world = synthetic_source(cfg)['world']
+    out = {}
+    for n in names:  # session 0 is the training sequence, the others the tests (as generate_world writes them)
+        sessions = [read_back(*s) for s in session_trajectories(n, world)]
+        out[n] = (sessions[0], sessions[1:])
+    return out
+
+
 def _source_key(source: dict, seq: LidarSequence) -> dict:
     """What identifies one sequence's raw data in cache keys: its environment's `source` and the sequence;
     a loader that chooses its ground truth (MARS-LVIG 'auto') adds the choice it made."""

@@ -12,9 +12,9 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from datasets.base import aggregate
-from datasets.kitti import KittiSequence
+from datasets.kitti import KittiSequence, read_back
 from datasets.synthetic import (DEFAULT_SETTINGS, ENVIRONMENTS, build_scene, generate_world, sensor_scan,
-                                session_trajectory, validate_settings)
+                                session_trajectories, session_trajectory, validate_settings)
 from datasets.synthetic import world
 
 TINY = {'seed': 3, 'length_scale': 0.035, 'azimuth_scale': 0.05, 'frame_spacing_m': 2.0}
@@ -57,13 +57,20 @@ def test_every_environment_reads_back_through_the_kitti_loader(tiny):
 
 
 def test_written_poses_are_the_session_trajectories(tiny):
+    """Every written sequence reads back as its session's trajectory, and read_back gives the same numbers to
+    the bit without the files (what prepare.py --stats counts on)."""
     out, layout = tiny
+    for env in ENVIRONMENTS:
+        trajectories = session_trajectories(env, TINY)
+        assert len(trajectories) == 1 + TESTS_PER_ENV[env]
+        for k, (poses, times) in enumerate(trajectories):
+            seq = KittiSequence(layout[env]['root'], f'{k:02d}')
+            np.testing.assert_allclose(seq.poses, poses, atol=1e-8)
+            np.testing.assert_allclose(seq.times, times, atol=1e-6)
+            read_poses, read_times = read_back(poses, times)
+            assert np.array_equal(seq.poses, read_poses) and np.array_equal(seq.times, read_times), (env, k)
     for env in ('roads', 'forest'):
-        poses, times = session_trajectory(env, TINY, 1)
-        seq = KittiSequence(layout[env]['root'], '01')
-        np.testing.assert_allclose(seq.poses, poses, atol=1e-8)
-        np.testing.assert_allclose(seq.times, times, atol=1e-6)
-        steps = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1)
+        steps = np.linalg.norm(np.diff(session_trajectory(env, TINY, 1)[0][:, :2, 3], axis=0), axis=1)
         assert steps.max() <= 1.05 * TINY['frame_spacing_m']  # closer in U-turns, most of these tiny sessions
 
 
@@ -136,8 +143,7 @@ def test_protocol_has_statistical_power(env):
     from utils.config import load_config
     cfg = load_config()
     settings = {'seed': 0}
-    layout = build_scene(env, settings, 0)[0]
-    trajectories = [session_trajectory(env, settings, k, layout) for k in range(TESTS_PER_ENV[env] + 1)]
+    trajectories = session_trajectories(env, settings)
     stats = environment_stats(trajectories[0], trajectories[1:], cfg['synthetic']['environments'][env]['eval'],
                               cfg['memory'])
     assert stats['stream_pairs'] >= 1000, stats

@@ -220,7 +220,8 @@ def test_docs_tables_are_what_their_committed_records_print():
 
 def test_the_committed_world_records_match_their_configs():
     # A world record (prepare.py --stats --out) goes stale when the world, its evaluation rules or the pair
-    # radii change; its stats_key says so without generating the world.
+    # radii change; its stats_key says so, and its statistics come back from the poses alone (the record was
+    # written from the generated world: the unwritten poses round as the files do).
     import prepare
     from utils.config import load_config, split_args
     records = sorted((REPO / 'results').glob('*_world_*.json'))
@@ -231,6 +232,7 @@ def test_the_committed_world_records_match_their_configs():
         cfg = load_config([REPO / f for f in files], overrides)
         rerun = f'python prepare.py --stats {" ".join(rec["args"])} --out results/{path.name}'
         assert prepare.stats_key(cfg) == rec['key'], f'{path.name} is stale: rerun {rerun}'
+        assert prepare.protocol_stats(cfg) == rec['environments'], f'{path.name} is stale: rerun {rerun}'
 
 
 def test_docs_block_out_of_date_is_named_then_regenerated(tmp_path, capsys):

@@ -11,13 +11,15 @@ generate_world  writes <out_dir>/<env>/ in the KITTI odometry layout, skipping e
 sensor_scan    one scan of an environment (native resolution by default), for sensor calibration
 odometry_scans  the scans between two saved frames, for LiDAR odometry (never written)
 build_scene, session_trajectory  a session's geometry and poses without writing anything
+session_trajectories  every session's poses and times (no ray casting: prepare.py --stats)
 
 Modules: sensors (beam patterns, measurement noise), scene (primitives, ground), raycast (vectorised
 casting), route (loops, sessions, poses, times), layout (terrain, placement), objects (buildings, trees,
 cars, ...), environments (the six recipes), world (generation on disk).
 """
 from datasets.synthetic.world import (DEFAULT_SETTINGS, ENVIRONMENTS, build_scene, generate_world,
-                                      odometry_scans, sensor_scan, session_trajectory, validate_settings)
+                                      odometry_scans, sensor_scan, session_trajectories, session_trajectory,
+                                      validate_settings)
 
 __all__ = ['DEFAULT_SETTINGS', 'ENVIRONMENTS', 'build_scene', 'generate_world', 'odometry_scans', 'sensor_scan',
-           'session_trajectory', 'validate_settings']
+           'session_trajectories', 'session_trajectory', 'validate_settings']

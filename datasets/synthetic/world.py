@@ -121,6 +121,14 @@ def session_trajectory(env: str, settings: dict, session: int, layout: Layout | 
     return poses, times
 
 
+def session_trajectories(env: str, settings: dict) -> list[tuple[np.ndarray, np.ndarray]]:
+    """session_trajectory of every session of env, in session order (0: the training sequence), with the
+    static layout (its terrain is most of the cost) built once."""
+    spec, settings = ENV_SPECS[env], validate_settings(settings)
+    layout = _layout(spec, settings)[0]
+    return [session_trajectory(env, settings, k, layout) for k in range(len(spec.sessions))]
+
+
 @dataclass
 class SessionWorld:
     """What one session's scans are cast against: the static scene once, the movers per frame."""
