@@ -121,11 +121,12 @@ class LoopDetector:
         env = self.lc['environment'] or cfg[cfg['protocol']]['order'][0]
         bev = bev_settings(cfg, cfg[cfg['protocol']]['environments'][env])
         if bev['aggregate'] > 1:
-            keys = ('loop_closure.environment' if self.lc['environment'] else f'{cfg["protocol"]}.order',
-                    f'{cfg["protocol"]}.environments.{env}.aggregate')
+            chosen = 'loop_closure.environment' if self.lc['environment'] else f'{cfg["protocol"]}.order'
+            keys = (chosen, f'{cfg["protocol"]}.environments.{env}.aggregate')
             where = f'{origin(origins, *keys)}: ' if origins else ''
-            raise ConfigError(f'{where}key loop_closure.environment: {env!r} aggregates {bev["aggregate"]} scans '
-                              'per image; the detector takes one scan per add (choose another environment)')
+            which = '' if self.lc['environment'] else ' (its first environment: loop_closure.environment is empty)'
+            raise ConfigError(f'{where}key {chosen}{which}: {env!r} aggregates {bev["aggregate"]} scans per image; '
+                              'the detector takes one scan per add (set loop_closure.environment to another)')
         self.geometry = {'kind': bev['kind'], 'range_m': bev['range_m'], 'z_range_m': bev['z_range_m'],
                          'voxel_m': bev['voxel_m'], 'pixel_m': bev['pixel_m'],
                          **({'cap': bev['density_cap']} if bev['kind'] == 'density'

@@ -44,7 +44,8 @@ def stats_key(cfg: dict) -> str:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('args', nargs='*', metavar='CONFIG.yaml | key=value')
-    p.add_argument('--stats', action='store_true', help='print the revisit structure (from the poses: no world generated, no BEV cache built)')
+    p.add_argument('--stats', action='store_true',
+                   help='print the revisit structure (from the poses: no world generated, no BEV cache built)')
     p.add_argument('--out', default=None, help='with --stats: also write them as a JSON record here (the '
                                               'statistics per environment under "environments", with the '
                                               'command line, commit and stats_key)')

@@ -25,6 +25,7 @@ from datasets.poses import not_a_file
 
 POINT_DTYPE = np.dtype('<f4')  # 4 per point: x, y, z, reflectance
 POINT_BYTES = 4 * POINT_DTYPE.itemsize
+POSE_FORMAT, TIME_FORMAT = '%.12e', '%.9e'  # what write_sequence writes: 13 and 10 significant digits
 
 # Velodyne -> rectified cam0 (3x4, row-major): the `Tr:` lines of KITTI odometry's own calib.txt files.
 KITTI_TR_00 = np.array([
@@ -181,7 +182,7 @@ class KittiSequence:
 
 
 def _matrix_line(key: str, m34: np.ndarray) -> str:
-    return f'{key}: ' + ' '.join(f'{v:.12e}' for v in np.asarray(m34, np.float64).reshape(12))
+    return f'{key}: ' + ' '.join(POSE_FORMAT % v for v in np.asarray(m34, np.float64).reshape(12))
 
 
 def read_back(lidar_poses: np.ndarray, times: np.ndarray, tr: np.ndarray = KITTI_TR_00
@@ -194,9 +195,9 @@ def read_back(lidar_poses: np.ndarray, times: np.ndarray, tr: np.ndarray = KITTI
         return np.array([float(fmt % v) for v in a.ravel()]).reshape(a.shape)
     tr4 = _homogeneous(np.asarray(tr, np.float64)[:3])
     cam = tr4 @ np.asarray(lidar_poses, np.float64) @ np.linalg.inv(tr4)
-    tr_read = _homogeneous(as_text(tr4[:3], '%.12e'))
-    poses = np.linalg.inv(tr_read) @ _homogeneous(as_text(cam[:, :3, :], '%.12e')) @ tr_read
-    return poses, as_text(np.asarray(times, np.float64), '%.9e')
+    tr_read = _homogeneous(as_text(tr4[:3], POSE_FORMAT))
+    poses = np.linalg.inv(tr_read) @ _homogeneous(as_text(cam[:, :3, :], POSE_FORMAT)) @ tr_read
+    return poses, as_text(np.asarray(times, np.float64), TIME_FORMAT)
 
 
 def write_sequence(root: str | Path, seq: str | int, scans: Iterable[np.ndarray], lidar_poses: np.ndarray,
@@ -235,8 +236,8 @@ def write_sequence(root: str | Path, seq: str | int, scans: Iterable[np.ndarray]
     if written != n:
         raise ValueError(f'{written} scans for {n} poses')
     cam_poses = tr4 @ lidar_poses @ np.linalg.inv(tr4)
-    np.savetxt(root / 'poses' / f'{seq}.txt', cam_poses[:, :3, :].reshape(n, 12), fmt='%.12e')
-    np.savetxt(seq_dir / 'times.txt', times, fmt='%.9e')
+    np.savetxt(root / 'poses' / f'{seq}.txt', cam_poses[:, :3, :].reshape(n, 12), fmt=POSE_FORMAT)
+    np.savetxt(seq_dir / 'times.txt', times, fmt=TIME_FORMAT)
     calib = [_matrix_line(k, projections[k]) for k in ('P0', 'P1', 'P2', 'P3')] + [_matrix_line('Tr', tr4[:3])]
     (seq_dir / 'calib.txt').write_text('\n'.join(calib) + '\n')
     return seq_dir

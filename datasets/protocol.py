@@ -4,6 +4,7 @@
 into the cache on first use and read back through the KITTI loader, exactly like real KITTI; the real
 datasets are read by their native-format loaders. Either way every sequence goes through the BEV cache.
 `load_scan_contexts(cfg)` gives the test sequences as Scan Context descriptors instead, on the BEV cache's frames.
+`open_trajectories(cfg, names)` gives only their poses and times (the synthetic world is not generated for it).
 """
 from __future__ import annotations
 

@@ -263,6 +263,10 @@ def test_an_aggregated_environment_is_refused_naming_where_it_was_chosen(ckpt, t
     with pytest.raises(ConfigError, match=rf"^command line and the config stored in {ckpt}: key "):
         LoopDetector.from_checkpoint(ckpt, 'loop_closure.environment=aerial',
                                      'synthetic.environments.aerial.aggregate=2')
+    # no environment chosen: the protocol order's first one, and the key named is the order
+    with pytest.raises(ConfigError, match=rf"^command line and the config stored in {ckpt}: key synthetic.order "
+                                          r"\(its first environment: loop_closure.environment is empty\): 'aerial'"):
+        LoopDetector.from_checkpoint(ckpt, 'synthetic.order=[aerial,roads]')
 
 
 @pytest.fixture

@@ -69,9 +69,9 @@ def test_written_poses_are_the_session_trajectories(tiny):
             np.testing.assert_allclose(seq.times, times, atol=1e-6)
             read_poses, read_times = read_back(poses, times)
             assert np.array_equal(seq.poses, read_poses) and np.array_equal(seq.times, read_times), (env, k)
-    for env in ('roads', 'forest'):
-        steps = np.linalg.norm(np.diff(session_trajectory(env, TINY, 1)[0][:, :2, 3], axis=0), axis=1)
-        assert steps.max() <= 1.05 * TINY['frame_spacing_m']  # closer in U-turns, most of these tiny sessions
+        if env in ('roads', 'forest'):
+            steps = np.linalg.norm(np.diff(trajectories[1][0][:, :2, 3], axis=0), axis=1)
+            assert steps.max() <= 1.05 * TINY['frame_spacing_m']  # closer in U-turns, most of these tiny sessions
 
 
 def test_same_seed_same_bytes_with_any_worker_count_and_other_seed_differs(tiny, tmp_path):

@@ -1,5 +1,6 @@
 """tables.py on the committed fake runs in tests/fixtures/runs (hand-made F1 matrices, 2 seeds per cell)."""
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -218,10 +219,21 @@ def test_docs_tables_are_what_their_committed_records_print():
     assert tables.typed_in(docs) == []  # and their prose quotes only what the blocks print
 
 
-def test_the_committed_world_records_match_their_configs():
+def _close(a, b) -> bool:
+    """Equal structure and integers, floats within 1e-6: the poses' last bits follow the CPU's math library."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(map(_close, a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-6)
+    return a == b
+
+
+def test_the_committed_world_records_match_their_configs(tmp_path):
     # A world record (prepare.py --stats --out) goes stale when the world, its evaluation rules or the pair
-    # radii change; its stats_key says so, and its statistics come back from the poses alone (the record was
-    # written from the generated world: the unwritten poses round as the files do).
+    # radii change; its stats_key says so, and its statistics come back from the poses alone, with no world
+    # generated (the record was written from the generated world: the unwritten poses round as the files do).
     import prepare
     from utils.config import load_config, split_args
     records = sorted((REPO / 'results').glob('*_world_*.json'))
@@ -229,10 +241,11 @@ def test_the_committed_world_records_match_their_configs():
     for path in records:
         rec = json.loads(path.read_text())
         files, overrides = split_args(rec['args'])
-        cfg = load_config([REPO / f for f in files], overrides)
+        cfg = load_config([REPO / f for f in files], [*overrides, f'cache_dir={tmp_path}'])
         rerun = f'python prepare.py --stats {" ".join(rec["args"])} --out results/{path.name}'
         assert prepare.stats_key(cfg) == rec['key'], f'{path.name} is stale: rerun {rerun}'
-        assert prepare.protocol_stats(cfg) == rec['environments'], f'{path.name} is stale: rerun {rerun}'
+        assert _close(prepare.protocol_stats(cfg), rec['environments']), f'{path.name} is stale: rerun {rerun}'
+    assert not any(tmp_path.iterdir())  # nothing generated, nothing cached
 
 
 def test_docs_block_out_of_date_is_named_then_regenerated(tmp_path, capsys):
