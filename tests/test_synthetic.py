@@ -72,6 +72,9 @@ def test_written_poses_are_the_session_trajectories(tiny):
         if env in ('roads', 'forest'):
             steps = np.linalg.norm(np.diff(trajectories[1][0][:, :2, 3], axis=0), axis=1)
             assert steps.max() <= 1.05 * TINY['frame_spacing_m']  # closer in U-turns, most of these tiny sessions
+    # the sensor's resolution changes the rays, not the trajectories (REPRODUCE: one revisit table for both presets)
+    finer = session_trajectories('campus', {**TINY, 'azimuth_scale': 1.0})
+    assert all(np.array_equal(a, b) for s, t in zip(finer, session_trajectories('campus', TINY)) for a, b in zip(s, t))
 
 
 def test_same_seed_same_bytes_with_any_worker_count_and_other_seed_differs(tiny, tmp_path):
