@@ -52,7 +52,7 @@ quick: $(STAMP)
 	$(PY) plots.py fig2 configs/cpu.yaml --out figures/quick
 
 # The full synthetic Table II (31 configs) and Table III (6 rows) x 5 seeds with the CPU network
-# (configs/cpu.yaml), then every table and figure: an estimated 12 hours on 2 cores (REPRODUCE.md).
+# (configs/cpu.yaml), then every table and figure: about 17 hours on 2 cores (REPRODUCE.md, Cost).
 # Row [d] is Table II's OCLPlace at M = 500 (the same config), so the Table III sweep leaves it out.
 paper-cpu: $(STAMP)
 	$(PY) sweep.py "configs/table2/*.yaml" --preset configs/cpu.yaml --workers 2 --name table2_cpu
