@@ -21,6 +21,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -184,6 +185,22 @@ def local_threads(workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // workers)
 
 
+def time_left(took: list[tuple[float, float]], left: list[tuple[float, float]], workers: int) -> float:
+    """Seconds until the sweep ends, roughly: `took` holds (cost, wall s) of ended runs (at least one), `left`
+    (cost, s already run) of those running or waiting; each costs its Job.cost times the ended runs' seconds
+    per unit of cost, and the workers share the sum."""
+    per_cost = sum(s for _, s in took) / sum(c for c, _ in took)
+    return sum(max(0.0, c * per_cost - ran) for c, ran in left) / workers
+
+
+def duration(seconds: float) -> str:
+    """'42 s', '17 min', '3 h 05 min'."""
+    if seconds < 60:
+        return f'{seconds:.0f} s'
+    minutes = round(seconds / 60)
+    return f'{minutes} min' if minutes < 60 else f'{minutes // 60} h {minutes % 60:02d} min'
+
+
 def run_local(jobs: list[Job], workers: int) -> list[Job]:
     """Run the jobs `workers` at a time, each as soon as its prerequisites() have ended (failed or not: a
     later seed then builds what it needs itself, under the cache locks) and a worker is free, in waves()
@@ -192,22 +209,39 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
     Every run gets cores // workers torch threads, whenever it runs: the thread count changes a run's
     numbers (the reduction order), so a run repeated alone or relaunched later gives the numbers it gave in
     the full sweep. The lead runs alone and leaves the other cores idle; its offline pre-training has its
-    own thread count (pretrain.num_threads)."""
+    own thread count (pretrain.num_threads).
+
+    Each ended run is printed with its wall time, how many have ended and the time left (time_left, from the
+    runs after the lead once there are some: the lead's time holds the world and the offline model)."""
     threads = local_threads(workers)
     order = prerequisites(jobs)
+    lead = stages(jobs)[0]  # the run the others wait for, or None
     waiting, ended, running, failed = list(range(len(order))), set(), {}, []
+    started: dict[int, float] = {}
+    took: dict[bool, list] = {True: [], False: []}  # is the lead -> [(cost, wall s)] of the ended runs
     with ThreadPoolExecutor(max_workers=workers) as pool:
         while waiting or running:
             ready = [i for i in waiting if all(k in ended for k in order[i][1])]
             for i in ready[:workers - len(running)]:
                 waiting.remove(i)
+                started[i] = time.time()
                 running[pool.submit(launch, order[i][0], threads)] = i
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in finished:
                 i = running.pop(future)
                 job, code = order[i][0], future.result()
                 ended.add(i)
-                print(f'{"ok" if code == 0 else f"FAILED (exit {code})":>16}  {job.run_dir}', flush=True)
+                now = time.time()
+                took[job is lead].append((job.cost, now - started[i]))
+                status = 'ok' if code == 0 else f'FAILED (exit {code})'
+                rest = ''
+                if waiting or running:
+                    left = time_left(took[False] or took[True], [(order[k][0].cost, now - started[k])
+                                                                  for k in running.values()]
+                                     + [(order[k][0].cost, 0.0) for k in waiting], workers)
+                    rest = f', about {duration(left)} left'
+                print(f'{status:>16}  {job.run_dir}  ({duration(now - started[i])}; {len(ended)} of {len(order)} '
+                      f'ended{rest})', flush=True)
                 if code != 0:
                     failed.append(job)
     return failed

@@ -165,7 +165,7 @@ def test_cell_configs_hold_their_cell():
     assert load_config([table2[0]], ['protocol=real'])['protocol'] == 'real'
 
 
-def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch):
+def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch, capsys):
     # A stand-in for run_ocl.py: writes `done` for seed 0, fails with a message on stderr for seed 1.
     script = ('import sys, pathlib; d = pathlib.Path(sys.argv[1])\n'
               'if d.name == "s1": sys.exit("boom")\n'
@@ -174,9 +174,19 @@ def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch
     jobs = sweep.plan([REPO / CELLS[0]], 2, tmp_path, [], [])
     failed = sweep.run_local(jobs, workers=2)
     assert failed == [jobs[1]] and jobs[0].done
+    lines = capsys.readouterr().out.splitlines()  # the lead (seed 0) first, alone, then seed 1
+    assert lines[0].strip().startswith(f'ok  {jobs[0].run_dir}  (') and '; 1 of 2 ended, about ' in lines[0]
+    assert lines[1].strip().startswith(f'FAILED (exit 1)  {jobs[1].run_dir}') and lines[1].endswith('; 2 of 2 ended)')
     assert (jobs[1].run_dir / 'stderr.txt').read_text().strip() == 'boom'
     assert json.loads((jobs[0].run_dir / 'sweep.json').read_text()) == {
         'configs': ['configs/table3/a_none.yaml'], 'sets': []}
+
+
+def test_time_left_scales_the_ended_runs_by_cost_and_shares_it_between_workers():
+    # 600 s per unit of cost; left: a run of cost 2 that ran 200 s (1000 s to go) and one of cost 1 (600 s)
+    assert sweep.time_left([(1.0, 500.0), (1.0, 700.0)], [(2.0, 200.0), (1.0, 0.0)], workers=2) == 800.0
+    assert sweep.time_left([(1.0, 600.0)], [(1.0, 900.0)], workers=1) == 0.0  # running over: not negative
+    assert [sweep.duration(s) for s in (42.4, 1000, 11_100)] == ['42 s', '17 min', '3 h 05 min']
 
 
 def test_quick_mode_is_table2_at_m500_with_the_reference_rows_3_seeds_quick_preset(tmp_path, fake_launch, capsys):
