@@ -212,7 +212,8 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
     own thread count (pretrain.num_threads).
 
     Each ended run is printed with its wall time, how many have ended and the time left (time_left, from the
-    runs after the lead once there are some: the lead's time holds the world and the offline model)."""
+    runs after the lead once there are some: the lead's time holds the world and the offline model; a run
+    resumed from a checkpoint counts only the part run now, so just after a relaunch the estimate is low)."""
     threads = local_threads(workers)
     order = prerequisites(jobs)
     lead = stages(jobs)[0]  # the run the others wait for, or None
