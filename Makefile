@@ -32,7 +32,8 @@ bench: $(STAMP)
 
 # The GPU check (issue: paper preset on CUDA): the CUDA tests, descriptor and online-step benchmarks on the
 # device (bench_gpu.json), then the paper-preset synthetic protocol at 0.07 of its length end to end
-# (runs/bench_gpu/results.json, time_s). Install a CUDA torch build into .venv first.
+# (runs/bench_gpu/results.json, time_s). Install a CUDA torch build into .venv first, or, with a system Python
+# that holds one, the other requirements and pytest: make bench-gpu PY=python3 STAMP=
 bench-gpu: $(STAMP)
 	$(PY) -m pytest tests/test_cuda.py -m cuda
 	$(PY) bench.py --only descriptor,online,loop_closure --out bench_gpu.json

@@ -185,17 +185,22 @@ def local_threads(workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // workers)
 
 
-def time_left(took: list[tuple[float, float]], left: list[tuple[float, float]], workers: int) -> float:
-    """Seconds until the sweep ends, roughly: `took` holds (cost, wall s) of ended runs (at least one), `left`
-    (cost, s already run) of those running or waiting; each costs its Job.cost times the ended runs' seconds
-    per unit of cost, and the workers share the sum."""
+def time_left(took: list[tuple[float, float]], running: list[tuple[float, float]], waiting: list[float],
+              workers: int) -> float | None:
+    """Seconds until the sweep ends, roughly, or None before a run has taught the rate: `took` holds (cost,
+    wall s) of the runs that succeeded (the lead left out), `running` (cost, s run so far), `waiting` the costs.
+    Each run takes its Job.cost times the succeeded runs' seconds per unit of cost; the workers share the
+    sum, but the sweep lasts at least as long as its longest run left."""
+    if not took:
+        return None
     per_cost = sum(s for _, s in took) / sum(c for c, _ in took)
-    return sum(max(0.0, c * per_cost - ran) for c, ran in left) / workers
+    left = [max(0.0, c * per_cost - ran) for c, ran in running] + [c * per_cost for c in waiting]
+    return max(sum(left) / workers, max(left, default=0.0))
 
 
 def duration(seconds: float) -> str:
     """'42 s', '17 min', '3 h 05 min'."""
-    if seconds < 60:
+    if round(seconds) < 60:
         return f'{seconds:.0f} s'
     minutes = round(seconds / 60)
     return f'{minutes} min' if minutes < 60 else f'{minutes // 60} h {minutes % 60:02d} min'
@@ -211,15 +216,16 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
     the full sweep. The lead runs alone and leaves the other cores idle; its offline pre-training has its
     own thread count (pretrain.num_threads).
 
-    Each ended run is printed with its wall time, how many have ended and the time left (time_left, from the
-    runs after the lead once there are some: the lead's time holds the world and the offline model; a run
-    resumed from a checkpoint counts only the part run now, so just after a relaunch the estimate is low)."""
+    Each ended run is printed with its wall time, how many have ended and, once a run other than the lead
+    has succeeded, the time left (time_left: the lead's time holds the world and the offline model, and a
+    failure's the seconds until it failed; a run resumed from a checkpoint counts only the part run now, so
+    just after a relaunch the estimate is low)."""
     threads = local_threads(workers)
     order = prerequisites(jobs)
     lead = stages(jobs)[0]  # the run the others wait for, or None
     waiting, ended, running, failed = list(range(len(order))), set(), {}, []
     started: dict[int, float] = {}
-    took: dict[bool, list] = {True: [], False: []}  # is the lead -> [(cost, wall s)] of the ended runs
+    took: list[tuple[float, float]] = []  # (cost, wall s) of the runs that succeeded, the lead left out
     with ThreadPoolExecutor(max_workers=workers) as pool:
         while waiting or running:
             ready = [i for i in waiting if all(k in ended for k in order[i][1])]
@@ -233,14 +239,12 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
                 job, code = order[i][0], future.result()
                 ended.add(i)
                 now = time.time()
-                took[job is lead].append((job.cost, now - started[i]))
+                if code == 0 and job is not lead:
+                    took.append((job.cost, now - started[i]))
+                left = time_left(took, [(order[k][0].cost, now - started[k]) for k in running.values()],
+                                 [order[k][0].cost for k in waiting], workers)
+                rest = f', about {duration(left)} left' if left is not None and (waiting or running) else ''
                 status = 'ok' if code == 0 else f'FAILED (exit {code})'
-                rest = ''
-                if waiting or running:
-                    left = time_left(took[False] or took[True], [(order[k][0].cost, now - started[k])
-                                                                  for k in running.values()]
-                                     + [(order[k][0].cost, 0.0) for k in waiting], workers)
-                    rest = f', about {duration(left)} left'
                 print(f'{status:>16}  {job.run_dir}  ({duration(now - started[i])}; {len(ended)} of {len(order)} '
                       f'ended{rest})', flush=True)
                 if code != 0:

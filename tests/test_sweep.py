@@ -2,6 +2,7 @@
 import json
 import sys
 import threading
+import types
 from pathlib import Path
 
 import pytest
@@ -175,7 +176,7 @@ def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch
     failed = sweep.run_local(jobs, workers=2)
     assert failed == [jobs[1]] and jobs[0].done
     lines = capsys.readouterr().out.splitlines()  # the lead (seed 0) first, alone, then seed 1
-    assert lines[0].strip().startswith(f'ok  {jobs[0].run_dir}  (') and '; 1 of 2 ended, about ' in lines[0]
+    assert lines[0].strip().startswith(f'ok  {jobs[0].run_dir}  (') and lines[0].endswith('; 1 of 2 ended)')
     assert lines[1].strip().startswith(f'FAILED (exit 1)  {jobs[1].run_dir}') and lines[1].endswith('; 2 of 2 ended)')
     assert (jobs[1].run_dir / 'stderr.txt').read_text().strip() == 'boom'
     assert json.loads((jobs[0].run_dir / 'sweep.json').read_text()) == {
@@ -183,10 +184,32 @@ def test_local_pool_runs_subprocesses_and_reports_failures(tmp_path, monkeypatch
 
 
 def test_time_left_scales_the_ended_runs_by_cost_and_shares_it_between_workers():
-    # 600 s per unit of cost; left: a run of cost 2 that ran 200 s (1000 s to go) and one of cost 1 (600 s)
-    assert sweep.time_left([(1.0, 500.0), (1.0, 700.0)], [(2.0, 200.0), (1.0, 0.0)], workers=2) == 800.0
-    assert sweep.time_left([(1.0, 600.0)], [(1.0, 900.0)], workers=1) == 0.0  # running over: not negative
-    assert [sweep.duration(s) for s in (42.4, 1000, 11_100)] == ['42 s', '17 min', '3 h 05 min']
+    # 600 s per unit of cost; left: a run of cost 2 that ran 200 s (1000 s to go) and three of cost 1 (600 s)
+    assert sweep.time_left([(1.0, 500.0), (1.0, 700.0)], [(2.0, 200.0)], [1.0] * 3, workers=2) == 1400.0
+    assert sweep.time_left([(1.0, 600.0)], [(1.0, 900.0)], [], workers=1) == 0.0  # running over: not negative
+    assert sweep.time_left([(1.0, 600.0)], [], [3.0, 0.5], workers=4) == 1800.0  # the longest run left bounds it
+    assert sweep.time_left([], [(1.0, 10.0)], [1.0], workers=1) is None  # no rate yet
+    assert [sweep.duration(s) for s in (42.4, 59.6, 1000, 11_100)] == ['42 s', '1 min', '17 min', '3 h 05 min']
+
+
+def test_each_ended_run_is_printed_with_the_time_left_from_the_runs_after_the_lead(tmp_path, monkeypatch, capsys):
+    """One worker, a fake clock: the lead's 10 000 s (the world and the offline model) and a run that fails
+    after 5 s teach no rate; the one succeeded 600 s run at cost 1.2 does."""
+    clock = [0.0]
+    took = {'s0': (10_000.0, 0), 's1': (600.0, 0), 's2': (5.0, 1), 's3': (600.0, 0)}  # seconds, exit code
+
+    def launch(job, threads):
+        seconds, code = took[job.run_dir.name]
+        clock[0] += seconds
+        return code
+    monkeypatch.setattr(sweep, 'launch', launch)
+    monkeypatch.setattr(sweep, 'time', types.SimpleNamespace(time=lambda: clock[0]))
+    jobs = sweep.plan([REPO / CELLS[0]], 4, tmp_path, [], [])
+    assert [j.cost for j in jobs] == [1.2] * 4 and sweep.stages(jobs)[0] is jobs[0]
+    assert sweep.run_local(jobs, workers=1) == [jobs[2]]
+    tails = [line.split('  (')[1] for line in capsys.readouterr().out.splitlines()]
+    assert tails == ['2 h 47 min; 1 of 4 ended)', '10 min; 2 of 4 ended, about 20 min left)',
+                     '5 s; 3 of 4 ended, about 10 min left)', '10 min; 4 of 4 ended)']
 
 
 def test_quick_mode_is_table2_at_m500_with_the_reference_rows_3_seeds_quick_preset(tmp_path, fake_launch, capsys):
