@@ -72,11 +72,6 @@ class BotanicSequence:
     def __len__(self) -> int:
         return len(self._messages)
 
-    @property
-    def nonfinite_points(self) -> int:
-        """Non-finite points dropped from the scans read so far (each scan once)."""
-        return sum(self.dropped_nonfinite.values())
-
     def points(self, i: int) -> np.ndarray:
         """(M, 3 or 4) float32 x, y, z (m, VLP16 frame: x forward, y left, z up)[, intensity]; non-finite dropped."""
         k = int(self._messages[i])

@@ -84,11 +84,6 @@ class HeliprSequence:
     def __len__(self) -> int:
         return len(self._paths)
 
-    @property
-    def nonfinite_points(self) -> int:
-        """Non-finite points dropped from the scans read so far (each scan once)."""
-        return sum(self.dropped_nonfinite.values())
-
     def points(self, i: int) -> np.ndarray:
         """(M, 4) float32 x, y, z (m, Velodyne frame: x forward, y left, z up) and intensity; non-finite dropped."""
         rec = read_records(self._paths[i], RECORD)

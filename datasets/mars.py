@@ -117,11 +117,6 @@ class MarsSequence:
     def __len__(self) -> int:
         return len(self._messages)
 
-    @property
-    def nonfinite_points(self) -> int:
-        """Non-finite points dropped from the scans read so far (each scan once)."""
-        return sum(self.dropped_nonfinite.values())
-
     def points(self, i: int) -> np.ndarray:
         """(M, 4) float32 x, y, z (m, Avia frame) and reflectivity (0-255) of frame i; non-finite points dropped."""
         k = int(self._messages[i])

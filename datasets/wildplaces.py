@@ -95,11 +95,6 @@ class WildPlacesSequence:
     def __len__(self) -> int:
         return len(self._paths)
 
-    @property
-    def nonfinite_points(self) -> int:
-        """Non-finite points dropped from the scans read so far (each scan once)."""
-        return sum(self.dropped_nonfinite.values())
-
     def points(self, i: int) -> np.ndarray:
         """(M, 3 or 4) float32 x, y, z (m, submap frame)[, intensity]; non-finite points dropped."""
         path = self._paths[i]

@@ -109,7 +109,7 @@ def test_empty_duplicate_unsorted_and_nonfinite(tmp_path):
     assert seq.skipped['duplicate_stamp'] == 1 and seq.skipped['empty'] == 1
     np.testing.assert_allclose(seq.times, np.array(s[:3]) * 1e-9, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(seq.points(0)[:, 0], cloud_records(0)['x'])
-    assert len(seq.points(1)) == 3 and seq.nonfinite_points == 1
+    assert len(seq.points(1)) == 3 and sum(seq.dropped_nonfinite.values()) == 1
 
 
 @pytest.mark.parametrize('case, message', [

@@ -42,7 +42,7 @@ def test_record_layout_and_points(tmp_path):
     pts = seq.points(2)
     assert pts.dtype == np.float32
     np.testing.assert_array_equal(pts, [[3.5, -2.25, 0.125, 10.0]])  # NaN and inf points dropped
-    assert seq.nonfinite_points == 2
+    assert sum(seq.dropped_nonfinite.values()) == 2
 
 
 def test_global_gt_exact_ns_matching_and_utm_origin(tmp_path):

@@ -98,7 +98,7 @@ def test_empty_frame_and_nonfinite_points(tmp_path):
               (T0_NS + 200_000_000, custom_msg(ts, T0_NS + 200_000_000, frame_records(2)[:0]))]
     seq = MarsSequence(make_mars(tmp_path, frames), SEQ)
     assert len(seq) == 2 and seq.skipped['empty'] == 1
-    assert len(seq.points(1)) == 2 and seq.nonfinite_points == 1
+    assert len(seq.points(1)) == 2 and sum(seq.dropped_nonfinite.values()) == 1
 
 
 @pytest.mark.parametrize('case, message', [

@@ -51,7 +51,7 @@ def test_v3_bin_points_stem_matching_and_poses(tmp_path):
     np.testing.assert_allclose(seq.poses[0][:3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)  # qw last
     pts = seq.points(1)
     np.testing.assert_array_equal(pts, cloud(1)[[0, 2]])  # NaN point dropped
-    assert pts.dtype == np.float32 and seq.nonfinite_points == 1
+    assert pts.dtype == np.float32 and sum(seq.dropped_nonfinite.values()) == 1
 
 
 def test_v1_pcd_layout_timestamp_column_and_preferred_csv(tmp_path):
