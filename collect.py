@@ -48,6 +48,10 @@ def main(argv=None) -> None:
     if args.seeds:
         records = only_seeds(records, args.seeds)
     new = [slim(r, args.sweep) for r in records]
+    bare = next((r['run'] for r in new if Path(r['run']).parent == Path('.')), None)
+    if bare:  # a setting folder: its runs would lose the setting's name, which the tables and --only read
+        raise RecordError(f'{args.sweep}: a setting folder (its run {bare} lies right below it); give the sweep folder '
+                          f'above it, {args.sweep.resolve().parent}, with --only {args.sweep.resolve().name}')
     kept = []
     if args.add:
         if not args.out.is_file():

@@ -151,6 +151,7 @@ def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None
 
 
 def table3(records: list[dict], protocol: str, with_paper: bool, memory_size: int) -> Table | None:
+    with_paper = with_paper and memory_size == 500  # the paper's Table III is at M = 500 only
     runs = [r for r in records if r['method'] == 'oclplace' and r['memory_size'] == memory_size and
             not beyond_paper(r)]
     columns = [Column('mF1 (%) ↑', '', 'max')] + [Column('paper', '', 'max')] * with_paper
@@ -178,6 +179,13 @@ def best(table: Table) -> list[float | None]:
         values = [round(cells[k].mean, 2) for _, cells in table.rows[table.references:] if cells[k] is not None]
         out.append((max if col.better == 'max' else min)(values) if len(values) > 1 else None)
     return out
+
+
+def bold_at(table: Table) -> list[list[float | None]]:
+    """Per row and value column, the mean a cell must show to be bold: best() for a ranked row, None for a
+    reference row (never best of anything, though its value may tie the best)."""
+    tops = best(table)
+    return [[None] * len(tops) if i < table.references else tops for i in range(len(table.rows))]
 
 
 def within_noise(table: Table) -> list[list[bool]]:
@@ -216,8 +224,6 @@ def seeds_note(table: Table) -> str:
 
 
 def markdown(table: Table) -> str:
-    tops = best(table)
-
     def cell(s: Stat | None, top: float | None, noise: bool) -> str:
         if s is None:
             return '–'
@@ -227,15 +233,13 @@ def markdown(table: Table) -> str:
     head = table.label_headers + [f'{c.group} {c.label}'.strip() for c in table.columns]
     lines = [f'**{table.title}** ({seeds_note(table)})', '', '| ' + ' | '.join(head) + ' |',
              '|' + '---|' * len(table.label_headers) + '---:|' * len(table.columns)]
-    for (labels, cells), noise in zip(table.rows, within_noise(table)):
+    for (labels, cells), tops, noise in zip(table.rows, bold_at(table), within_noise(table)):
         marks = [('✓' if v else '✗') if isinstance(v, bool) else v for v in labels]
         lines.append('| ' + ' | '.join(marks + [cell(s, t, z) for s, t, z in zip(cells, tops, noise)]) + ' |')
     return '\n'.join(lines) + '\n'
 
 
 def latex(table: Table) -> str:
-    tops = best(table)
-
     def cell(s: Stat | None, top: float | None, noise: bool = False) -> str:
         if s is None:
             return '--'
@@ -257,7 +261,7 @@ def latex(table: Table) -> str:
         starts = np.cumsum([n_lab + 1] + spans[:-1])
         lines.append(' '.join(f'\\cmidrule(lr){{{s}-{s + n - 1}}}' for s, n in zip(starts, spans)))
     lines += [' & '.join(table.label_headers + [tex(c.label) for c in table.columns]) + ' \\\\', '\\midrule']
-    for (labels, cells), noise in zip(table.rows, within_noise(table)):
+    for (labels, cells), tops, noise in zip(table.rows, bold_at(table), within_noise(table)):
         marks = [('\\checkmark' if v else '$\\times$') if isinstance(v, bool) else tex(v) for v in labels]
         lines.append(' & '.join(marks + [cell(s, t, z) for s, t, z in zip(cells, tops, noise)]) + ' \\\\')
     return '\n'.join(lines + ['\\bottomrule', '\\end{tabular}']) + '\n'
@@ -271,30 +275,44 @@ MECHANISM_COLUMNS = {'frames': 'frames', 'pairs': 'pairs_formed', 'STM replaced'
                      'steps': 'steps'}
 
 
+def source_names(records: list[dict]) -> dict[str, str] | None:
+    """Each record's root ('_from') -> its name in a 'from' column: the file or folder name, or the path where
+    names are ambiguous; None when every record comes from one root (no column)."""
+    sources = sorted({rec['_from'] for rec in records})
+    if len(sources) < 2:
+        return None
+    names = {src: Path(src).name for src in sources}
+    if len(set(names.values())) < len(names) or '' in names.values():
+        names = {src: src for src in sources}
+    return names
+
+
 def mechanisms(records: list[dict]) -> str:
     """Markdown: what each mechanism did in each run (sums over its online environments), with the share of
     positives by rule of Eq. 16, the distinct negatives per anchor and, where an A-GEM run counted them, its
-    projected steps (– for the other methods). Runs without counters are left out."""
+    projected steps (– for the other methods). Runs without counters are left out; runs from several record
+    files or folders get a 'from' column, as in per_run."""
+    names = source_names(records)
     rows = []
-    for rec in sorted((r for r in records if r.get('mechanisms')), key=lambda r: r['_dir']):
+    for rec in sorted((r for r in records if r.get('mechanisms')), key=lambda r: (setting(r), r['seed'], r['_from'])):
         total = Counter()
         for env in rec['mechanisms']:
             total.update({k: v for k, v in env.items() if k != 'env'})
         anchors = max(total.get('anchors', 0), 1)
         shares = [f'{100 * total.get(f"positives_{b}", 0) / anchors:.0f}' for b in ('loop', 'partner', 'nearest')]
-        run = Path(rec['run']) if 'run' in rec else Path(rec['_dir'])  # a record file's run, or a run folder
-        rows.append([run.parent.name, str(rec['seed']),
+        rows.append([setting(rec), str(rec['seed']),
                      *(str(total.get(k, 0)) for k in MECHANISM_COLUMNS.values()), *shares,
                      f'{total.get("negatives", 0) / anchors:.2f}',
                      f'{100 * total.get("anchors_with_k_negatives", 0) / anchors:.0f}',
                      f'{100 * total["projected_steps"] / max(total["reference_steps"], 1):.0f}'
-                     if 'reference_steps' in total else '–'])
+                     if 'reference_steps' in total else '–'] + ([names[rec['_from']]] if names else []))
     if not rows:
         return ''
     header = ['run', 'seed', *MECHANISM_COLUMNS, 'loop %', 'partner %', 'nearest %', 'negatives / anchor',
-              'anchors with K %', 'A-GEM projected %']
-    if all(r[-1] == '–' for r in rows):  # no A-GEM run (or only runs made before it counted): no column
-        header, rows = header[:-1], [r[:-1] for r in rows]
+              'anchors with K %', 'A-GEM projected %'] + (['from'] if names else [])
+    agem = len(header) - 1 - bool(names)
+    if all(r[agem] == '–' for r in rows):  # no A-GEM run (or only runs made before it counted): no column
+        header, rows = header[:agem] + header[agem + 1:], [r[:agem] + r[agem + 1:] for r in rows]
     return '\n'.join(['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)] +
                       ['| ' + ' | '.join(r) + ' |' for r in rows]) + '\n'
 
@@ -370,20 +388,17 @@ def per_run(records: list[dict]) -> str:
     """Markdown: one row per finished run (setting, seed, method, M, mF1, F, time_s, commit), sorted by setting
     and seed: the single seeds behind a table's mean ± std. Runs read from several record files or folders get
     a column naming which (the same seed of one setting may stand in two records)."""
-    sources = sorted({rec['_from'] for rec in records})
-    names = {src: Path(src).name for src in sources}  # a file or folder name; the path where names are ambiguous
-    if len(set(names.values())) < len(names) or '' in names.values():
-        names = {src: src for src in sources}
+    names = source_names(records)
     rows = []
-    for rec in sorted(records, key=lambda r: (setting(r), r['seed'], sources.index(r['_from']))):
+    for rec in sorted(records, key=lambda r: (setting(r), r['seed'], r['_from'])):
         memory = '–' if rec['method'] in REFERENCES else str(rec['memory_size'])
         time_s = f'{rec["time_s"]:.0f}' if 'time_s' in rec else '–'
-        source = f' {names[rec["_from"]]} |' if len(sources) > 1 else ''
+        source = f' {names[rec["_from"]]} |' if names else ''
         rows.append(f'| {setting(rec)} | {rec["seed"]} | {rec["method"]} | {memory} | {100 * rec["mf1"]:.2f} | '
                     f'{100 * rec["forgetting"]:.2f} | {time_s} | {rec.get("git", "–")} |{source}')
     head = '| setting | seed | method | M | mF1 (%) | F (%) | time_s | commit |'
     rule = '|---|---:|---|---:|---:|---:|---:|---|'
-    if len(sources) > 1:
+    if names:
         head, rule = head + ' from |', rule + '---|'
     return '\n'.join([head, rule, *rows]) + '\n'
 
@@ -510,7 +525,8 @@ def get_args_parser() -> argparse.ArgumentParser:
                                                        'collect.py record files')
     p.add_argument('--table', choices=('2', '3', 'all'), default='all', help='which table(s) (default: all)')
     p.add_argument('--latex', action='store_true', help='booktabs LaTeX instead of Markdown')
-    p.add_argument('--paper', action='store_true', help="add the paper's numbers beside ours")
+    p.add_argument('--paper', action='store_true',
+                   help="add the paper's numbers beside ours (Table III's: at M = 500 only, the paper's setting)")
     p.add_argument('--ablation-memory', type=int, default=500,
                    help='memory size M of the Table III runs (default: 500, the paper setting)')
     p.add_argument('--mechanisms', action='store_true',
@@ -611,6 +627,10 @@ def render(args: argparse.Namespace) -> str:
         if not text:  # only --mechanisms can find nothing to print
             raise RecordError('none of the finished runs records its mechanisms (runs before the counters)')
         return text
+    beyond = sorted({setting(r) for r in records if beyond_paper(r)})
+    if beyond:  # not silently: a variant's runs would otherwise look lost
+        print(f'note: left out of Tables II and III (method settings the paper does not have; --steps shows '
+              f'them): {", ".join(beyond)}', file=sys.stderr)
     tables = []
     for protocol in sorted({r['protocol'] for r in records}):
         recs = [r for r in records if r['protocol'] == protocol]
@@ -627,6 +647,27 @@ def render(args: argparse.Namespace) -> str:
 
 # A generated block: its opening line names the arguments, the body runs up to the closing line.
 DOC_BLOCK = re.compile(r'^<!-- tables\.py (?P<args>.+?) -->\n(?P<body>.*?)^<!-- end tables\.py -->$', re.M | re.S)
+MARKER = re.compile(r'^<!-- (?:end )?tables\.py.*$', re.M)  # any line that looks like an opening or closing one
+
+
+def doc_blocks(path: Path, text: str) -> list[re.Match]:
+    """The generated blocks of a file, after checking that its marker lines pair up (opening, closing,
+    opening, ...): a block without its closing line would otherwise run on to the next block's and take the
+    prose between them, or be skipped by --check. RecordError names the file and line."""
+    expect_open = True
+    for m in MARKER.finditer(text):
+        line = text.count('\n', 0, m.start()) + 1
+        is_open, is_close = bool(re.fullmatch(r'<!-- tables\.py .+? -->', m[0])), m[0] == '<!-- end tables.py -->'
+        if not (is_open or is_close):
+            raise RecordError(f'{path}:{line}: not a tables.py marker line: {m[0]!r} (a block opens with '
+                              "'<!-- tables.py ARGS -->' and closes with '<!-- end tables.py -->')")
+        if is_open != expect_open:
+            raise RecordError(f'{path}:{line}: ' + ('a block opens before the one above is closed' if is_open
+                                                    else 'a closing line without its opening line'))
+        expect_open = not expect_open
+    if not expect_open:
+        raise RecordError(f'{path}: its last block has no closing line \'<!-- end tables.py -->\'')
+    return list(DOC_BLOCK.finditer(text))
 
 
 def refresh_docs(paths: list[Path], check: bool) -> list[str]:
@@ -654,6 +695,7 @@ def refresh_docs(paths: list[Path], check: bool) -> list[str]:
                 stale.append(f'{path}:{line}')
             return m[0][:m.start('body') - m.start()] + body + '<!-- end tables.py -->'
 
+        doc_blocks(path, text)  # the markers pair up, so each block below ends at its own closing line
         new = DOC_BLOCK.sub(regenerate, text)
         if not check and new != text:
             atomic_write_text(path, new)
@@ -664,7 +706,7 @@ def refresh_docs(paths: list[Path], check: bool) -> list[str]:
 # where one follows (so a stale std fails too), unless a unit ends it or the list it heads (a time, size or
 # angle measured outside the records: '5.3 / 8.6 ms', '15.0 → 5.8 ms', '0-4.9 m'). A setting's value or a
 # version goes in inline code (`tau_hard = 0.15`, `numpy < 2.3`), which is skipped.
-UNIT = r'(?:(?:s|ms|min|h|m|mm|km|kB|KiB|MB|MiB|GB|GiB|GFLOPs?|GMAC)\b|[%×°])'
+UNIT = r'(?:(?:s|ms|min|h|m|mm|km|kB|KiB|MB|MiB|GB|GiB|GFLOPs?|GMAC)\b|[×°])'  # not %: results are percentages
 QUOTE = re.compile(r'(?<![\w.,])(-?\d+\.\d+(?: ± \d+\.\d+)?)(?!\w)(?!\.\d)'
                    rf'(?!(?:\s?(?:/|→|-|–)\s?-?\d+(?:\.\d+)?)*\s?{UNIT})')
 PRINTED = re.compile(r'(?<![\w.])-?\d+\.\d+(?: ± \d+\.\d+)?')  # a block's numbers, alone and with their std
@@ -686,7 +728,7 @@ def typed_in(paths: list[Path]) -> list[str]:
     for path in paths:
         text = path.read_text()
         printed = set()
-        for m in DOC_BLOCK.finditer(text):
+        for m in doc_blocks(path, text):
             for n in PRINTED.findall(m['body']):
                 printed |= {n, *n.split(' ± ')}  # '72.30 ± 0.93', and 72.30 and 0.93 quoted alone
         prose = INLINE_CODE.sub(_blank, FENCE.sub(_blank, DOC_BLOCK.sub(_blank, text)))

@@ -146,7 +146,7 @@ def load_stats(path: Path) -> dict[str, dict]:
     try:
         envs = json.loads(Path(path).read_text())['environments']
         missing = sorted({k for s in envs.values() for k in TABLE_KEYS if k not in s})
-    except (OSError, json.JSONDecodeError, TypeError, KeyError, AttributeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError, KeyError, AttributeError) as e:
         raise RecordError(f'{path}: not a prepare.py --stats record ({type(e).__name__}: {e})') from None
     if missing or not envs:
         raise RecordError(f'{path}: not a prepare.py --stats record (missing {", ".join(missing) or "environments"})')

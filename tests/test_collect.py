@@ -84,3 +84,7 @@ def test_bad_sweep_folder_and_out_path_are_named(tmp_path):
     (tmp_path / 'file').write_text('x')
     with pytest.raises(ValueError, match=r'--out .*file is a file, not a folder'):
         collect.main([str(tmp_path), '--out', str(tmp_path / 'file' / 'r.json')])
+    with pytest.raises(RecordError, match=r'er_m100: a setting folder \(its run s0 lies right below it\); give the '
+                                          r'sweep folder above it, .*table2, with --only er_m100'):
+        collect.main([str(RUNS / 'table2' / 'er_m100'), '--out', str(tmp_path / 'r.json')])
+    assert not (tmp_path / 'r.json').exists()

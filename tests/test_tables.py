@@ -1,6 +1,7 @@
 """tables.py on the committed fake runs in tests/fixtures/runs (hand-made F1 matrices, 2 seeds per cell)."""
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
@@ -60,6 +61,16 @@ def test_table3_rows_follow_the_ablation_switches():
     assert table.rows[0][1][0].mean == pytest.approx((232 / 3 + 80) / 2)
 
 
+def test_table3_has_the_papers_numbers_only_at_the_papers_m():
+    runs = tables.load_records([RUNS])
+    with_paper = tables.table3(runs, 'synthetic', with_paper=True, memory_size=500)
+    assert [c.label for c in with_paper.columns] == ['mF1 (%) ↑', 'paper', 'F (%) ↓', 'paper']
+    for rec in runs:  # the same runs as if at M = 100: the paper's M = 500 numbers would not compare
+        rec['memory_size'] = 100
+    other = tables.table3(runs, 'synthetic', with_paper=True, memory_size=100)
+    assert [c.label for c in other.columns] == ['mF1 (%) ↑', 'F (%) ↓'] and 'M = 100' in other.title
+
+
 def test_latex_is_booktabs_with_bold_best():
     tex = tables.latex(tables.table3(tables.load_records([RUNS]), 'synthetic', False, 500))
     lines = tex.splitlines()
@@ -77,10 +88,24 @@ def test_malformed_record_names_the_file(tmp_path):
     (run / 'results.json').write_text(json.dumps(rec))
     with pytest.raises(tables.RecordError, match=r'x/s0/results.json: missing keys \[.mf1.\]'):
         tables.load_records([tmp_path])
-    for key, value in (('mf1', 'x'), ('f1', 'oops'), ('f1', [[0.5, 0.4]]), ('seed', True), ('method', 3)):
+    for key, value in (('mf1', 'x'), ('f1', 'oops'), ('f1', [[0.5, 0.4]]), ('seed', True), ('method', 3),
+                       ('mf1', math.nan), ('forgetting', math.inf)):  # NaN: no best, nothing bold
         (run / 'results.json').write_text(json.dumps({**rec, 'mf1': 0.5, key: value}))
         with pytest.raises(tables.RecordError, match=rf"x/s0/results.json: key '{key}' has a value of the wrong type"):
             tables.load_records([tmp_path])
+    (run / 'results.json').write_bytes(b'\xff\xfe not text')
+    with pytest.raises(tables.RecordError, match=r'x/s0/results.json: not a results object'):
+        tables.load_records([tmp_path])
+    (tmp_path / 'bin.json').write_bytes(b'\xff\xfe')
+    with pytest.raises(tables.RecordError, match=r'bin.json: not a record file of collect.py'):
+        tables.load_records([tmp_path / 'bin.json'])
+    (run / 'results.json').write_text(json.dumps({**rec, 'mf1': 0.5}))
+    collect.main([str(tmp_path), '--out', str(tmp_path / 'rec.json')])
+    data = json.loads((tmp_path / 'rec.json').read_text())
+    del data['records'][0]['forgetting']  # every report reads it: named here, not a KeyError later
+    (tmp_path / 'rec.json').write_text(json.dumps(data))
+    with pytest.raises(tables.RecordError, match=r"rec.json: records miss keys \['forgetting'\]"):
+        tables.load_records([tmp_path / 'rec.json'])
 
 
 def test_a_seed_counts_once_per_cell(tmp_path):
@@ -125,6 +150,21 @@ def test_source_only_is_a_reference_row_under_every_m_and_never_bold():
     assert '**0.00' not in tables.markdown(table)  # F = 0 of a model that never learns is not "best"
 
 
+def test_a_reference_row_is_never_bold_even_where_it_ties_the_best(tmp_path):
+    # Source-only's F is 0.00; a ranked method whose F also rounds to 0.00 is bold, the reference row is not.
+    shutil.copytree(RUNS / 'table2', tmp_path / 'runs')
+    for path in (tmp_path / 'runs').glob('*/s*/results.json'):
+        rec = json.loads(path.read_text())
+        if rec['method'] == 'er':
+            path.write_text(json.dumps({**rec, 'forgetting': 0.00001}))
+    table = tables.table2(tables.load_records([tmp_path / 'runs']), 'synthetic', with_paper=False)
+    rows = {line.split(' | ')[0]: line for line in tables.markdown(table).splitlines() if line.startswith('| ')}
+    assert '**' not in rows['| Source-only'] and '0.00 ± 0.00' in rows['| Source-only']
+    assert '**0.00 ± 0.00**' in rows['| ER']
+    (source,) = [line for line in tables.latex(table).splitlines() if line.startswith('Source-only')]
+    assert '\\mathbf' not in source and '$0.00 \\pm 0.00$' in source
+
+
 def test_one_row_table_has_nothing_bold():
     table = tables.table3(tables.load_records([DEMO]), 'synthetic', with_paper=False, memory_size=500)
     assert len(table.rows) == 1 and tables.best(table) == [None, None]
@@ -161,6 +201,14 @@ def test_mechanisms_sum_each_runs_counters_over_its_environments(tmp_path, capsy
         ('50', '50', '2.75', '75')
     with pytest.raises(tables.RecordError, match='mechanisms'):
         tables.main([str(RUNS / 'table2'), '--mechanisms'])  # runs made before the counters
+    # The same run in a second record (a rerun): a 'from' column tells the two rows apart, as in --runs.
+    collect.main([str(tmp_path), '--out', str(tmp_path / 'again.json'), '--only', 'oclplace_m500'])
+    capsys.readouterr()
+    assert tables.main([str(tmp_path), str(tmp_path / 'again.json'), '--mechanisms']) == 0
+    header, _, *rows = capsys.readouterr().out.strip().splitlines()
+    assert header.endswith('| A-GEM projected % | from |')
+    assert [r.split(' | ')[0] + ' ' + r.split(' | ')[-1] for r in rows] == [
+        f'| agem_m500 {tmp_path.name} |', f'| oclplace_m500 {tmp_path.name} |', '| oclplace_m500 again.json |']
 
 
 def test_cells_within_two_standard_errors_of_the_best_are_marked():
@@ -274,7 +322,29 @@ def test_docs_block_with_a_missing_record_names_the_line(tmp_path):
     assert doc.read_text().endswith('old\n<!-- end tables.py -->\n')
 
 
-def test_runs_beyond_the_paper_stay_out_of_tables_2_and_3(tmp_path):
+def test_docs_markers_must_pair_up_or_nothing_is_written(tmp_path):
+    # A block without its closing line would run on to the next block's and take the prose between them;
+    # a misspelt closing line would leave the block unchecked.
+    shutil.copytree(RUNS / 'table2', tmp_path / 'runs')
+    block = '<!-- tables.py runs --table 2 -->\nold\n'
+    cases = {'open.md': (f'a\n{block}\nprose kept\n\n{block}<!-- end tables.py -->\n', 'open.md:7: a block opens '
+                                                                                       'before the one above'),
+             'typo.md': (f'{block}<!-- end tables.py-->\n', "typo.md:3: not a tables.py marker line"),
+             'close.md': ('<!-- end tables.py -->\n', 'close.md:1: a closing line without its opening line'),
+             'last.md': (f'<!-- tables.py runs --cost -->\nx\n<!-- end tables.py -->\n{block}',
+                         'last.md: its last block has no closing line')}
+    for name, (text, error) in cases.items():
+        doc = tmp_path / name
+        doc.write_text(text)
+        for check in (True, False):
+            with pytest.raises(tables.RecordError, match=re.escape(error)):
+                tables.refresh_docs([doc], check=check)
+        with pytest.raises(tables.RecordError, match=re.escape(error)):
+            tables.typed_in([doc])
+        assert doc.read_text() == text
+
+
+def test_runs_beyond_the_paper_stay_out_of_tables_2_and_3(tmp_path, capsys):
     # An OCLPlace run with current_share > 0 (not in the paper) beside the table's runs changes no cell.
     shutil.copytree(RUNS / 'table2', tmp_path / 'table2')
     extra = tmp_path / 'table2' / 'oclplace_current_m100' / 's0'
@@ -284,11 +354,18 @@ def test_runs_beyond_the_paper_stay_out_of_tables_2_and_3(tmp_path):
     rec['f1'] = [[0.0] * len(rec['f1'])] * len(rec['f1'])
     rec['mf1'], rec['seed'] = 0.0, 7  # a new seed: one_per_seed would otherwise hide it
     (extra / 'results.json').write_text(json.dumps(rec))
+    variant = tmp_path / 'table2' / 'ltm0_m100' / 's0'  # a diagnostic variant: no LTM anchors (ltm_share 0)
+    shutil.copytree(extra, variant)
+    rec['config']['methods']['oclplace'].update(current_share=0.0, ltm_share=0.0)
+    (variant / 'results.json').write_text(json.dumps({**rec, 'seed': 8}))
     records = tables.load_records([tmp_path / 'table2'])
-    assert len(records) == len(tables.load_records([RUNS / 'table2'])) + 1
+    assert len(records) == len(tables.load_records([RUNS / 'table2'])) + 2
     assert tables.markdown(tables.table2(records, 'synthetic', with_paper=False)) == \
         tables.markdown(tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=False))
-    assert 'oclplace_current_m100' in tables.steps(records)
+    assert 'oclplace_current_m100' in tables.steps(records) and 'ltm0_m100' in tables.steps(records)
+    assert tables.main([str(tmp_path / 'table2'), '--table', '2']) == 0
+    assert 'left out of Tables II and III (method settings the paper does not have; --steps shows them): ' \
+        'ltm0_m100, oclplace_current_m100' in capsys.readouterr().err
 
 
 def test_only_keeps_the_named_settings_of_steps(capsys):
@@ -637,7 +714,7 @@ def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp
     assert '81.00' in printed and not printed & {'81.50', '-81.00', '3.5', '81.00 ± 9.99', *passing}
     doc = tmp_path / 'doc.md'
     prose = ('ER reaches 81.00 here (a quote of the block), in 12.25 s on 1.75 GiB, 5.3 / 8.6 ms, 15.0 → 2.5 ms,\n'
-             'with `--lr 42.42` and `tau = 7.5`, 1.25× faster, 30.5° off, 0.25–1.5 km; a typo of it, 81.50, is\n'
+             'with `--lr 42.42` and `tau = 7.5`, 1.25× faster, 30.5° off, 0.25–1.5 km; a typo of it, 81.50 %, is\n'
              'not printed, nor -81.00, 81.00 ± 9.99 or 3.5.\n'
              '```text\npython run.py  # 99.99 inside code\n```\n'
              '- a list item\n\n  ```\n  99.99 indented code\n  ```\n')
@@ -646,7 +723,7 @@ def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp
                                       f'{doc}:3: 3.5']  # units, code and sentence ends as meant
     assert tables.main(['--docs', str(doc), '--check']) == 1
     assert f'{doc}:2: 81.50 is quoted in the prose but printed by no tables.py block' in capsys.readouterr().out
-    doc.write_text(doc.read_text().replace('; a typo of it, 81.50, is\nnot printed, nor -81.00, 81.00 ± 9.99 or 3.5.',
+    doc.write_text(doc.read_text().replace('; a typo of it, 81.50 %, is\nnot printed, nor -81.00, 81.00 ± 9.99 or 3.5.',
                                            '.\n'))
     assert tables.main(['--docs', str(doc), '--check']) == 0
     # A new record moves the block: regenerating it leaves the old quote stale, and --docs says so.

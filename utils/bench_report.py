@@ -164,7 +164,7 @@ def load(path: Path) -> dict:
     """A bench.py report; a RecordError naming `path` for a file that is not JSON."""
     try:
         return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise RecordError(f'{path}: not a bench.py report ({e})') from None
 
 

@@ -7,7 +7,9 @@ Nothing here reloads a model.
 from __future__ import annotations
 
 import fnmatch
+import functools
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -21,6 +23,7 @@ class RecordError(ValueError):
 
 
 LOADER_KEYS = ('_dir', '_from')  # what load_records adds to a results.json; never written back
+REQUIRED_KEYS = ('method', 'seed', 'protocol', 'memory_size', 'mf1', 'forgetting', 'f1')  # what every report reads
 
 # Keys a committed record keeps of results.json: what tables and figures read (the per-sequence
 # 'evaluations' are left out: they are most of the bytes).
@@ -51,9 +54,9 @@ def only_seeds(records: list[dict], seeds: list[int]) -> list[dict]:
 
 def _check_values(rec: dict, where: str) -> None:
     """RecordError naming `where` and the key when a value the tables read has the wrong type (a hand-edited or
-    foreign file): method a name, seed an int, mF1 and F numbers, f1 a square matrix of numbers."""
-    def number(v) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    foreign file): method a name, seed an int, mF1 and F finite numbers, f1 a square matrix of them."""
+    def number(v) -> bool:  # NaN would make every comparison false: no best, no bold
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
     f1 = rec['f1']
     checks = {'method': isinstance(rec['method'], str),
               'seed': isinstance(rec['seed'], int) and not isinstance(rec['seed'], bool),
@@ -62,7 +65,8 @@ def _check_values(rec: dict, where: str) -> None:
                                                  and all(number(v) for v in row) for row in f1)}
     bad = [k for k, ok in checks.items() if not ok]
     if bad:
-        raise RecordError(f'{where}: key {bad[0]!r} has a value of the wrong type ({rec[bad[0]]!r:.60})')
+        raise RecordError(f'{where}: key {bad[0]!r} has a value of the wrong type or a non-finite number '
+                          f'({rec[bad[0]]!r:.60})')
 
 
 def load_records(roots: list[Path]) -> list[dict]:
@@ -79,9 +83,8 @@ def load_records(roots: list[Path]) -> list[dict]:
             continue  # unfinished (or crashed) run: never reported
         try:
             rec = json.loads(path.read_text())
-            missing = [k for k in ('method', 'seed', 'protocol', 'memory_size', 'mf1', 'forgetting', 'f1')
-                       if k not in rec]
-        except (json.JSONDecodeError, TypeError) as e:
+            missing = [k for k in REQUIRED_KEYS if k not in rec]
+        except (UnicodeDecodeError, json.JSONDecodeError, TypeError) as e:
             raise RecordError(f'{path}: not a results object ({e})') from None
         if missing:
             raise RecordError(f'{path}: missing keys {missing}')
@@ -96,11 +99,23 @@ def switches(rec: dict) -> tuple[bool, ...]:
     return tuple(bool(block.get(s, True)) for s in SWITCHES)
 
 
+@functools.cache
+def _paper_methods() -> dict:
+    """default.yaml's methods block: every method's settings as the paper has them."""
+    from utils.config import load_config
+    return load_config()['methods']
+
+
 def beyond_paper(rec: dict) -> bool:
-    """An OCLPlace run with a setting the paper does not have (methods.oclplace.current_share > 0): Tables II
-    and III leave it out; `tables.py --steps` shows it under its run folder's name."""
-    block = rec.get('config', {}).get('methods', {}).get('oclplace', {})
-    return rec['method'] == 'oclplace' and block.get('current_share', 0) > 0
+    """A run whose own method's settings (methods.<name>) differ from default.yaml's, the paper's, in a key
+    other than OCLPlace's three Table III switches: an extension (configs/extensions/, e.g. OCLPlace's
+    current_share 0.5) or a diagnostic variant (ltm_share 0). Tables II and III leave it out (tables.py says
+    so on stderr); --steps and --runs show it under its run folder's name. A key only one side has (added or
+    removed since the run) does not count."""
+    paper = _paper_methods().get(rec['method'], {})
+    block = rec.get('config', {}).get('methods', {}).get(rec['method'], {})
+    free = SWITCHES if rec['method'] == 'oclplace' else ()
+    return any(k in paper and k not in free and v != paper[k] for k, v in block.items())
 
 
 def one_per_seed(records: list[dict]) -> list[dict]:
@@ -120,8 +135,8 @@ def load_record_file(path: Path) -> list[dict]:
     try:
         data = json.loads(Path(path).read_text())
         records = data['records']
-        missing = sorted({k for rec in records for k in ('run', 'method', 'seed', 'mf1', 'f1') if k not in rec})
-    except (OSError, json.JSONDecodeError, TypeError, KeyError) as e:
+        missing = sorted({k for rec in records for k in ('run', *REQUIRED_KEYS) if k not in rec})
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError, KeyError) as e:
         raise RecordError(f'{path}: not a record file of collect.py ({e})') from None
     if missing:
         raise RecordError(f'{path}: records miss keys {missing}')
