@@ -25,7 +25,7 @@ from matplotlib.figure import Figure
 from datasets.base import aggregate
 from datasets.protocol import bev_settings, open_sequences
 from models.bev import density_image, height_image
-from utils.records import SWITCHES, TABLE3_ROWS, load_records, one_per_seed, switches
+from utils.records import SWITCHES, TABLE3_ROWS, beyond_paper, load_records, one_per_seed, setting, switches
 from utils.config import load_config, split_args
 
 # Display names in the paper's row order (as tables.py's; entry scripts do not import each other).
@@ -66,7 +66,10 @@ def matrices(records: list[dict]) -> tuple[np.ndarray, list[str]]:
 
 def variant(rec: dict) -> str:
     """File-name key of a run's method: e.g. er_m200, oclplace_m500, oclplace_m500_a (Table III row [a]);
-    the reference rows (NO_MEMORY) have no memory, so no M."""
+    the reference rows (NO_MEMORY) have no memory, so no M; a run beyond the paper (records.beyond_paper) its
+    setting's name, so that it never joins the paper method's runs."""
+    if beyond_paper(rec):
+        return setting(rec)
     if rec['method'] in NO_MEMORY:
         return rec['method']
     name = f'{rec["method"]}_m{rec["memory_size"]}'
@@ -80,6 +83,8 @@ def variant(rec: dict) -> str:
 def display_name(rec: dict) -> str:
     """A run's method as a paper figure names it: 'Source-only', 'ER, M = 200', 'OCLPlace [a], M = 500'."""
     name = METHOD_NAMES.get(rec['method'], rec['method'])
+    if beyond_paper(rec):
+        return f'{name} ({setting(rec)}), M = {rec["memory_size"]}'
     if rec['method'] in NO_MEMORY:
         return name
     flags = switches(rec)
@@ -110,11 +115,12 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     """Top: F1 on environment `env` after each step; bottom: final F1 on each environment (grouped bars).
 
     Every method found at memory size `memory_size` (OCLPlace with all components on), in the paper's order;
-    the reference rows (Scan Context, source-only) store nothing, so any of their runs counts. The paper's
-    Fig. 3 shows source-only, fine-tuning and OCLPlace; the demo's ER is drawn too.
+    the reference rows (Scan Context, source-only) store nothing, so any of their runs counts; runs beyond the
+    paper are left out, as in Table II. The paper's Fig. 3 shows source-only, fine-tuning and OCLPlace; the
+    demo's ER is drawn too.
     """
-    groups = {m: one_per_seed([r for r in records if r['method'] == m and (m in NO_MEMORY or (
-        r['memory_size'] == memory_size and all(switches(r))))]) for m in METHOD_NAMES}
+    groups = {m: one_per_seed([r for r in records if r['method'] == m and not beyond_paper(r) and (
+        m in NO_MEMORY or (r['memory_size'] == memory_size and all(switches(r))))]) for m in METHOD_NAMES}
     groups = {m: rs for m, rs in groups.items() if rs}
     if not groups:
         raise PlotError(f'no finished {", ".join(METHOD_NAMES)} runs at M = {memory_size}')

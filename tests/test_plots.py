@@ -26,6 +26,19 @@ def test_fig3_has_one_line_band_and_bar_group_per_method():
     assert [t.get_text() for t in bottom.get_xticklabels()] == ['roads', 'campus', 'city']
 
 
+def test_a_run_beyond_the_paper_is_its_own_heatmap_and_not_in_fig3():
+    records = load_records([RUNS])
+    oclplace = next(r for r in records if r['method'] == 'oclplace' and r['memory_size'] == 100)
+    methods = {**oclplace['config'].get('methods', {})}
+    methods['oclplace'] = {**methods.get('oclplace', {}), 'current_share': 0.5}  # the extension's setting
+    extra = {**oclplace, 'seed': 9, 'f1': [[0.0] * 3] * 3, 'config': {**oclplace['config'], 'methods': methods},
+             'run': 'oclplace_current_m100/s9'}
+    assert plots.variant(extra) == 'oclplace_current_m100'
+    assert plots.display_name(extra) == 'OCLPlace (oclplace_current_m100), M = 100'
+    before, after = plots.fig3(records, memory_size=100), plots.fig3(records + [extra], memory_size=100)
+    np.testing.assert_array_equal(after.axes[0].get_lines()[3].get_ydata(), before.axes[0].get_lines()[3].get_ydata())
+
+
 def test_fig3_without_runs_at_that_memory_size_keeps_source_only():
     fig = plots.fig3(load_records([RUNS]), memory_size=1000)
     assert [line.get_label() for line in fig.axes[0].get_lines()] == ['Source-only']
