@@ -90,7 +90,8 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
 
     def train() -> None:
         print(f'no offline model for these settings yet: running train_offline.py into {out}')
-        cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), *files, *overrides,
+        # --resume: a pre-training killed with its run (hours at paper scale) goes on from its last epoch
+        cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), '--resume', *files, *overrides,
                f'pretrain.run_dir={out}', f'progress={str(cfg["progress"]).lower()}', f'num_threads={threads}']
         if subprocess.run(cmd, preexec_fn=die_with_parent(os.getpid())).returncode != 0:
             raise SystemExit(f'error: offline training failed (log: {out / "log.txt"})')
@@ -120,7 +121,9 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     if state.get('format') != CHECKPOINT_FORMAT:
         raise CheckpointError(f'{last}: written by an older run_ocl.py (checkpoint format {state.get("format", 1)}, '
                               f'this one reads {CHECKPOINT_FORMAT}); rerun without --resume in a new run_dir')
-    ignore = ('progress', 'num_threads', 'device')  # may differ between the killed and the resumed run
+    # may differ between the killed and the resumed run: a moved run folder or cache rebuilds nothing that the
+    # numbers depend on (the caches' and the offline model's keys hold every setting that does)
+    ignore = ('progress', 'num_threads', 'device', 'run_dir', 'cache_dir')
     try:
         stored = stored_config(state['config'], str(last)) if isinstance(state['config'], dict) else {}
     except ConfigError as e:

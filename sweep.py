@@ -28,7 +28,7 @@ from pathlib import Path
 
 from methods import REFERENCE_ROWS, get_method
 from utils.config import ConfigError, load_config
-from utils.locks import folder_holder
+from utils.locks import FolderBusy, folder_holder, hold_folder, release_folder
 
 REPO = Path(__file__).resolve().parent
 QUICK_CONFIGS = ['configs/table2/*_m500.yaml', 'configs/table2/source_only.yaml', 'configs/table2/scan_context.yaml',
@@ -369,11 +369,19 @@ def main(argv: list[str] | None = None) -> int:
         for run_dir, holder in busy.items():  # a running run's folder is not incomplete, it is in progress
             print(f'kept       {run_dir} (in use by {holder})')
         incomplete = [j for j in incomplete if j.run_dir not in busy]
+        removed = 0
         for job in incomplete:
-            print(f'{"would remove" if args.dry_run else "removed"}  {job.run_dir}')
             if not args.dry_run:
+                try:  # held while it is removed: a run that started since the check above keeps its folder
+                    hold_folder(job.run_dir, 'sweep.py --clean')
+                except FolderBusy as e:
+                    print(f'kept       {job.run_dir} ({e})')
+                    continue
                 shutil.rmtree(job.run_dir)
-        print(f'{len(incomplete)} incomplete runs')
+                release_folder(job.run_dir)
+            removed += 1
+            print(f'{"would remove" if args.dry_run else "removed"}  {job.run_dir}')
+        print(f'{removed} incomplete runs')
         return 0
 
     finished = [j for j in jobs if j.done]

@@ -4,8 +4,10 @@ A cache entry is a folder `<cache_dir>/bev/<name>-<key>/` with `images.npy` (N, 
 when read, so long sequences cost no RAM), `positions.npy` (N, 3) float64 m, `times.npy` (N,) float64 s and
 `meta.json`. The key hashes the source (loader, path, sequence) and every setting that changes the images
 (BEV kind and geometry, aggregation, subsampling), so changing one rebuilds the cache; a half-built entry
-never exists because the folder is written under a temporary name and renamed, and concurrent runs build an
-entry once (`utils.locks.build_once`).
+never exists because the folder is written under a temporary name (its files on disk, fsync) and renamed, and
+concurrent runs build an entry once (`utils.locks.build_once`), each build first removing what a killed build
+of the same entry left. An entry missing a file (one from before source_index.npy) is built again; one whose
+files do not load (a disk error, a crash of the machine) is a DatasetError naming its folder.
 
 Frame policy: frames are kept causally when the platform moved >= subsample_m since the last kept frame
 (0 keeps all). Scans that are empty after cropping are skipped ('empty_bev').
@@ -35,10 +37,11 @@ from datasets.base import ROW_REASONS, DatasetError, LidarSequence, aggregate
 from models.bev import bev_image
 from models.scan_context import scan_context
 from utils.config import config_hash
-from utils.io import atomic_save_npy
+from utils.io import atomic_save_npy, atomic_write_text, fsync_folder, remove_stale_temps
 from utils.locks import build_once
 
 CACHE_VERSION = 1  # bump when the BEV code changes its output
+ENTRY_FILES = ('images.npy', 'positions.npy', 'times.npy', 'source_index.npy', 'meta.json')
 MAX_SKIP_SHARE = 0.2  # largest share of a sequence's scans (or of its points read) that may be skipped
 
 
@@ -141,13 +144,23 @@ def load_or_build(seq: LidarSequence, source: dict, bev: dict, cache_dir: Path,
     settings = {'source': source, 'bev': bev, 'version': CACHE_VERSION}
     entry = Path(cache_dir) / 'bev' / _entry_name(seq.name, settings)
     build_once(Path(cache_dir) / 'locks' / f'bev-{entry.name}.lock',  # bev/ holds entries only
-               lambda: (entry / 'meta.json').is_file(), lambda: _build(seq, settings, bev, entry, progress, max_skip_share))
-    meta = json.loads((entry / 'meta.json').read_text())
+               lambda: all((entry / f).is_file() for f in ENTRY_FILES),  # an older entry's missing file: rebuilt
+               lambda: _build(seq, settings, bev, entry, progress, max_skip_share))
+    try:
+        meta = json.loads((entry / 'meta.json').read_text())
+        frames = BevSequence(name=seq.name, images=np.load(entry / 'images.npy', mmap_mode='r'),
+                             positions=np.load(entry / 'positions.npy'), times=np.load(entry / 'times.npy'),
+                             source_index=np.load(entry / 'source_index.npy'))
+        if not len(frames.images) == len(frames.positions) == len(frames.times) == len(frames.source_index) \
+                == meta['frames']:
+            raise ValueError(f'{meta["frames"]} frames in meta.json, arrays of other lengths')
+    except (OSError, ValueError, EOFError, KeyError) as e:  # a disk error or a crash of the machine
+        raise DatasetError(f'{entry}: damaged BEV cache entry ({type(e).__name__}: {e}); delete the folder and '
+                           'the next run rebuilds it') from None
     if 'skipped' in meta:  # entries built before skips were counted lack it
         print(describe(seq.name, meta['frames'], meta), flush=True)  # on every use, built now or before
-    return BevSequence(name=seq.name, images=np.load(entry / 'images.npy', mmap_mode='r'),
-                       positions=np.load(entry / 'positions.npy'), times=np.load(entry / 'times.npy'),
-                       source_index=np.load(entry / 'source_index.npy'))
+        check_skips(seq.name, meta, max_skip_share)  # an entry built under a looser max_skip_share too
+    return frames
 
 
 def _entry_name(seq_name: str, settings: dict) -> str:
@@ -174,18 +187,21 @@ def _build(seq: LidarSequence, settings: dict, bev: dict, entry: Path, progress:
     summary = skip_summary(seq, empty, reads.returned)
     check_skips(seq.name, summary, max_skip_share)
     entry.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix='.tmp-'))
-    try:
-        np.save(tmp / 'images.npy', np.stack(images) if images else np.zeros((0, 1, 1), np.uint8))
-        np.save(tmp / 'positions.npy', seq.poses[kept, :3, 3].astype(np.float64))
-        np.save(tmp / 'times.npy', np.asarray(seq.times, dtype=np.float64)[kept])
-        np.save(tmp / 'source_index.npy', kept)
+    for stale in entry.parent.glob(f'.tmp-{entry.name}-*'):  # left by a killed build of this entry (we hold its lock)
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix=f'.tmp-{entry.name}-'))
+    try:  # each file on disk (fsync) before the folder is renamed into place: a crash leaves no empty file
+        atomic_save_npy(tmp / 'images.npy', np.stack(images) if images else np.zeros((0, 1, 1), np.uint8))
+        atomic_save_npy(tmp / 'positions.npy', seq.poses[kept, :3, 3].astype(np.float64))
+        atomic_save_npy(tmp / 'times.npy', np.asarray(seq.times, dtype=np.float64)[kept])
+        atomic_save_npy(tmp / 'source_index.npy', kept)
         meta = {'name': seq.name, 'settings': settings, 'frames': int(len(kept)),
                 'scans': int(len(seq)), 'skipped_empty': empty, **summary}
-        (tmp / 'meta.json').write_text(json.dumps(meta, indent=2, default=str))
+        atomic_write_text(tmp / 'meta.json', json.dumps(meta, indent=2, default=str))
         if entry.exists():
             shutil.rmtree(entry)
         tmp.rename(entry)
+        fsync_folder(entry.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -222,8 +238,14 @@ def load_or_build_scan_context(seq: LidarSequence, frames: BevSequence, source: 
         for k, i in enumerate(tqdm(frames.source_index, desc=f'Scan Context {seq.name}', unit='scan',
                                    disable=not progress, leave=False)):
             desc[k] = scan_context(frame_points(seq, int(i), aggregate_n), **settings)
+        remove_stale_temps(path.parent)  # a killed build's temporary files (their writers are gone)
         atomic_save_npy(path, desc)
 
     build_once(Path(cache_dir) / 'locks' / f'scan_context-{path.stem}.lock', path.is_file, build)
-    return ScanContextSequence(name=seq.name, descriptors=np.load(path), positions=frames.positions,
+    try:
+        descriptors = np.load(path)
+    except (OSError, ValueError, EOFError) as e:
+        raise DatasetError(f'{path}: damaged Scan Context cache file ({type(e).__name__}: {e}); delete it and the '
+                           'next run rebuilds it') from None
+    return ScanContextSequence(name=seq.name, descriptors=descriptors, positions=frames.positions,
                                times=frames.times)

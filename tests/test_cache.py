@@ -123,3 +123,50 @@ def test_nonfinite_points_are_counted_once_per_scan_and_limited(tmp_path):
     seq.points = points
     with pytest.raises(DatasetError, match='toy/00: 6000 of 8500 points read are non-finite'):
         load_or_build(seq, {'loader': 'toy2'}, BEV, tmp_path, progress=False)
+
+
+def test_a_damaged_or_incomplete_entry_is_named_or_rebuilt_and_a_killed_builds_files_go(tmp_path):
+    seq = ToySequence()
+    good = load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
+    (entry,) = tmp_path.glob('bev/toy_00-*')
+    (entry / 'source_index.npy').unlink()  # an entry from before source_index.npy: built again, not a crash
+    killed = tmp_path / 'bev' / f'.tmp-{entry.name}-x1y2'  # a build of this entry killed half-way
+    killed.mkdir()
+    (killed / 'images.npy').write_bytes(b'partial')
+    again = load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
+    assert np.array_equal(again.images, good.images) and (entry / 'source_index.npy').is_file()
+    assert not killed.exists() and not list(tmp_path.glob('bev/.tmp-*')) and not list(entry.glob('.*.tmp'))
+    reads = seq.reads
+    images = (entry / 'images.npy').read_bytes()
+    (entry / 'images.npy').write_bytes(images[:len(images) // 2])  # a crash of the machine mid-write
+    with pytest.raises(DatasetError, match=rf'{entry}: damaged BEV cache entry \(ValueError: .*\); delete the '
+                                           'folder and the next run rebuilds it'):
+        load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
+    (entry / 'images.npy').write_bytes(images)
+    (entry / 'meta.json').write_text('')
+    with pytest.raises(DatasetError, match=rf'{entry}: damaged BEV cache entry \(JSONDecodeError'):
+        load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
+    assert seq.reads == reads  # named, never silently rebuilt over
+
+
+def test_a_reused_entry_is_held_to_the_max_skip_share_of_the_run_that_uses_it(tmp_path):
+    seq = ToySequence()  # 1 of 6 scans (17 %) gives an empty image
+    load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False, max_skip_share=0.5)
+    with pytest.raises(DatasetError, match=r'toy/00: skipped 1 of 6 scans \(empty_bev 1\), 17 % > the 10 %'):
+        load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False, max_skip_share=0.1)
+
+
+def test_scan_context_cache_drops_a_killed_builds_file_and_names_a_damaged_one(tmp_path):
+    from datasets.cache import load_or_build_scan_context
+    seq = ToySequence()
+    frames = load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
+    (tmp_path / 'scan_context').mkdir()
+    killed = tmp_path / 'scan_context' / '.toy_00-abc.npy.999999999.x1y2.tmp'  # its writer (that pid) is gone
+    killed.write_bytes(b'partial')
+    settings = {'rings': 4, 'sectors': 8, 'max_range_m': 40.0}
+    a = load_or_build_scan_context(seq, frames, {'loader': 'toy'}, settings, 1, tmp_path, progress=False)
+    assert a.descriptors.shape == (5, 4, 8) and not killed.exists()
+    (path,) = (tmp_path / 'scan_context').glob('*.npy')
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(DatasetError, match=rf'{path}: damaged Scan Context cache file \(ValueError'):
+        load_or_build_scan_context(seq, frames, {'loader': 'toy'}, settings, 1, tmp_path, progress=False)

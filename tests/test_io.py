@@ -45,3 +45,28 @@ def test_an_output_path_that_cannot_be_a_file_is_named_before_the_work(tmp_path)
     with pytest.raises(ValueError, match=r'--stats-out .*folder: is a folder; give a file name'):
         check_out_file(tmp_path / 'folder', '--stats-out')
     assert sorted(p.name for p in tmp_path.iterdir()) == ['a.pth', 'folder']  # nothing created
+
+
+def test_a_full_disk_names_the_file_and_leaves_no_temporary_file(tmp_path, monkeypatch):
+    import errno
+    import utils.io
+
+    def full(*args, **kw):
+        raise OSError(errno.ENOSPC, 'No space left on device')
+    monkeypatch.setattr(utils.io.os, 'fsync', full)
+    with pytest.raises(OSError, match=rf"No space left on device: '{tmp_path / 'ckpt.pth'}'"):
+        atomic_torch_save(tmp_path / 'ckpt.pth', {'x': torch.zeros(3)})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_folder_probed_by_folder_holder_is_still_taken(tmp_path):
+    """folder_holder takes the lock for an instant to ask who holds it; hold_folder meanwhile waits, not fails."""
+    import fcntl
+    import threading
+    from utils.locks import hold_folder
+    (tmp_path / 'run').mkdir()
+    probe = open(tmp_path / 'run' / '.lock', 'a+')
+    fcntl.flock(probe, fcntl.LOCK_EX)
+    threading.Timer(0.2, probe.close).start()  # a probe that lets go after 0.2 s
+    hold_folder(tmp_path / 'run', 'test')
+    assert (tmp_path / 'run' / '.lock').read_text().startswith(f'pid {os.getpid()} (test)')

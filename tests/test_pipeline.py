@@ -48,6 +48,34 @@ def test_train_offline_then_eval(cache, tmp_path):
     assert '| roads |' in res.stdout
 
 
+def test_killed_offline_training_resumes_to_the_same_weights_and_run_ocl_asks_it_to(cache, tmp_path, monkeypatch):
+    full, killed = tmp_path / 'full', tmp_path / 'killed'
+    args = ['configs/debug.yaml', f'cache_dir={cache}', 'pretrain.epochs=3']
+    run('train_offline.py', *args, f'pretrain.run_dir={full}')
+    proc = subprocess.Popen([sys.executable, 'train_offline.py', *args, f'pretrain.run_dir={killed}'], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline and not (killed / 'checkpoint.pth').is_file():
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)  # after its first epoch's checkpoint, before the last
+    proc.wait()
+    assert (killed / 'checkpoint.pth').is_file() and not (killed / 'done').exists(), 'not killed mid-training'
+    run('train_offline.py', *args, f'pretrain.run_dir={killed}', '--resume')
+    assert 'resumed from' in (killed / 'log.txt').read_text()
+    a, b = (torch.load(d / 'model.pth', weights_only=True)['model'] for d in (full, killed))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # run_ocl.py's shared offline model is built with --resume, so a killed one goes on from its last epoch
+    import run_ocl
+    from utils.config import load_config
+    calls = []
+    monkeypatch.setattr(run_ocl.subprocess, 'run',
+                        lambda cmd, **kw: calls.append(cmd) or subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(run_ocl, 'build_once', lambda lock, built, build: build())
+    run_ocl.pretrained_checkpoint(load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path / "c"}']),
+                                  ['configs/debug.yaml'], [])
+    assert calls and calls[0][1].endswith('train_offline.py') and calls[0][2] == '--resume'
+
+
 def test_same_seed_same_results_and_clear_errors(cache, tmp_path):
     ocl(cache, tmp_path / 'r1')
     ocl(cache, tmp_path / 'r2')
@@ -535,6 +563,9 @@ def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path
     with pytest.raises(CheckpointError, match=r"last.pth: written with settings .*'loop_closure.retired_key'"):
         run_ocl.check_before_work(cfg, resume=True)
     del old['loop_closure']['retired_key']
+    moved = {**old, 'run_dir': '/elsewhere/run', 'cache_dir': '/elsewhere/cache'}  # a run folder or cache moved
+    write(moved)
+    assert run_ocl.check_before_work(cfg, resume=True)['config'] == moved
     old['memory']['size'] = 30
     write(old)
     with pytest.raises(ConfigError, match=r'different config \(changed: memory\)'):

@@ -1,5 +1,6 @@
 """sweep.py with a fake runner (no training), and the committed Table II / III cell configs."""
 import json
+import subprocess
 import sys
 import threading
 import types
@@ -49,7 +50,7 @@ def test_first_seed_runs_only_the_later_seeds(tmp_path, fake_launch):
         sweep.main([CELLS[0], '--first-seed', '-1', '--root', str(tmp_path)])
 
 
-def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch):
+def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch, monkeypatch, capsys):
     args = [*CELLS, '--seeds', '2', '--root', str(tmp_path)]
     sweep.main(args)
     crashed = tmp_path / 'table3' / 'd_all' / 's1'
@@ -60,6 +61,21 @@ def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch):
     assert crashed.is_dir()
     sweep.main(args + ['--clean'])
     assert not crashed.exists() and (tmp_path / 'table3' / 'd_all' / 's0' / 'done').is_file()
+    from utils.locks import _held
+    assert crashed.resolve() not in _held  # held while removed, then let go
+    # a run that takes its folder after --clean asked who holds it keeps the folder
+    (crashed / 'checkpoints').mkdir(parents=True)
+    proc = subprocess.Popen([sys.executable, '-c', 'import sys; from utils.locks import hold_folder; '
+                             'hold_folder(sys.argv[1], "late.py"); print("held", flush=True); sys.stdin.read()',
+                             str(crashed)], cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline() == 'held\n'
+        monkeypatch.setattr(sweep, 'folder_holder', lambda folder: None)  # as if asked just before it started
+        sweep.main(args + ['--clean'])
+        assert (crashed / 'checkpoints').is_dir() and 'late.py' in capsys.readouterr().out
+    finally:
+        proc.kill()
+        proc.wait()
     sweep.main(args)
     assert [job.run_dir for job, _ in fake_launch[4:]] == [crashed]
 

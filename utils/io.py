@@ -42,10 +42,21 @@ def _atomic(path: Path, write) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.filename is None:  # a full disk says which file (cache or run folder)
+            e.filename = str(path)
         raise
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make the renames in a folder durable (POSIX: a rename reaches the disk with its folder's entry)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def remove_stale_temps(folder: Path) -> list[Path]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
@@ -50,17 +51,29 @@ def hold_folder(folder: Path, script: str) -> None:
         return
     folder.mkdir(parents=True, exist_ok=True)
     f = open(folder / '.lock', 'a+')
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
+    for attempt in range(20):  # folder_holder takes the lock for an instant to ask: not a holder, so retry
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            if attempt < 19:
+                time.sleep(0.05)
+    else:
         f.seek(0)
         holder = f.read().strip() or 'another process'
         f.close()
-        raise FolderBusy(f'{folder} is in use by {holder}; wait for it to end or use another folder') from None
+        raise FolderBusy(f'{folder} is in use by {holder}; wait for it to end or use another folder')
     f.truncate(0)
     f.write(f'pid {os.getpid()} ({script})\n')
     f.flush()
     _held[folder.resolve()] = f
+
+
+def release_folder(folder: Path) -> None:
+    """Let go of a folder this process holds (hold_folder), e.g. once sweep.py --clean has removed it."""
+    f = _held.pop(Path(folder).resolve(), None)
+    if f is not None:
+        f.close()
 
 
 def folder_holder(folder: Path) -> str | None:
