@@ -70,3 +70,15 @@ def test_a_folder_probed_by_folder_holder_is_still_taken(tmp_path):
     threading.Timer(0.2, probe.close).start()  # a probe that lets go after 0.2 s
     hold_folder(tmp_path / 'run', 'test')
     assert (tmp_path / 'run' / '.lock').read_text().startswith(f'pid {os.getpid()} (test)')
+
+
+def test_a_device_or_pipe_is_never_replaced_by_an_atomic_write(tmp_path):
+    # The write goes to a temporary file renamed over the path: over /dev/null (or a terminal) as root that
+    # would put a regular file in place of the device.
+    pipe = tmp_path / 'pipe'
+    os.mkfifo(pipe)
+    with pytest.raises(ValueError, match=r'--out .*pipe: not a regular file'):
+        check_out_file(pipe)
+    with pytest.raises(ValueError, match=r'pipe: not a regular file \(a device, pipe or folder\)'):
+        atomic_write_text(pipe, 'x')
+    assert stat.S_ISFIFO(os.stat(pipe).st_mode)  # (a real device is not risked here: a regression would replace it)

@@ -32,6 +32,8 @@ def _umask() -> int:
 
 def _atomic(path: Path, write) -> None:
     path = Path(path)
+    if path.exists() and not path.is_file():  # the rename would put a file in place of a device, pipe or folder
+        raise ValueError(f'{path}: not a regular file (a device, pipe or folder); give a file name')
     path.parent.mkdir(parents=True, exist_ok=True)
     # the writer's pid in the name tells remove_stale_temps whether the temporary file may still be in use
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f'.{path.name}.{os.getpid()}.', suffix='.tmp')
@@ -92,6 +94,8 @@ def check_out_file(path: Path | str, flag: str = '--out') -> Path:
     path = Path(path)
     if path.is_dir():
         raise ValueError(f'{flag} {path}: is a folder; give a file name')
+    if path.exists() and not path.is_file():  # /dev/stdout: the atomic rename would replace it, not write to it
+        raise ValueError(f'{flag} {path}: not a regular file (a device or pipe); give a file name')
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
