@@ -34,6 +34,16 @@ def test_torch_load_names_a_missing_or_broken_file(tmp_path):
     with pytest.raises(CheckpointError, match=r'random\.pth: cannot be read: not a checkpoint of tensors') as e:
         torch_load(tmp_path / 'random.pth')
     assert 'weights_only=False' not in str(e.value)  # torch's advice: unsafe, and no fix for a foreign file
+    atomic_torch_save(tmp_path / 'ok.pth', {'w': torch.arange(500.0), 'progress': {'env': 1}})
+    good = (tmp_path / 'ok.pth').read_bytes()
+    for i in range(0, len(good), 7):  # a flipped bit (a bad disk) loads or is a CheckpointError, never a traceback
+        flipped = bytearray(good)
+        flipped[i] ^= 0x10
+        (tmp_path / 'flip.pth').write_bytes(bytes(flipped))
+        try:
+            torch_load(tmp_path / 'flip.pth')
+        except CheckpointError as e:
+            assert str(e).startswith(f'{tmp_path / "flip.pth"}: cannot be read')
 
 
 def test_an_output_path_that_cannot_be_a_file_is_named_before_the_work(tmp_path):
