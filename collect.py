@@ -49,7 +49,9 @@ def main(argv=None) -> None:
         records = only_seeds(records, args.seeds)
     new = [slim(r, args.sweep) for r in records]
     bare = next((r['run'] for r in new if Path(r['run']).parent == Path('.')), None)
-    if bare:  # a setting folder: its runs would lose the setting's name, which the tables and --only read
+    if bare is not None:  # a setting or run folder: its runs would lose the setting's name, which tables read
+        if bare == '.':
+            raise RecordError(f'{args.sweep}: a run folder; give the sweep folder that holds its setting folder')
         raise RecordError(f'{args.sweep}: a setting folder (its run {bare} lies right below it); give the sweep folder '
                           f'above it, {args.sweep.resolve().parent}, with --only {args.sweep.resolve().name}')
     kept = []

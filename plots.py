@@ -84,9 +84,11 @@ def display_name(rec: dict) -> str:
     """A run's method as a paper figure names it: 'Source-only', 'ER, M = 200', 'OCLPlace [a], M = 500'."""
     name = METHOD_NAMES.get(rec['method'], rec['method'])
     if beyond_paper(rec):
-        return f'{name} ({setting(rec)}), M = {rec["memory_size"]}'
+        name += f' ({setting(rec)})'
     if rec['method'] in NO_MEMORY:
         return name
+    if beyond_paper(rec):
+        return f'{name}, M = {rec["memory_size"]}'
     flags = switches(rec)
     if rec['method'] == 'oclplace' and not all(flags):
         tag = next((t for t, f in TABLE3_ROWS.items() if f == flags), None)

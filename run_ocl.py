@@ -40,7 +40,7 @@ from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, check_initial_weights, load_weights, set_precision
 from utils.config import ConfigError, config_hash, load_config, origin, split_args, stored_config
-from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
+from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint, torch_load
 from utils.locks import build_once
 from utils.runtime import machine, resolve_device, script_main, start_run, stream_blas_limits
 from utils.seed import rng_state, seed_everything, set_rng_state
@@ -90,6 +90,12 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
 
     def train() -> None:
         print(f'no offline model for these settings yet: running train_offline.py into {out}')
+        try:  # a killed pre-training's checkpoint goes on (--resume below); a damaged one would fail every run
+            if (out / 'checkpoint.pth').is_file():
+                torch_load(out / 'checkpoint.pth')
+        except CheckpointError as e:
+            print(f'note: {e}; the offline training starts afresh')
+            (out / 'checkpoint.pth').unlink()
         # --resume: a pre-training killed with its run (hours at paper scale) goes on from its last epoch
         cmd = [sys.executable, str(Path(__file__).with_name('train_offline.py')), '--resume', *files, *overrides,
                f'pretrain.run_dir={out}', f'progress={str(cfg["progress"]).lower()}', f'num_threads={threads}']

@@ -37,7 +37,7 @@ from datasets.base import ROW_REASONS, DatasetError, LidarSequence, aggregate
 from models.bev import bev_image
 from models.scan_context import scan_context
 from utils.config import config_hash
-from utils.io import atomic_save_npy, atomic_write_text, fsync_folder, remove_stale_temps
+from utils.io import atomic_save_npy, atomic_write_text, fsync_folder
 from utils.locks import build_once
 
 CACHE_VERSION = 1  # bump when the BEV code changes its output
@@ -238,7 +238,8 @@ def load_or_build_scan_context(seq: LidarSequence, frames: BevSequence, source: 
         for k, i in enumerate(tqdm(frames.source_index, desc=f'Scan Context {seq.name}', unit='scan',
                                    disable=not progress, leave=False)):
             desc[k] = scan_context(frame_points(seq, int(i), aggregate_n), **settings)
-        remove_stale_temps(path.parent)  # a killed build's temporary files (their writers are gone)
+        for stale in path.parent.glob(f'.{path.name}.*.tmp'):  # a killed build's of this file (we hold its lock)
+            stale.unlink(missing_ok=True)
         atomic_save_npy(path, desc)
 
     build_once(Path(cache_dir) / 'locks' / f'scan_context-{path.stem}.lock', path.is_file, build)

@@ -1,5 +1,6 @@
 """BEV cache: built once, read back identically, keyed by every image-changing setting, causal subsampling."""
 import json
+import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -160,13 +161,16 @@ def test_scan_context_cache_drops_a_killed_builds_file_and_names_a_damaged_one(t
     from datasets.cache import load_or_build_scan_context
     seq = ToySequence()
     frames = load_or_build(seq, {'loader': 'toy'}, BEV, tmp_path, progress=False)
-    (tmp_path / 'scan_context').mkdir()
-    killed = tmp_path / 'scan_context' / '.toy_00-abc.npy.999999999.x1y2.tmp'  # its writer (that pid) is gone
-    killed.write_bytes(b'partial')
     settings = {'rings': 4, 'sectors': 8, 'max_range_m': 40.0}
-    a = load_or_build_scan_context(seq, frames, {'loader': 'toy'}, settings, 1, tmp_path, progress=False)
-    assert a.descriptors.shape == (5, 4, 8) and not killed.exists()
+    load_or_build_scan_context(seq, frames, {'loader': 'toy'}, settings, 1, tmp_path, progress=False)
     (path,) = (tmp_path / 'scan_context').glob('*.npy')
+    path.unlink()
+    killed = path.with_name(f'.{path.name}.999999999.x1y2.tmp')  # a build of this file killed mid-write
+    other = path.with_name(f'.other-entry.npy.{os.getpid()}.x1y2.tmp')  # another entry's, being written now
+    killed.write_bytes(b'partial')
+    other.write_bytes(b'partial')
+    a = load_or_build_scan_context(seq, frames, {'loader': 'toy'}, settings, 1, tmp_path, progress=False)
+    assert a.descriptors.shape == (5, 4, 8) and not killed.exists() and other.exists()
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(DatasetError, match=rf'{path}: damaged Scan Context cache file \(ValueError'):
         load_or_build_scan_context(seq, frames, {'loader': 'toy'}, settings, 1, tmp_path, progress=False)

@@ -22,6 +22,7 @@ def test_atomic_writes_respect_the_umask(tmp_path, umask, mode):
         {'config.yaml': mode, 'results.json': mode, 'last.pth': mode}
 
 
+@pytest.mark.filterwarnings('ignore:Detected pickle protocol')  # torch's, for a flipped protocol byte
 def test_torch_load_names_a_missing_or_broken_file(tmp_path):
     with pytest.raises(CheckpointError, match=r'nope\.pth: checkpoint not found'):
         torch_load(tmp_path / 'nope.pth')
@@ -34,9 +35,9 @@ def test_torch_load_names_a_missing_or_broken_file(tmp_path):
     with pytest.raises(CheckpointError, match=r'random\.pth: cannot be read: not a checkpoint of tensors') as e:
         torch_load(tmp_path / 'random.pth')
     assert 'weights_only=False' not in str(e.value)  # torch's advice: unsafe, and no fix for a foreign file
-    atomic_torch_save(tmp_path / 'ok.pth', {'w': torch.arange(500.0), 'progress': {'env': 1}})
+    atomic_torch_save(tmp_path / 'ok.pth', {'w': torch.arange(50.0), 'progress': {'env': 1}})
     good = (tmp_path / 'ok.pth').read_bytes()
-    for i in range(0, len(good), 7):  # a flipped bit (a bad disk) loads or is a CheckpointError, never a traceback
+    for i in range(len(good)):  # a flipped bit (a bad disk) loads or is a CheckpointError, never a traceback
         flipped = bytearray(good)
         flipped[i] ^= 0x10
         (tmp_path / 'flip.pth').write_bytes(bytes(flipped))
@@ -92,3 +93,24 @@ def test_a_device_or_pipe_is_never_replaced_by_an_atomic_write(tmp_path):
     with pytest.raises(ValueError, match=r'pipe: not a regular file \(a device, pipe or folder\)'):
         atomic_write_text(pipe, 'x')
     assert stat.S_ISFIFO(os.stat(pipe).st_mode)  # (a real device is not risked here: a regression would replace it)
+
+
+def test_a_folder_removed_while_a_run_waits_for_it_is_taken_anew(tmp_path):
+    """sweep.py --clean holds a folder while it removes it; a run waiting for the lock then locks the new
+    folder's lock file, not the removed one's (it would write into a folder that no longer exists)."""
+    import fcntl
+    import shutil
+    import threading
+    from utils.locks import _held, hold_folder
+    run = tmp_path / 'run'
+    run.mkdir()
+    cleaner = open(run / '.lock', 'a+')
+    fcntl.flock(cleaner, fcntl.LOCK_EX)
+
+    def clean():
+        shutil.rmtree(run)
+        cleaner.close()
+    threading.Timer(0.2, clean).start()
+    hold_folder(run, 'late')
+    assert run.is_dir() and (run / '.lock').read_text().startswith(f'pid {os.getpid()} (late)')
+    assert os.path.samestat(os.fstat(_held[run.resolve()].fileno()), os.stat(run / '.lock'))

@@ -71,9 +71,14 @@ def test_killed_offline_training_resumes_to_the_same_weights_and_run_ocl_asks_it
     monkeypatch.setattr(run_ocl.subprocess, 'run',
                         lambda cmd, **kw: calls.append(cmd) or subprocess.CompletedProcess(cmd, 0))
     monkeypatch.setattr(run_ocl, 'build_once', lambda lock, built, build: build())
-    run_ocl.pretrained_checkpoint(load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path / "c"}']),
-                                  ['configs/debug.yaml'], [])
+    cfg = load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path / "c"}'])
+    run_ocl.pretrained_checkpoint(cfg, ['configs/debug.yaml'], [])
     assert calls and calls[0][1].endswith('train_offline.py') and calls[0][2] == '--resume'
+    out = Path(next(a for a in calls[0] if a.startswith('pretrain.run_dir=')).split('=', 1)[1])
+    out.mkdir(parents=True)
+    (out / 'checkpoint.pth').write_bytes(b'damaged')  # would fail every run's --resume: dropped, a note says so
+    run_ocl.pretrained_checkpoint(cfg, ['configs/debug.yaml'], [])
+    assert len(calls) == 2 and not (out / 'checkpoint.pth').exists()
 
 
 def test_same_seed_same_results_and_clear_errors(cache, tmp_path):

@@ -144,7 +144,8 @@ def torch_load(path: Path) -> Any:
     except pickle.UnpicklingError:  # torch's own message advises weights_only=False: unsafe, and not the fix
         raise CheckpointError(f'{path}: cannot be read: not a checkpoint of tensors and plain data '
                               '(torch.load, weights_only=True)') from None
-    except Exception as e:  # anything else torch's parser meets in a truncated, damaged or foreign file
+    except (OSError, RuntimeError, EOFError, ValueError, IndexError, KeyError) as e:  # what torch's parser meets
+        # in a truncated, damaged (a flipped bit: UnicodeDecodeError, ValueError, IndexError) or foreign file
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointError(f'{path}: cannot be read (truncated, damaged, or not a torch file): {first}') from None
 

@@ -49,20 +49,28 @@ def hold_folder(folder: Path, script: str) -> None:
     folder = Path(folder)
     if folder.resolve() in _held:  # this process holds it already (a second start_run in one interpreter)
         return
-    folder.mkdir(parents=True, exist_ok=True)
-    f = open(folder / '.lock', 'a+')
     for attempt in range(20):  # folder_holder takes the lock for an instant to ask: not a holder, so retry
+        folder.mkdir(parents=True, exist_ok=True)
+        f = open(folder / '.lock', 'a+')
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            break
         except BlockingIOError:
-            if attempt < 19:
-                time.sleep(0.05)
-    else:
-        f.seek(0)
-        holder = f.read().strip() or 'another process'
+            if attempt == 19:
+                f.seek(0)
+                holder = f.read().strip() or 'another process'
+                f.close()
+                raise FolderBusy(f'{folder} is in use by {holder}; wait for it to end or use another folder')
+            f.close()
+            time.sleep(0.05)
+            continue
+        try:  # the folder may have been removed while we waited (sweep.py --clean): then lock the new one
+            if os.path.samestat(os.fstat(f.fileno()), os.stat(folder / '.lock')):
+                break
+        except FileNotFoundError:
+            pass
         f.close()
-        raise FolderBusy(f'{folder} is in use by {holder}; wait for it to end or use another folder')
+    else:
+        raise FolderBusy(f'{folder}: removed and made again while this process waited for it; start it again')
     f.truncate(0)
     f.write(f'pid {os.getpid()} ({script})\n')
     f.flush()
