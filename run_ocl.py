@@ -35,7 +35,8 @@ import torch
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import environment_names, load_environments, load_scan_contexts, real_roots, synthetic_source
+from datasets.protocol import (environment_names, load_environments, load_scan_contexts, offline_model_settings,
+                               real_roots)
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, check_initial_weights, load_weights, set_precision
@@ -71,21 +72,13 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     """The offline model for this config: pretrain.checkpoint, or a shared one trained on first use."""
     if cfg['pretrain']['checkpoint']:
         return Path(cfg['pretrain']['checkpoint'])
-    block = cfg[cfg['protocol']]
-    names = environment_names(cfg)
-    trained = names if cfg['pretrain']['environments'] == 'all' else names[:1]
     # The run seed is not part of the key: every seed of a setting starts from one offline model (pretrain.seed).
     # What changes the model's numbers is: the data (world settings and generator), the thread count, the memory
     # layout, the precision and the device.
     threads = cfg['pretrain']['num_threads'] or os.cpu_count() or 1  # not the run's: sweep workers share it
-    key = config_hash({'protocol': cfg['protocol'], 'envs': trained,
-                       'env_cfg': {n: block['environments'][n] for n in trained},
-                       'data': synthetic_source(cfg) if cfg['protocol'] == 'synthetic' else block['data_root'],
-                       'bev': cfg['bev'], 'model': cfg['model'],
-                       'pretrain': {k: v for k, v in cfg['pretrain'].items()
-                                    if k not in ('checkpoint', 'run_dir', 'num_threads')},  # threads: below
-                       'numerics': {'threads': threads, 'channels_last': cfg['channels_last'],
-                                    'precision': cfg['precision'], 'device': resolve_device(cfg).type}})
+    settings = offline_model_settings(cfg)
+    settings['numerics'] = {'threads': threads, **settings['numerics']}
+    key = config_hash(settings)
     out = Path(cfg['cache_dir']) / 'pretrained' / key
 
     def train() -> None:

@@ -15,7 +15,8 @@ of configs/debug.yaml. Progress shows in the test max-F1.
     python train_offline.py                                  # synthetic world, environment 'roads'
     python train_offline.py configs/cpu.yaml                 # the CPU preset
     python train_offline.py --dataset kitti --root /data/kitti/odometry   # real KITTI 00
-    python train_offline.py configs/cpu.yaml --resume        # continue a killed run
+    python train_offline.py configs/cpu.yaml --resume        # continue a killed run (same settings; more
+                                                             # pretrain.epochs may follow)
 Outputs go to pretrain.run_dir (default runs/pretrain): model.pth (the model to use), checkpoint.pth (resume),
 results.json, log.txt, config.yaml, done.
 """
@@ -31,13 +32,13 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import environment_names, load_environments, real_roots
+from datasets.protocol import environment_names, load_environments, offline_model_settings, real_roots
 from models.bev import to_network_input
 from models.bevplace import (build_model, check_initial_weights, init_netvlad_kmeans, load_torchvision_resnet34,
                              load_weights)
 from models.losses import active_share, lazy_triplet_loss
-from utils.config import ConfigError, load_config, split_args
-from utils.io import atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
+from utils.config import ConfigError, load_config, split_args, stored_config
+from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint
 from utils.runtime import resolve_device, script_main, start_run
 from utils.seed import rng_state, seed_everything, set_rng_state
 
@@ -120,6 +121,30 @@ def mine_tuples(desc: np.ndarray, positions: np.ndarray, pos_r: float, neg_r: fl
     return tuples
 
 
+def check_resume(cfg: dict, stored: dict | None, ckpt_path: Path) -> None:
+    """A ConfigError naming what changed when the checkpoint was trained with other settings that its weights
+    depend on (datasets.protocol.offline_model_settings; more epochs, another thread count or device may
+    follow); the online settings do not count: runs of every method and seed share one offline model."""
+    if not isinstance(stored, dict):
+        return
+    try:
+        stored = stored_config(stored, str(ckpt_path))
+    except ConfigError as e:
+        raise CheckpointError(f'{ckpt_path}: written with settings this repository no longer has ({e}); start '
+                              'without --resume') from None
+
+    def comparable(c: dict) -> dict:
+        s = offline_model_settings(c)
+        s['pretrain'] = {k: v for k, v in s['pretrain'].items() if k != 'epochs'}
+        s['numerics'].pop('device')
+        return s
+    now, then = comparable(cfg), comparable(stored)
+    changed = sorted(k for k in now if now[k] != then[k])
+    if changed:
+        raise ConfigError(f'{ckpt_path}: --resume with a different config (changed: {", ".join(changed)}); use '
+                          'another pretrain.run_dir or the same settings')
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     files, overrides = split_args(args.args)
@@ -143,6 +168,7 @@ def main(argv=None) -> None:
     ck = None
     if args.resume and ckpt_path.is_file():
         ck = load_checkpoint(ckpt_path, ('model', 'optimizer', 'rng', 'torch_gen', 'epoch', 'history'))
+        check_resume(cfg, ck.get('config'), ckpt_path)
     device = resolve_device(cfg)
 
     # ==== run folder, threads, seed (pretrain.seed: the online seeds of one setting share this model) ====

@@ -69,6 +69,23 @@ def synthetic_source(cfg: dict) -> dict:
     return {'loader': 'synthetic', 'world': world, 'generator': GENERATOR_VERSION}
 
 
+def offline_model_settings(cfg: dict) -> dict:
+    """What an offline model's weights depend on besides the thread count: the environments it is trained on
+    (the first, or every one for pretrain.environments 'all') with their blocks and raw data, the BEV images,
+    the network, the pre-training settings and the numerics. The shared offline model's cache key
+    (run_ocl.py, with the thread count added) and train_offline.py's --resume check read it; the online
+    settings (method, memories, seed) are not in it: the runs of one setting share one offline model."""
+    from utils.runtime import resolve_device
+    block, names = cfg[cfg['protocol']], environment_names(cfg)
+    trained = names if cfg['pretrain']['environments'] == 'all' else names[:1]
+    return {'protocol': cfg['protocol'], 'envs': trained, 'env_cfg': {n: block['environments'][n] for n in trained},
+            'data': synthetic_source(cfg) if cfg['protocol'] == 'synthetic' else block['data_root'],
+            'bev': cfg['bev'], 'model': cfg['model'],
+            'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir', 'num_threads')},
+            'numerics': {'channels_last': cfg['channels_last'], 'precision': cfg['precision'],
+                         'device': resolve_device(cfg).type}}
+
+
 def real_roots(cfg: dict, names: list[str]) -> dict[str, Path]:
     """Each real environment's dataset folder (real.data_root / its path), DatasetError naming the first that is
     unset or missing: cheap, so the scripts check it before they create a run folder."""

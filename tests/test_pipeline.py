@@ -64,6 +64,10 @@ def test_killed_offline_training_resumes_to_the_same_weights_and_run_ocl_asks_it
     assert 'resumed from' in (killed / 'log.txt').read_text()
     a, b = (torch.load(d / 'model.pth', weights_only=True)['model'] for d in (full, killed))
     assert all(torch.equal(a[k], b[k]) for k in a)
+    # the online seed and method do not matter (every run of a setting shares the model); its own settings do
+    run('train_offline.py', *args, f'pretrain.run_dir={killed}', '--resume', 'seed=5', 'method.name=er')
+    bad = run('train_offline.py', *args, f'pretrain.run_dir={killed}', '--resume', 'pretrain.lr=0.5', check=False)
+    assert bad.returncode != 0 and 'checkpoint.pth: --resume with a different config (changed: pretrain)' in bad.stderr
     # run_ocl.py's shared offline model is built with --resume, so a killed one goes on from its last epoch
     import run_ocl
     from utils.config import load_config
