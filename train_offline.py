@@ -121,10 +121,14 @@ def mine_tuples(desc: np.ndarray, positions: np.ndarray, pos_r: float, neg_r: fl
     return tuples
 
 
-def check_resume(cfg: dict, stored: dict | None, ckpt_path: Path) -> None:
+def check_resume(cfg: dict, stored: dict | None, ckpt_path: Path, stored_data: dict | None = None) -> None:
     """A ConfigError naming what changed when the checkpoint was trained with other settings that its weights
     depend on (datasets.protocol.offline_model_settings; more epochs, another thread count or device may
-    follow); the online settings do not count: runs of every method and seed share one offline model."""
+    follow); the online settings do not count: runs of every method and seed share one offline model.
+
+    stored_data: the checkpoint's own record of its raw data (offline_model_settings' 'data': world settings
+    and generator version, or the loader versions), since the stored config alone cannot show that a later
+    commit changed the generator or a loader; None for checkpoints written before it was recorded."""
     if not isinstance(stored, dict):
         return
     try:
@@ -139,7 +143,10 @@ def check_resume(cfg: dict, stored: dict | None, ckpt_path: Path) -> None:
         s['numerics'].pop('device')
         return s
     now, then = comparable(cfg), comparable(stored)
-    changed = sorted(k for k in now if now[k] != then[k])
+    if stored_data is not None:
+        then['data'] = stored_data
+    changed = sorted(k if k != 'data' else 'data (its settings, or a new world generator or loader version)'
+                     for k in now if now[k] != then[k])
     if changed:
         raise ConfigError(f'{ckpt_path}: --resume with a different config (changed: {", ".join(changed)}); use '
                           'another pretrain.run_dir or the same settings')
@@ -179,8 +186,9 @@ def main(argv=None) -> None:
     ck = None
     if args.resume and ckpt_path.is_file():
         ck = load_checkpoint(ckpt_path, ('model', 'optimizer', 'rng', 'torch_gen', 'epoch', 'history'))
-        check_resume(cfg, ck.get('config'), ckpt_path)
+        check_resume(cfg, ck.get('config'), ckpt_path, ck.get('data'))
     device = resolve_device(cfg)
+    data = offline_model_settings(cfg)['data']  # raw data with its generator or loader versions (--resume check)
 
     # ==== run folder, threads, seed (pretrain.seed: the online seeds of one setting share this model) ====
     cfg['num_threads'] = pc['num_threads'] or cfg['num_threads']
@@ -266,7 +274,7 @@ def main(argv=None) -> None:
         history.append(rec)
         print(line)
         atomic_torch_save(ckpt_path, {'model': model.state_dict(), 'optimizer': opt.state_dict(), 'epoch': epoch,
-                                      'config': cfg, 'git': git_revision(), 'rng': rng_state(rng),
+                                      'config': cfg, 'data': data, 'git': git_revision(), 'rng': rng_state(rng),
                                       'torch_gen': gen.get_state(), 'history': history})
 
     # ==== records ====

@@ -60,6 +60,8 @@ def test_killed_offline_training_resumes_to_the_same_weights_and_run_ocl_asks_it
     os.kill(proc.pid, signal.SIGKILL)  # after its first epoch's checkpoint, before the last
     proc.wait()
     assert (killed / 'checkpoint.pth').is_file() and not (killed / 'done').exists(), 'not killed mid-training'
+    from datasets.synthetic.world import GENERATOR_VERSION  # what the resume check compares with today's
+    assert torch.load(killed / 'checkpoint.pth', weights_only=True)['data']['generator'] == GENERATOR_VERSION
     run('train_offline.py', *args, f'pretrain.run_dir={killed}', '--resume')
     assert 'resumed from' in (killed / 'log.txt').read_text()
     a, b = (torch.load(d / 'model.pth', weights_only=True)['model'] for d in (full, killed))
@@ -83,6 +85,22 @@ def test_killed_offline_training_resumes_to_the_same_weights_and_run_ocl_asks_it
     (out / 'checkpoint.pth').write_bytes(b'damaged')  # would fail every run's --resume: dropped, a note says so
     run_ocl.pretrained_checkpoint(cfg, ['configs/debug.yaml'], [])
     assert len(calls) == 2 and not (out / 'checkpoint.pth').exists()
+
+
+def test_offline_resume_refuses_a_checkpoint_of_an_older_world_generator(tmp_path):
+    """The stored config cannot show a generator (or loader) bump: the checkpoint's own data record does."""
+    import copy
+    import train_offline
+    from datasets.protocol import offline_model_settings
+    from utils.config import ConfigError, load_config
+    cfg = load_config(['configs/debug.yaml'], [f'cache_dir={tmp_path}'])
+    data = offline_model_settings(cfg)['data']
+    train_offline.check_resume(cfg, copy.deepcopy(cfg), tmp_path / 'checkpoint.pth', copy.deepcopy(data))
+    train_offline.check_resume(cfg, copy.deepcopy(cfg), tmp_path / 'checkpoint.pth', None)  # an older checkpoint
+    old = {**data, 'generator': data['generator'] - 1}
+    with pytest.raises(ConfigError, match=r'checkpoint.pth: --resume with a different config \(changed: data '
+                                          r'\(its settings, or a new world generator or loader version\)\)'):
+        train_offline.check_resume(cfg, copy.deepcopy(cfg), tmp_path / 'checkpoint.pth', old)
 
 
 def test_same_seed_same_results_and_clear_errors(cache, tmp_path):
