@@ -1,7 +1,8 @@
 """OCLPlace's memory flow (methods/oclplace.py): Alg. 1 passes feed the LTM once per triplet, with full-space
-scores, the end-of-environment consolidation keeps the LTM within its budget (ablation too), and replay
+scores, the end-of-environment consolidation keeps the LTM's hardest triplets within its budget, and replay
 batches over STM + LTM mine K distinct negative frames; tau_hard admits exactly the harder items, and
-forgetting and refreshing keep their frame schedules."""
+forgetting and refreshing keep their frame schedules. Each Table III switch (hardness consolidation, memory
+forgetting, loop-aware mining) changes what it must and the mechanism counters count what happened."""
 import numpy as np
 import pytest
 import torch
@@ -150,3 +151,93 @@ def test_forgetting_and_refreshing_run_on_their_frame_schedules():
     stream(m, 1, 23)
     assert refreshed == [7, 14, 21] and forgot == [5, 10, 15, 20]
     assert m.counters['forget_passes'] == 4
+
+
+def _median_tau_hard(m):
+    """tau_hard at the median item hardness of m's STM: the rule then admits about half the judged items.
+    Returns (tau, frame ids of the anchors it admits, frame ids of every judged item)."""
+    from memory.hardness import forgetting_step
+    items = m.stm.items
+    h = forgetting_step(items.desc, items.positions, items.env, m.mem['margin'], m.mem['tau_neg_m'],
+                        m.hp['pca_dim']).item_hardness
+    judged = np.flatnonzero(np.isfinite(h))
+    tau = float(np.sort(h[judged])[len(judged) // 2])
+    return tau, set(items.frame_id[judged[h[judged] > tau]].tolist()), set(items.frame_id[judged].tolist())
+
+
+def test_hardness_consolidation_off_stores_as_many_triplets_drawn_uniformly():
+    """Table III's ablation: the LTM gets as many triplets as the hardness rule would choose, but other ones,
+    drawn among the items that can form a triplet, and scored at random rather than by Eq. 11."""
+    on = _method(['methods.oclplace.memory_forgetting=false'])
+    off = _method(['methods.oclplace.memory_forgetting=false', 'methods.oclplace.hardness_consolidation=false'])
+    tau, hard, judged = _median_tau_hard(on)
+    on.hp['tau_hard'] = off.hp['tau_hard'] = tau
+    on.forget_and_consolidate()
+    off.forget_and_consolidate()
+    drawn = set(off.ltm.items.frame_id[ANCHOR::3].tolist())
+    assert set(on.ltm.items.frame_id[ANCHOR::3].tolist()) == hard
+    assert len(off.ltm) == len(hard) and drawn <= judged and drawn != hard
+    z = off.ltm.items.desc
+    eq11 = triplet_hardness(z[ANCHOR::3], z[POSITIVE::3], z[NEGATIVE::3], off.mem['margin'])
+    assert not np.allclose(off.ltm.hardness, eq11) and ((off.ltm.hardness >= 0) & (off.ltm.hardness < 1)).all()
+
+
+@pytest.mark.parametrize('hardness', [True, False])
+def test_end_of_environment_keeps_the_hardest_triplets_unless_ablated(hardness):
+    """After re-embedding, the full method keeps the budget's hardest triplets (one unit here); the ablation
+    keeps a uniformly random subset of the same size."""
+    m = _method([f'methods.oclplace.hardness_consolidation={str(hardness).lower()}',
+                 'methods.oclplace.ltm_budget=5', 'methods.oclplace.memory_forgetting=false'])
+    m.forget_and_consolidate()
+    z = m.embed(np.asarray(m.ltm.items.images))  # what end_env's re-embedding will compute
+    h = triplet_hardness(z[ANCHOR::3], z[POSITIVE::3], z[NEGATIVE::3], m.mem['margin'])
+    keys = np.asarray(_keys(m.ltm))
+    hardest = {tuple(k) for k in keys[np.argsort(-h, kind='stable')[:5]].tolist()}
+    m.end_env(1)
+    assert len(m.ltm) == 5 and (set(_keys(m.ltm)) == hardest) == hardness
+
+
+def test_memory_forgetting_off_prunes_nothing():
+    """The same STM as test_forgetting_prunes_pairs_without_valid_negatives, with the switch off: the pass
+    still scores every item, but the STM keeps all its pairs."""
+    m = _method(['memory.tau_neg_m=1000.0', 'methods.oclplace.memory_forgetting=false'], pairs=4)
+    m.forget_and_consolidate()
+    assert len(m.stm) == 8 and m.counters['pairs_pruned'] == 0 and m.counters['forget_passes'] == 1
+
+
+def _revisited(overrides):
+    """_method's 20 pairs plus 10 pairs that revisit the first 10 places 0.5 m aside, 1000 s later (beyond
+    gamma_s): loop-aware mining has loop positives to find."""
+    m = _method(['methods.oclplace.memory_forgetting=false', 'ocl.batch_size=16', *overrides])
+    rng = np.random.default_rng(1)
+    for k in range(10):
+        two = []
+        for j in range(2):
+            z = rng.standard_normal(m.dim).astype(np.float32)
+            two.append(frame(100 + 2 * k + j, x=20.0 * k + j + 0.5, env=1, time=1000.0 + 2 * k + j,
+                             image=rng.integers(0, 255, (16, 16)), desc=z / np.linalg.norm(z)))
+        m.stm.add_pair(pair(*two))
+    m.forget_and_consolidate()
+    return m
+
+
+@pytest.mark.parametrize('loop_aware', [True, False])
+def test_loop_aware_mining_switch_and_the_positives_counters(loop_aware):
+    """On: some positives are loop-closure candidates (Eq. 15-16); off (Table III rows without it): every
+    positive is the anchor's stored partner. The positives_* counters count the batches' branches."""
+    from memory.mining import BRANCH_LOOP, BRANCH_NAMES, BRANCH_PARTNER
+    m = _revisited([f'methods.oclplace.loop_aware_mining={str(loop_aware).lower()}'])
+    branches = []
+    for _ in range(5):
+        batch = m.make_batch()
+        assert set(batch.source) == {'stm', 'ltm'}
+        m.count_batch(batch)
+        branches.append(batch.branch)
+        if not loop_aware:
+            assert (batch.items.partner[batch.anchor] == batch.positive).all()
+    branches = np.concatenate(branches)
+    assert (branches == BRANCH_LOOP).any() == loop_aware
+    assert loop_aware or (branches == BRANCH_PARTNER).all()
+    for code, name in enumerate(BRANCH_NAMES[1:], start=1):
+        assert m.counters[f'positives_{name}'] == np.count_nonzero(branches == code)
+    assert m.counters['anchors'] == len(branches)
