@@ -22,7 +22,7 @@ from memory.items import Items
 from methods.ewcpp import OnlineFisher, ewc_penalty
 from methods.incloud import BalancedPairMemory, angle_potentials, angular_distillation
 from methods.lwf import kl_distillation
-from models.bevplace import BEVPlace
+from models.bevplace import BEVPlace, network_input
 from models.losses import lazy_triplet_loss
 from utils.config import ConfigError, load_config
 from utils.io import atomic_torch_save, torch_load
@@ -465,6 +465,30 @@ def test_distillation_is_zero_for_identical_networks_and_positive_after_a_pertur
     assert reg(m, batch, term) > 1e-6
 
 
+@pytest.mark.parametrize('name, loss, second, value', [('lwf', kl_distillation, 'temperature', 0.5),
+                                                        ('incloud', angular_distillation, 'margin', 1e-4)])
+def test_distillation_term_is_its_configured_weight_times_its_loss(name, loss, second, value):
+    """The term is methods.<name>.weight times the distillation loss at the configured temperature (LwF) or
+    margin (InCloud), here non-default values, so that neither can be dropped or swapped for a constant."""
+    m = make_method(name, f'methods.{name}.weight=7.0', f'methods.{name}.{second}={value}')
+    m.begin_env(1)
+    images = np.stack([f.image for f in loop_frames(1, 6, seed=3)])
+    batch = TripletBatch(items=make_items(np.zeros(6), images=images, image_shape=(S, S)), anchor=np.array([0]),
+                         positive=np.array([1]), negatives=np.array([[2, 3]]), valid=np.ones((1, 2), bool),
+                         source=np.array(['stm']), branch=np.array([2], np.int8))
+    with torch.no_grad():
+        for p in m.model.parameters():
+            p.mul_(1 + 0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(2)))
+        m.model.eval()  # one mode for student and teacher: the expected value below uses the same statistics
+        m.teacher.eval()
+        student = m.forward(batch.images)
+        teacher = m.teacher(network_input(batch.images, m.device, m.cfg['channels_last'])).float()
+        expected = 7.0 * float(loss(student, teacher, value))
+        other = 7.0 * float(loss(student, teacher, value / 2))
+    assert float(m.regularizers(batch, student)[name]) == pytest.approx(expected, rel=1e-5)
+    assert expected > 1e-6 and abs(expected - other) > 1e-4 * expected  # the second setting shows beyond rel=1e-5
+
+
 @pytest.mark.parametrize('name, term', [('lwf', 'lwf'), ('incloud', 'incloud')])
 def test_distillation_term_is_zero_at_the_first_step_of_an_environment(name, term):
     # Student == teacher right after the boundary: the term measures drift, so it starts at exactly 0
@@ -531,6 +555,10 @@ def test_bf16_and_channels_last_steps_run_and_stay_close_to_fp32(name):
     images = np.stack([f.image for f in loop_frames(1, 6, seed=4)])
     a, b = ref.embed(images), low.embed(images)
     assert b.dtype == np.float32 and float((a * b).sum(1).min()) > 0.99
+    assert np.abs(a - b).max() > 1e-4  # bf16 round-off (~1e-3): autocast ran (NHWC alone moves ~1e-7)
+    with torch.no_grad():  # the training forward too (train mode), not only embed
+        gap = (ref.forward(images) - low.forward(images)).abs().max()
+    assert gap > 1e-4
     low.begin_env(1)
     logs = [low.observe([f]) for f in loop_frames(1, 10, seed=0)]
     assert any('triplet' in log for log in logs)
