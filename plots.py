@@ -126,7 +126,8 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     if note:
         print(note, file=sys.stderr)
     groups = {m: one_per_seed([r for r in records if r['method'] == m and not beyond_paper(r) and (
-        m in NO_MEMORY or (r['memory_size'] == memory_size and all(switches(r))))]) for m in METHOD_NAMES}
+        m in NO_MEMORY or (r['memory_size'] == memory_size and all(switches(r))))], f'Fig. 3, {m}')
+        for m in METHOD_NAMES}
     groups = {m: rs for m, rs in groups.items() if rs}
     if not set(groups) - set(NO_MEMORY):  # the reference rows alone are no Fig. 3
         found = sorted({r['memory_size'] for r in records if r['method'] in METHOD_NAMES
@@ -142,17 +143,20 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     steps = np.arange(len(envs))
     width = 0.8 / len(groups)
     start = 0
+    counts = {len(rs) for rs in groups.values()}
     for k, (method, runs) in enumerate(groups.items()):
         m = mats[start:start + len(runs)]  # (n_seeds, T, T)
         start += len(runs)
         several = len(runs) > 1  # one seed has no std: no band, no error bar
+        # each curve's seed count where the curves have different ones (the titles give the range)
+        label = METHOD_NAMES[method] + (f' (n = {len(runs)})' if len(counts) > 1 else '')
         mean, std = mean_std(m[:, :, env])
-        top.plot(steps, mean, marker='o', label=METHOD_NAMES[method])
-        if several:
-            top.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        line, = top.plot(steps, mean, marker='o', label=label)
+        if several:  # in its curve's colour: bands and lines draw from separate colour cycles
+            top.fill_between(steps, mean - std, mean + std, alpha=0.2, color=line.get_color())
         mean, std = mean_std(m[:, -1])
         bottom.bar(steps + (k - (len(groups) - 1) / 2) * width, mean, width, yerr=std if several else None,
-                   capsize=2, label=METHOD_NAMES[method])
+                   capsize=2, label=label, color=line.get_color())
     seeds = seeds_text([len(rs) for rs in groups.values()])
     top.set(xticks=steps, xticklabels=envs, xlabel='after training on', ylabel=f'max F1 on {envs[env]} (%)',
             title=f'F1 on {envs[env]} after each training step (M = {memory_size}; {seeds})')
@@ -299,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
                             f'fig3_{protocol}_m{args.memory_size}')
         else:
             for key in sorted({variant(r) for r in records}):
-                runs = one_per_seed([r for r in records if variant(r) == key])
+                runs = one_per_seed([r for r in records if variant(r) == key], f'heatmap {key}')
                 written += save(heatmap(runs, display_name(runs[0])), args.out, f'heatmap_{protocol}_{key}')
     print('\n'.join(map(str, written)))
     return 0

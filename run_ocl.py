@@ -41,7 +41,7 @@ from datasets.protocol import (environment_names, load_environments, load_scan_c
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, check_initial_weights, load_weights, set_precision
-from utils.config import ConfigError, config_hash, load_config, origin, split_args, stored_config
+from utils.config import ConfigError, config_hash, leaves, load_config, origin, split_args, stored_config
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint, torch_load
 from utils.locks import build_once
 from utils.runtime import machine, resolve_device, script_main, start_run, stream_blas_limits
@@ -118,14 +118,6 @@ def changed_settings(cfg: dict, stored: dict, source: str) -> list[str]:
     return sorted(k for k in cfg if k not in RUN_FREE_KEYS and cfg[k] != stored.get(k))
 
 
-def _leaves(tree: dict, prefix: str = '') -> dict:
-    """{dotted key: value} of every leaf of a nested config."""
-    out = {}
-    for key, sub in tree.items():
-        out.update(_leaves(sub, f'{prefix}{key}.') if isinstance(sub, dict) and sub else {f'{prefix}{key}': sub})
-    return out
-
-
 def check_finished(cfg: dict, origins: dict) -> None:
     """A finished run folder is left untouched. Given other values on the command line than it ran with (say
     seed=7 for a seed-6 folder), that is an error, lest the user believe they ran; values that differ because
@@ -136,7 +128,7 @@ def check_finished(cfg: dict, origins: dict) -> None:
         stored = stored_config(yaml.safe_load(saved.read_text()), str(saved))
     except (OSError, yaml.YAMLError, ConfigError):
         stored = None  # no readable config.yaml (an older or hand-made folder): nothing to compare
-    now, then = _leaves(cfg), _leaves(stored or {})
+    now, then = leaves(cfg), leaves(stored or {})
     changed = [k for k in sorted(now) if stored is not None and now[k] != then.get(k)
                and k.split('.')[0] not in RUN_FREE_KEYS and k != 'pretrain.run_dir']
     diff = '; '.join(f'{k}: {then.get(k)!r} -> {now[k]!r}' for k in changed[:4]) + ('; ...' if changed[4:] else '')

@@ -102,11 +102,11 @@ class Table:
     references: int = 0                           # leading rows shown for reference, never bold (REFERENCES)
 
 
-def stats(records: list[dict]) -> tuple[Stat, Stat] | None:
-    """(mF1, F) over the runs of one cell, in %; None when the cell has no run."""
+def stats(records: list[dict], cell: str) -> tuple[Stat, Stat] | None:
+    """(mF1, F) over the runs of one cell (`cell` names it in errors), in %; None when the cell has no run."""
     if not records:
         return None
-    runs, out = one_per_seed(records), []
+    runs, out = one_per_seed(records, cell), []
     for key in ('mf1', 'forgetting'):
         v = 100.0 * np.array([r[key] for r in runs])
         out.append(Stat(float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0, len(v)))
@@ -142,7 +142,8 @@ def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None
         cells: list[Stat | None] = []
         for m_size in sizes:
             ours = stats([r for r in full if r['method'] == method and
-                          (method in REFERENCES or r['memory_size'] == m_size)]) or (None, None)
+                          (method in REFERENCES or r['memory_size'] == m_size)],
+                         f'Table II, {TABLE2_METHODS[method]} at M = {m_size}') or (None, None)
             theirs = paper(PAPER_TABLE2.get(method, {}).get(m_size))  # the paper has no reference rows
             cells += [ours[0], theirs[0], ours[1], theirs[1]] if with_paper else list(ours)
         rows.append(([TABLE2_METHODS[method]], cells))
@@ -158,7 +159,7 @@ def table3(records: list[dict], protocol: str, with_paper: bool, memory_size: in
     columns += [Column('F (%) ↓', '', 'min')] + [Column('paper', '', 'min')] * with_paper
     rows = []
     for tag, flags in TABLE3_ROWS.items():
-        ours = stats([r for r in runs if switches(r) == flags])
+        ours = stats([r for r in runs if switches(r) == flags], f'Table III, row {tag}')
         if ours is None:
             continue
         theirs = paper(PAPER_TABLE3[tag])
@@ -327,7 +328,7 @@ def steps(records: list[dict]) -> str:
         groups.setdefault(setting(rec), []).append(rec)
     out = []
     for name in sorted(groups):
-        recs = one_per_seed(groups[name])
+        recs = one_per_seed(groups[name], name)
         envs = recs[0]['envs']
         f1 = 100 * np.array([r['f1'] for r in recs])                      # (S, T, T)
         f1 = np.concatenate([f1, f1.mean(axis=2, keepdims=True)], axis=2)  # + the mean over environments
@@ -363,7 +364,7 @@ def cost(records: list[dict]) -> str:
         groups.setdefault(setting(rec), []).append(rec)
     rows, total, machines, all_threads = [], 0.0, set(), set()
     for name in sorted(groups):
-        runs = [r for r in one_per_seed(groups[name]) if 'time_s' in r]
+        runs = [r for r in one_per_seed(groups[name], name) if 'time_s' in r]
         if not runs:
             continue
         t = np.array([r['time_s'] for r in runs])
@@ -423,7 +424,8 @@ def benchmark(records: list[dict]) -> str:
     reported = table2_runs(records)
 
     def cell(method: str, m: int | None = None) -> list[dict]:
-        return one_per_seed([r for r in reported if r['method'] == method and (m is None or r['memory_size'] == m)])
+        return one_per_seed([r for r in reported if r['method'] == method and (m is None or r['memory_size'] == m)],
+                            f'{method} at M = {m}' if m is not None else method)
 
     orders = {tuple(r['envs']): r for r in records}
     if len(orders) > 1:

@@ -26,6 +26,22 @@ def test_fig3_has_one_line_band_and_bar_group_per_method():
     assert [t.get_text() for t in bottom.get_xticklabels()] == ['roads', 'campus', 'city']
 
 
+def test_fig3_bands_and_bars_take_their_curves_colours_and_uneven_seeds_are_counted():
+    """One seed of Fine-tuning (no band) beside two of the others: a band drawn from the patch cycle would
+    take the next method's colour; the legend says how many seeds each curve has."""
+    from matplotlib.colors import to_rgba
+    records = load_records([RUNS])
+    drop = next(r for r in records if r['method'] == 'finetune' and r['memory_size'] == 100)
+    top, bottom = plots.fig3([r for r in records if r is not drop], memory_size=100).axes
+    lines = top.get_lines()
+    assert [line.get_label() for line in lines] == ['Source-only (n = 2)', 'Fine-tuning (n = 1)', 'ER (n = 2)',
+                                                    'OCLPlace (n = 2)']
+    bands = [to_rgba(c.get_facecolor()[0], 1.0) for c in top.collections]
+    assert bands == [to_rgba(lines[k].get_color()) for k in (0, 2, 3)]
+    per_method = [bottom.patches[3 * k].get_facecolor() for k in range(4)]
+    assert per_method == [to_rgba(line.get_color()) for line in lines]
+
+
 def test_a_run_beyond_the_paper_is_its_own_heatmap_and_not_in_fig3():
     records = load_records([RUNS])
     oclplace = next(r for r in records if r['method'] == 'oclplace' and r['memory_size'] == 100)

@@ -66,7 +66,7 @@ def test_table3_has_the_papers_numbers_only_at_the_papers_m():
     with_paper = tables.table3(runs, 'synthetic', with_paper=True, memory_size=500)
     assert [c.label for c in with_paper.columns] == ['mF1 (%) ↑', 'paper', 'F (%) ↓', 'paper']
     for rec in runs:  # the same runs as if at M = 100: the paper's M = 500 numbers would not compare
-        rec['memory_size'] = 100
+        rec['memory_size'] = rec['config']['memory']['size'] = 100
     other = tables.table3(runs, 'synthetic', with_paper=True, memory_size=100)
     assert [c.label for c in other.columns] == ['mF1 (%) ↑', 'F (%) ↓'] and 'M = 100' in other.title
 
@@ -755,3 +755,23 @@ def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp
     assert tables.main(['--docs', str(doc)]) == 1
     assert f'{doc}:1: 81.00 is quoted in the prose' in capsys.readouterr().out
     assert tables.refresh_docs([doc], check=True) == []  # the block was rewritten all the same
+
+
+def test_a_cell_of_runs_with_other_settings_is_refused(tmp_path):
+    """Two record sets of one setting name from other presets (say quick's seeds 0-2 and cpu's 3-4) must not
+    average into one mean ± std: the error names both runs and the first key that differs. The thread count,
+    device and folders may differ between seeds."""
+    shutil.copytree(RUNS / 'table2', tmp_path / 'table2')
+    cell = tmp_path / 'table2' / 'er_m100'
+    first, other = (json.loads((cell / s / 'results.json').read_text()) for s in ('s0', 's1'))
+    first['config']['ocl'] = {'stream_batch': 2}
+    (cell / 's0' / 'results.json').write_text(json.dumps(first))
+    other['config'].update(num_threads=7, run_dir='elsewhere', ocl={'stream_batch': 2})
+    other['config']['methods']['oclplace']['memory_forgetting'] = False  # another method's block
+    (cell / 's1' / 'results.json').write_text(json.dumps(other))
+    assert tables.main([str(tmp_path / 'table2'), '--table', '2']) == 0  # how a run ran is free
+    other['config']['ocl']['stream_batch'] = 99
+    (cell / 's1' / 'results.json').write_text(json.dumps(other))
+    with pytest.raises(tables.RecordError, match=r'Table II, ER at M = 100: runs of other settings in one cell '
+                                                 r'\(ocl\.stream_batch: .* in .*er_m100/s0, 99 in .*er_m100/s1\)'):
+        tables.table2(tables.load_records([tmp_path / 'table2']), 'synthetic', with_paper=False)

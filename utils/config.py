@@ -364,6 +364,14 @@ def stored_config(stored: dict, source: str) -> dict:
     return merge(load_config(), stored, source)
 
 
+def leaves(tree: dict, prefix: str = '') -> dict:
+    """{dotted key: value} of every leaf of a nested config."""
+    out = {}
+    for key, sub in tree.items():
+        out.update(leaves(sub, f'{prefix}{key}.') if isinstance(sub, dict) and sub else {f'{prefix}{key}': sub})
+    return out
+
+
 def save_config(cfg: dict, path: Path) -> None:
     from utils.io import atomic_write_text
     atomic_write_text(path, yaml.safe_dump(cfg, sort_keys=False))
