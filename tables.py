@@ -189,46 +189,78 @@ def bold_at(table: Table) -> list[list[float | None]]:
     return [[None] * len(tops) if i < table.references else tops for i in range(len(table.rows))]
 
 
-def within_noise(table: Table) -> list[list[bool]]:
-    """Per row and value column: True for a ranked cell that is not the best but whose mean lies within two
-    standard errors of the difference from the best cell's, |m - m_best| < 2 sqrt(s^2/n + s_best^2/n_best).
-    Both cells need >= 2 seeds (our cells; the paper's have n = 0); the best is the first cell with the top
-    mean. With 2 seeds the test is weak: it flags what the seeds cannot tell apart, it proves no gap."""
+def unresolved(a: Stat, b: Stat) -> bool:
+    """True where Welch's two-sided t-test over the seeds does not separate the two means at 95 %:
+    |m_a - m_b| < t_0.975(df) sqrt(s_a^2/n_a + s_b^2/n_b), df by Welch-Satterthwaite (about 7 for 5 seeds
+    each, where t is 2.36, not the normal 1.96). Cells whose seeds agree exactly (std 0) are separated by any
+    gap."""
+    from scipy.stats import t as student_t
+    va, vb = a.std ** 2 / a.n, b.std ** 2 / b.n
+    if va + vb == 0:
+        return a.mean == b.mean
+    df = (va + vb) ** 2 / (va ** 2 / (a.n - 1) + vb ** 2 / (b.n - 1))
+    return bool(abs(a.mean - b.mean) < student_t.ppf(0.975, df) * (va + vb) ** 0.5)
+
+
+def within_noise(table: Table) -> list[list[bool | None]]:
+    """Per row and value column of the ranked rows (not the references), against the column's best cell (the
+    first with the top mean): True where `unresolved`, False where resolved, None where untested because
+    either cell has one seed (the paper's cells, n = 0, and the best cell itself are False). A mark says the
+    seeds cannot tell the cell from the best; no mark proves no gap beyond the test's 95 %."""
     tops, ranked = best(table), table.rows[table.references:]
-    marks = [[False] * len(table.columns) for _ in table.rows]
+    marks: list[list[bool | None]] = [[False] * len(table.columns) for _ in table.rows]
     for k, top in enumerate(tops):
-        winner = next((cells[k] for _, cells in ranked if cells[k] is not None and round(cells[k].mean, 2) == top),
-                      None)
-        if winner is None or winner.n < 2:
+        if top is None:
             continue
-        for i, (_, cells) in enumerate(table.rows[table.references:], start=table.references):
+        winner = next(cells[k] for _, cells in ranked if cells[k] is not None and round(cells[k].mean, 2) == top)
+        for i, (_, cells) in enumerate(ranked, start=table.references):
             c = cells[k]
-            if c is None or c.n < 2 or round(c.mean, 2) == top:
+            if c is None or c.n == 0 or round(c.mean, 2) == top:
                 continue
-            marks[i][k] = abs(c.mean - winner.mean) < 2 * (c.std ** 2 / c.n + winner.std ** 2 / winner.n) ** 0.5
+            marks[i][k] = None if min(c.n, winner.n) < 2 else unresolved(c, winner)
     return marks
 
 
+def usual_seeds(table: Table) -> int:
+    """The most common seed count of our cells (the fewest on a tie); cells with another count show theirs."""
+    counts = Counter(c.n for _, cells in table.rows for c in cells if c is not None and c.n)
+    return min(counts, key=lambda n: (-counts[n], n)) if counts else 0
+
+
 def seeds_note(table: Table) -> str:
-    """E.g. 'mean ± std over 5 seeds per cell; best per column in bold' or 'one seed per cell'."""
+    """E.g. 'mean ± std over 5 seeds per cell; best per column in bold; † ...' or 'one seed per cell'."""
     ns = sorted({c.n for _, cells in table.rows for c in cells if c is not None and c.n})
+    usual = usual_seeds(table)
     if ns == [1]:
         note = 'one seed per cell, so no std'
     else:
-        note = f'mean ± std over {ns[0]}{f"-{ns[-1]}" if len(ns) > 1 else ""} seeds per cell'
+        note = f'mean ± std over {usual} seeds per cell' + (', other counts shown as (n = k)' if len(ns) > 1 else '')
         note += '; one-seed cells show the value alone' if ns[0] == 1 else ''
     if any(top is not None for top in best(table)):
         note += '; best per column in bold'
-    if any(any(row) for row in within_noise(table)):
-        note += '; † within two standard errors of the best (the seeds cannot tell them apart)'
+    marks = [m for row in within_noise(table) for m in row]
+    if any(m is True for m in marks):
+        note += "; † not separated from the best at 95 % (Welch's t-test over seeds)"
+    if any(m is None for m in marks) and ns != [1]:
+        note += '; cells of one seed, or beside a one-seed best, are not tested'
+    if any(c.label.startswith('F ') for c in table.columns):
+        note += '; F: Eq. 22 with L_t = {t..T-1}, the best F1 from the step that learned an environment on'
     return note
 
 
+def cell_text(s: Stat, usual: int, pm: str) -> str:
+    """'mean ± std', the value alone for one seed, and the seed count where it is not the usual one."""
+    text = f'{s.mean:.2f}{pm}{s.std:.2f}' if s.n != 1 else f'{s.mean:.2f}'
+    return text + (f' (n = {s.n})' if s.n and s.n != usual else '')
+
+
 def markdown(table: Table) -> str:
-    def cell(s: Stat | None, top: float | None, noise: bool) -> str:
+    usual = usual_seeds(table)
+
+    def cell(s: Stat | None, top: float | None, noise: bool | None) -> str:
         if s is None:
             return '–'
-        text = f'{s.mean:.2f} ± {s.std:.2f}' if s.n != 1 else f'{s.mean:.2f}'
+        text = cell_text(s, usual, ' ± ')
         return f'**{text}**' if round(s.mean, 2) == top else text + (' †' if noise else '')
 
     head = table.label_headers + [f'{c.group} {c.label}'.strip() for c in table.columns]
@@ -241,10 +273,12 @@ def markdown(table: Table) -> str:
 
 
 def latex(table: Table) -> str:
-    def cell(s: Stat | None, top: float | None, noise: bool = False) -> str:
+    usual = usual_seeds(table)
+
+    def cell(s: Stat | None, top: float | None, noise: bool | None = False) -> str:
         if s is None:
             return '--'
-        text = f'{s.mean:.2f} \\pm {s.std:.2f}' if s.n != 1 else f'{s.mean:.2f}'
+        text = cell_text(s, usual, ' \\pm ')
         return f'$\\mathbf{{{text}}}$' if round(s.mean, 2) == top else f'${text}' + ('^\\dagger' if noise else '') + '$'
 
     def tex(label: str) -> str:
@@ -265,7 +299,12 @@ def latex(table: Table) -> str:
     for (labels, cells), tops, noise in zip(table.rows, bold_at(table), within_noise(table)):
         marks = [('\\checkmark' if v else '$\\times$') if isinstance(v, bool) else tex(v) for v in labels]
         lines.append(' & '.join(marks + [cell(s, t, z) for s, t, z in zip(cells, tops, noise)]) + ' \\\\')
-    return '\n'.join(lines + ['\\bottomrule', '\\end{tabular}']) + '\n'
+    # the note under the table, so that the typeset table explains its † and its cells without ±
+    note = (seeds_note(table).replace('%', '\\%').replace('±', '$\\pm$').replace('†', '$^\\dagger$')
+            .replace('{t..T-1}', '$\\{t..T{-}1\\}$').replace('L_t', '$L_t$'))
+    width = n_lab + len(table.columns)
+    return '\n'.join(lines + ['\\bottomrule', f'\\multicolumn{{{width}}}{{l}}{{\\footnotesize {note}}} \\\\',
+                              '\\end{tabular}']) + '\n'
 
 
 # Mechanism counters (results.json 'mechanisms', summed over a run's online environments): column -> key.

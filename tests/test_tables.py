@@ -74,9 +74,12 @@ def test_table3_has_the_papers_numbers_only_at_the_papers_m():
 def test_latex_is_booktabs_with_bold_best():
     tex = tables.latex(tables.table3(tables.load_records([RUNS]), 'synthetic', False, 500))
     lines = tex.splitlines()
-    assert lines[1] == '\\begin{tabular}{llllcc}' and lines[-2:] == ['\\bottomrule', '\\end{tabular}']
+    assert lines[1] == '\\begin{tabular}{llllcc}' and lines[-3] == '\\bottomrule' and lines[-1] == '\\end{tabular}'
+    # the caption's note under the table, escaped: the typeset table explains its marks
+    assert lines[-2].startswith('\\multicolumn{6}{l}{\\footnotesize mean $\\pm$ std over 2 seeds per cell; ')
+    assert '95 \\%' in lines[-2] and lines[-2].endswith('} \\\\')
     assert '\\toprule' in lines and '\\midrule' in lines
-    assert lines[5].startswith('{[a]} & $\\times$') and '$78.67 \\pm 1.89$' in lines[5]
+    assert lines[5].startswith('{[a]} & $\\times$') and '$78.67 \\pm 1.89^\\dagger$' in lines[5]
     assert lines[6].count('\\mathbf') == 2  # [d] is best in both columns
 
 
@@ -137,7 +140,7 @@ DEMO = FIXTURES / 'demo_runs'  # 4 finished runs of the first protocol: source_o
 
 def test_one_seed_per_cell_gives_a_table_without_std():
     md = tables.markdown(tables.table2(tables.load_records([DEMO]), 'synthetic', with_paper=False))
-    assert '(one seed per cell, so no std; best per column in bold)' in md and 'seeds' not in md
+    assert '(one seed per cell, so no std; best per column in bold; F: Eq. 22' in md and 'seeds' not in md
     assert md.splitlines()[4:] == ['| Source-only | 30.00 | 0.00 |', '| Fine-tuning | 42.50 | 15.00 |',
                                    '| ER | 58.33 | 6.00 |', '| OCLPlace | **59.17** | **3.00** |']
 
@@ -230,15 +233,35 @@ def test_mechanisms_sum_each_runs_counters_over_its_environments(tmp_path, capsy
         f'| agem_m500 {tmp_path.name} |', f'| oclplace_m500 {tmp_path.name} |', '| oclplace_m500 again.json |']
 
 
-def test_cells_within_two_standard_errors_of_the_best_are_marked():
-    # M = 100 mF1: ER 81.00 ± 1.41 vs the best, OCLPlace 82.67 ± 0.94 (2 seeds each): 2 SE = 2 sqrt(1.41^2/2 +
-    # 0.94^2/2) = 2.40 > 1.67, so ER is marked. M = 100 F: ER 4.50 ± 0.71 vs 1.50 ± 0.71: 2 SE = 1.41 < 3.0.
+def test_cells_the_seeds_cannot_separate_from_the_best_are_marked():
+    # Welch's t-test at 95 %. M = 100 mF1: ER 81.00 ± 1.41 vs the best, OCLPlace 82.67 ± 0.94 (2 seeds each):
+    # SE = sqrt(1.41^2/2 + 0.94^2/2) = 1.20, df = 1.74, t = 5.6: 6.7 > 1.67, marked. M = 100 F: ER 4.50 ± 0.71
+    # vs 1.50 ± 0.71: SE 0.71, df 2, t = 4.30: 3.04 > 3.00, marked too (two standard errors, 1.41, were not).
     table = tables.table2(tables.load_records([RUNS / 'table2']), 'synthetic', with_paper=False)
     marks = tables.within_noise(table)
     er = [labels[0] for labels, _ in table.rows].index('ER')
-    assert marks[er][:2] == [True, False]
+    assert marks[er][:2] == [True, True]
     ocl = [labels[0] for labels, _ in table.rows].index('OCLPlace')
     assert marks[ocl][:2] == [False, False]  # the best itself is never marked
+
+
+def test_welch_test_uses_the_t_quantile_and_one_seed_is_untested():
+    S = tables.Stat
+    # 5 seeds each: df = 7.0, t = 2.36. A gap of 1.01 with SE 0.50 (README's OCLPlace vs ER at M = 500) is
+    # within 2.36 SE though outside 2; a gap of 2.30 is outside.
+    assert tables.unresolved(S(72.30, 0.93, 5), S(71.29, 0.63, 5))
+    assert not tables.unresolved(S(72.30, 0.93, 5), S(70.00, 0.63, 5))
+    assert not tables.unresolved(S(83.35, 0.0, 3), S(83.34, 0.0, 3))  # identical seeds: any gap separates
+    # a one-seed best leaves its column untested (None), and a one-seed cell is untested beside a tested one
+    rows = [(['A'], [S(70.0, 0.0, 1)]), (['B'], [S(69.0, 1.0, 5)]), (['C'], [S(60.0, 1.0, 5)])]
+    table = tables.Table('t', ['Method'], [tables.Column('mF1 (%) ↑', '', 'max')], rows)
+    assert tables.within_noise(table) == [[False], [None], [None]]
+    assert 'are not tested' in tables.seeds_note(table) and '(n = 1)' in tables.markdown(table)
+    rows = [(['A'], [S(70.0, 1.0, 5)]), (['B'], [S(69.5, 1.0, 5)]), (['C'], [S(60.0, 0.0, 1)])]
+    table = tables.Table('t', ['Method'], [tables.Column('mF1 (%) ↑', '', 'max')], rows)
+    assert tables.within_noise(table) == [[False], [True], [None]]
+    assert tables.markdown(table).splitlines()[4:] == ['| A | **70.00 ± 1.00** |', '| B | 69.50 ± 1.00 † |',
+                                                       '| C | 60.00 (n = 1) |']
 
 
 def _steps_table(text: str, name: str) -> dict[str, list[str]]:
