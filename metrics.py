@@ -9,9 +9,9 @@ csiro-robotics/LoGG3D-Net evaluation/eval_sequence.py, and InCloud, eval/eval_si
   * The top-1 candidate is the searchable frame nearest in plain L2 descriptor distance d.
     Queries with no searchable frame are skipped (counted, never scored).
   * The query is a *revisit* if some searchable frame lies within revisit_radius_m (metres,
-    3-D, or 2-D x-y with planar=True). With min_support = m > 1 (eval.min_support; 1, the paper's
-    rule, on real data) a revisit with fewer than m searchable frames within the radius is *marginal*
-    and, like a skipped query, never scored.
+    3-D, or 2-D x-y with planar=True). With min_support = m > 1 (eval.min_support; 1, the usual
+    rule, on real data: the paper states none) a revisit with fewer than m searchable frames within
+    the radius is *marginal* and, like a skipped query, never scored.
   * At threshold tau the candidate is accepted iff d <= tau. Accepted and the top-1 within
     revisit_radius_m -> TP; accepted and the top-1 beyond fp_radius_m -> FP (this includes
     queries that are not revisits); accepted and the top-1 in the grey zone
@@ -165,7 +165,7 @@ def marginal_revisits(positions: np.ndarray, times: np.ndarray, revisit_radius_m
     """(revisit (N,) bool, marginal (N,) bool): a frame is a revisit when some searchable frame lies within
     the radius; a revisit is marginal when fewer than min_support do. One frame at the radius's edge makes
     a coin flip of a query, not a measurement, so eval.min_support > 1 leaves marginal queries out of every
-    count; min_support = 1 (the paper's rule) marks none."""
+    count; min_support = 1 (the usual rule; the paper states none) marks none."""
     if isinstance(min_support, bool) or not isinstance(min_support, (int, np.integer)) or min_support < 1:
         raise ValueError(f"min_support: expected an int >= 1, got {min_support!r}")
     near = distance_to_past(positions, times, exclusion_s, planar) <= revisit_radius_m
@@ -370,17 +370,19 @@ def bootstrap_max_f1(outcomes: LoopClosureOutcomes, draws: int = 1000, block: in
 
 def evaluate_sequence(desc: np.ndarray, positions: np.ndarray, times: np.ndarray, revisit_radius_m: float,
                       exclusion_s: float, fp_radius_m: float | None = None, planar: bool = False,
-                      chunk: int = DEFAULT_CHUNK, draws_out: list | None = None, min_support: int = 1) -> dict:
+                      chunk: int = DEFAULT_CHUNK, draws_out: list | None = None, min_support: int = 1,
+                      bootstrap_seed: int = 0) -> dict:
     """Loop-closure scores of one sequence from (N, D) descriptors: top1_candidates, then score_top1."""
     _check_positions(positions, np.shape(desc)[0], planar)  # fail before the expensive search
     idx, dist = top1_candidates(desc, times, exclusion_s, chunk)
     return score_top1(idx, dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m, planar,
-                      draws_out=draws_out, min_support=min_support)
+                      draws_out=draws_out, min_support=min_support, bootstrap_seed=bootstrap_seed)
 
 
 def score_top1(top1_idx: np.ndarray, top1_dist: np.ndarray, positions: np.ndarray, times: np.ndarray,
                revisit_radius_m: float, exclusion_s: float, fp_radius_m: float | None = None, planar: bool = False,
-               distance: str = 'l2', draws_out: list | None = None, min_support: int = 1) -> dict:
+               distance: str = 'l2', draws_out: list | None = None, min_support: int = 1,
+               bootstrap_seed: int = 0) -> dict:
     """Loop-closure scores of one sequence as a JSON-able dict (protocol in the module docstring), from each
     query's top-1 (N,) index and distance (-1 / inf where no frame is searchable, as top1_candidates returns
     them; any search that honours the same exclusion window may supply them: Scan Context does).
@@ -388,14 +390,16 @@ def score_top1(top1_idx: np.ndarray, top1_dist: np.ndarray, positions: np.ndarra
     positions: (N, 3) metres; times: (N,) seconds, sorted. Keys: max_f1, recall_at_1, threshold (None when no
     threshold gives a TP), precision, recall, tp, fp, fn, tn, ignored (at the F1max threshold), n_frames,
     n_queries (scored queries: a searchable frame, not marginal), n_skipped, n_marginal, n_revisits,
-    max_f1_ci95 (the 2.5 and 97.5 percentiles of `bootstrap_max_f1`), and settings (the protocol parameters
-    and `distance`, echoed).
+    max_f1_ci95 (the 2.5 and 97.5 percentiles of `bootstrap_max_f1`, drawn with `bootstrap_seed`), and
+    settings (the protocol parameters and `distance`, echoed). An environment's k-th test sequence draws with
+    seed k: with one seed for all, sequences of equal length would share their block starts, and the mean of
+    their draws (environment_row) would not be a mean of independent resamples.
     """
     o = loop_closure_outcomes(top1_idx, top1_dist, positions, times, revisit_radius_m, exclusion_s, fp_radius_m,
                               planar, min_support)
     best = max_f1(o)
     c = best.counts
-    draws = bootstrap_max_f1(o)
+    draws = bootstrap_max_f1(o, seed=bootstrap_seed)
     if draws_out is not None:  # the caller averages draws over an environment's sequences
         draws_out.append(draws)
     return {
@@ -462,10 +466,10 @@ def evaluate_environments(model, envs, device, batch: int, progress: bool = Fals
     rows = []
     for env in envs:
         per_seq, draws = [], []
-        for seq in env.tests:
+        for k, seq in enumerate(env.tests):
             desc = embed_images(model, seq.images, device, batch, progress, desc=f"eval {env.name}",
                                 precision=precision, channels_last=channels_last)
-            res = evaluate_sequence(desc, seq.positions, seq.times, **env.eval, draws_out=draws)
+            res = evaluate_sequence(desc, seq.positions, seq.times, **env.eval, draws_out=draws, bootstrap_seed=k)
             per_seq.append({"sequence": seq.name, **res})
         rows.append(environment_row(env.name, per_seq, draws))
     return rows
@@ -503,10 +507,10 @@ def evaluate_scan_context(envs, num_candidates: int) -> list[dict]:
     rows = []
     for env in envs:
         per_seq, draws = [], []
-        for seq in env.tests:
+        for k, seq in enumerate(env.tests):
             idx, dist = scan_context_top1(seq.descriptors, seq.times, env.eval['exclusion_s'], num_candidates)
             res = score_top1(idx, dist, seq.positions, seq.times, **env.eval, distance='scan_context',
-                             draws_out=draws)
+                             draws_out=draws, bootstrap_seed=k)
             per_seq.append({"sequence": seq.name, **res})
         rows.append(environment_row(env.name, per_seq, draws))
     return rows

@@ -371,9 +371,45 @@ def test_bootstrap_draws_are_the_max_f1_of_the_resampled_queries():
     assert np.percentile(wide, 2.5) < best < np.percentile(wide, 97.5) and wide.std() > 0
 
 
-def test_evaluate_sequence_reports_a_bootstrap_interval_around_max_f1():
+def test_evaluate_sequence_reports_the_percentiles_of_its_seeded_bootstrap():
     desc, pos, times, exclusion = _toy()
-    res = metrics.evaluate_sequence(desc, pos, times, revisit_radius_m=5.0, exclusion_s=exclusion)
-    lo, hi = res['max_f1_ci95']
-    assert 0.0 <= lo <= hi <= 1.0
+    idx, dist = metrics.top1_candidates(desc, times, exclusion)
+    o = metrics.loop_closure_outcomes(idx, dist, pos, times, 5.0, exclusion)
+    for seed in (0, 3):
+        draws = []
+        res = metrics.evaluate_sequence(desc, pos, times, revisit_radius_m=5.0, exclusion_s=exclusion,
+                                        draws_out=draws, bootstrap_seed=seed)
+        expected = metrics.bootstrap_max_f1(o, seed=seed)
+        np.testing.assert_array_equal(draws[0], expected)
+        assert res['max_f1_ci95'] == [np.percentile(expected, 2.5), np.percentile(expected, 97.5)]
     json.dumps(res)  # still JSON-able
+
+
+def test_environment_row_averages_the_sequences_and_their_draws():
+    """An environment's score is the mean over its sequences; its interval, the percentiles of the mean draw
+    (draw d of every sequence averaged), not of either sequence's own."""
+    a, b = np.linspace(0.0, 1.0, 101), np.full(101, 0.5)  # mean draws: 0.25 .. 0.75 in steps of 0.005
+    row = metrics.environment_row('roads', [{'sequence': 'x', 'max_f1': 0.9, 'recall_at_1': 0.6},
+                                            {'sequence': 'y', 'max_f1': 0.5, 'recall_at_1': 0.2}], [a, b])
+    assert row['max_f1'] == pytest.approx(0.7) and row['recall_at_1'] == pytest.approx(0.4)
+    assert row['max_f1_ci95'] == pytest.approx([0.25 + 0.5 * 0.025, 0.25 + 0.5 * 0.975])
+    assert [r['sequence'] for r in row['sequences']] == ['x', 'y']
+
+
+def test_each_test_sequence_of_an_environment_resamples_with_its_own_seed():
+    """Two identical test sequences: with one bootstrap seed for both, their draws would be equal and the
+    environment's interval that of one sequence, as if the second added nothing."""
+    from types import SimpleNamespace
+    rng = np.random.default_rng(0)
+    n = 60  # a 30-frame loop driven twice, 1 s and 2 m apart: the second lap revisits the first
+    x = 2.0 * (np.arange(n) % 30)
+    base = rng.standard_normal((30, 4, 8))
+    sc = np.abs(base[np.arange(n) % 30] + 0.3 * rng.standard_normal((n, 4, 8))).astype(np.float32)
+    seq = SimpleNamespace(name='s', descriptors=sc, times=np.arange(n, dtype=np.float64),
+                          positions=np.c_[x, np.zeros(n), np.zeros(n)])
+    env = SimpleNamespace(name='e', tests=[seq, seq], eval={'revisit_radius_m': 3.0, 'fp_radius_m': None,
+                                                             'exclusion_s': 10.0, 'min_support': 1})
+    row = metrics.evaluate_scan_context([env], num_candidates=5)[0]
+    first, second = (r['max_f1_ci95'] for r in row['sequences'])
+    assert row['sequences'][0]['max_f1'] == row['sequences'][1]['max_f1'] > 0
+    assert first != second

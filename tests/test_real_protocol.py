@@ -322,7 +322,7 @@ def test_prepare_stats_count_the_revisits_the_evaluation_scores(data_root, cache
         assert s['revisit_queries'] == REVISITS.get(env, SCANS_PER_LAP) * n_tests, env
         assert s['train_frames'] == N_SCANS and s['stream_pairs'] <= N_SCANS - 1
         row = next(line for line in res.stdout.splitlines() if line.startswith(f'| {env} | {N_SCANS} |'))
-        assert s['marginal'] == 0  # min_support 1 on the real data: the paper's rule
+        assert s['marginal'] == 0  # min_support 1 on the real data: the usual rule (the paper states none)
         assert row.endswith(f"| {s['min_support']} | {s['marginal']} |"), row
 
 
