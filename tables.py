@@ -523,9 +523,12 @@ def benchmark(records: list[dict]) -> str:
                                                              f'{100 * interval[-1][0][1]:.1f})')
         overlap = ci is not None and off_ci is not None and \
             off_ci[-1][0][0] <= ci[-1][0][1] and ci[-1][0][0] <= off_ci[-1][0][1]
+        above = bool(off_f1[0] > sc_f1[0])
+        # overlapping intervals resolve nothing either way: the means alone decide, and the cell says so
         checks.append((f'offline model above Scan Context on {envs[0]}',
                        f'{with_ci(off_f1[0], off_ci)} against {with_ci(sc_f1[0], ci)}'
-                       + ('; the 95 % intervals overlap' if overlap else ''), bool(off_f1[0] > sc_f1[0])))
+                       + ('; the 95 % intervals overlap' if overlap else ''),
+                       f'{"✓" if above else "✗"} by the means only' if overlap else above))
     else:
         checks.append(('offline model above Scan Context on the first environment',
                        'needs source-only and Scan Context runs', None))

@@ -644,7 +644,7 @@ def test_benchmark_names_what_fails_and_what_too_few_seeds_cannot_show(tmp_path,
     rows = _benchmark_rows(capsys.readouterr().out)
     assert rows['roads'][0] == '80.0 (70.0-90.0)'
     assert rows['offline model above Scan Context on roads'] == \
-        ['75.0 (65.0-85.0) against 80.0 (70.0-90.0); the 95 % intervals overlap', '✗']
+        ['75.0 (65.0-85.0) against 80.0 (70.0-90.0); the 95 % intervals overlap', '✗ by the means only']
     assert rows['joint mF1 ≥ 70'] == ['no joint run', '–']
     assert rows['fine-tuning F ≥ 10 at M = 500, 5 seeds'] == ['4.00 ± 0.00 (3 seeds)', '✗ by 3 of 5 seeds']
     assert rows["fine-tuning's F1 on roads falls after the later environments"][1] == '✗'
