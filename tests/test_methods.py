@@ -575,3 +575,18 @@ def test_set_precision_sets_both_tf32_flags():
         assert not torch.backends.cuda.matmul.allow_tf32 and not torch.backends.cudnn.allow_tf32
     finally:
         torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
+
+
+def test_stm_counters_count_writes_replacements_and_drops_of_the_reservoir():
+    """Frames 1 m apart pair with their predecessor: 39 pairs from 40 frames offered to a 12-pair reservoir.
+    The first 12 are written, each later one replaces a stored pair or is dropped; the pairs now stored that
+    came after the fill are at most the replacements."""
+    m = make_method('er')  # memory.size 24: 12 pairs
+    m.begin_env(1)
+    stream(m, 1, 40)
+    c = m.counters
+    assert c['frames'] == 40 and c['pairs_formed'] == 39 and m.stm.capacity_pairs == 12
+    assert c['stm_written'] == 12 and c['stm_replaced'] + c['stm_dropped'] == 27
+    assert c['stm_replaced'] > 0 and c['stm_dropped'] > 0
+    newest = m.stm.items.frame_id.reshape(-1, 2).max(axis=1)  # the newer frame of each stored pair
+    assert 0 < np.count_nonzero(newest > 12) <= c['stm_replaced']
