@@ -278,7 +278,11 @@ def test_results_name_the_code_that_started_the_run(tmp_path, monkeypatch):
     progress = {'f1': [[0.5, 0.4], [0.6, 0.5]], 'r1': [[0.5, 0.4], [0.6, 0.5]], 'rows': [[{'env': 'roads'},
                 {'env': 'city'}]] * 2, 'mechanisms': [], 'git': 'started'}
     run_ocl.write_results(tmp_path, cfg, progress, time.time())
-    assert json.loads((tmp_path / 'results.json').read_text())['git'] == 'started'
+    res = json.loads((tmp_path / 'results.json').read_text())
+    assert res['git'] == 'started'
+    # the scalars the tables print, by hand: mF1 = mean of the last row (.6 + .5) / 2; F = the best roads
+    # score before the last step (.5, step 0) minus the final .6
+    assert res['mf1'] == pytest.approx(0.55) and res['forgetting'] == pytest.approx(-0.1)
     del progress['git']  # a checkpoint of an older run_ocl.py: the revision at the end
     run_ocl.write_results(tmp_path, cfg, progress, time.time())
     assert json.loads((tmp_path / 'results.json').read_text())['git'] == 'later'
