@@ -540,9 +540,10 @@ def mean_f1(matrix: np.ndarray) -> float:
 def forgetting_per_env(matrix: np.ndarray) -> np.ndarray:
     """(T-1,) forgetting of environments 0..T-2: f_j = max_{i in [j, T-2]} matrix[i, j] - matrix[T-1, j].
 
-    0-indexed version of Eq. 22 with L_t = {t, ..., T-1}: only rows from the step that learned
-    environment j up to the one before the last, so scores measured before j was learned are
-    ignored and f_j < 0 when the final model beats every earlier one on j. Requires T >= 2.
+    Eq. 22 with L_t = {t, ..., T-1} in the paper's 1-indexed steps, i.e. rows j..T-2 here: only rows
+    from the step that learned environment j up to the one before the last, so scores measured before
+    j was learned are ignored and f_j < 0 when the final model beats every earlier one on j.
+    Requires T >= 2.
     """
     m = _check_matrix(matrix, 2)
     t = m.shape[0]

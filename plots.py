@@ -126,8 +126,8 @@ def fig3(records: list[dict], memory_size: int, env: int = 0) -> Figure:
     if note:
         print(note, file=sys.stderr)
     groups = {m: one_per_seed([r for r in records if r['method'] == m and not beyond_paper(r) and (
-        m in NO_MEMORY or (r['memory_size'] == memory_size and all(switches(r))))], f'Fig. 3, {m}')
-        for m in METHOD_NAMES}
+        m in NO_MEMORY or (r['memory_size'] == memory_size and all(switches(r))))], f'Fig. 3, {m}',
+        ('memory',) if m in NO_MEMORY else ()) for m in METHOD_NAMES}
     groups = {m: rs for m, rs in groups.items() if rs}
     if not set(groups) - set(NO_MEMORY):  # the reference rows alone are no Fig. 3
         found = sorted({r['memory_size'] for r in records if r['method'] in METHOD_NAMES

@@ -56,6 +56,7 @@ TABLE2_METHODS = {'scan_context': 'Scan Context', 'source_only': 'Source-only', 
 # Scan Context (training-free, methods.REFERENCE_ROWS), source-only (the offline model, no online learning) and
 # joint (trained on every environment at once before the first evaluation: the upper bound).
 REFERENCES = ('scan_context', 'source_only', 'joint')
+REFERENCE_FREE = ('memory',)  # they store nothing, so their runs at every M pool into one cell
 
 # The paper's numbers, typed in from its Table II and Table III: (mF1 mean, std), (F mean, std), in %.
 PAPER_TABLE2 = {
@@ -102,11 +103,12 @@ class Table:
     references: int = 0                           # leading rows shown for reference, never bold (REFERENCES)
 
 
-def stats(records: list[dict], cell: str) -> tuple[Stat, Stat] | None:
-    """(mF1, F) over the runs of one cell (`cell` names it in errors), in %; None when the cell has no run."""
+def stats(records: list[dict], cell: str, free: tuple[str, ...] = ()) -> tuple[Stat, Stat] | None:
+    """(mF1, F) over the runs of one cell (`cell` names it in errors; `free`: config keys its runs may differ
+    in, utils.records.check_one_setting), in %; None when the cell has no run."""
     if not records:
         return None
-    runs, out = one_per_seed(records, cell), []
+    runs, out = one_per_seed(records, cell, free), []
     for key in ('mf1', 'forgetting'):
         v = 100.0 * np.array([r[key] for r in runs])
         out.append(Stat(float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0, len(v)))
@@ -143,7 +145,8 @@ def table2(records: list[dict], protocol: str, with_paper: bool) -> Table | None
         for m_size in sizes:
             ours = stats([r for r in full if r['method'] == method and
                           (method in REFERENCES or r['memory_size'] == m_size)],
-                         f'Table II, {TABLE2_METHODS[method]} at M = {m_size}') or (None, None)
+                         f'Table II, {TABLE2_METHODS[method]} at M = {m_size}',
+                         REFERENCE_FREE if method in REFERENCES else ()) or (None, None)
             theirs = paper(PAPER_TABLE2.get(method, {}).get(m_size))  # the paper has no reference rows
             cells += [ours[0], theirs[0], ours[1], theirs[1]] if with_paper else list(ours)
         rows.append(([TABLE2_METHODS[method]], cells))
@@ -191,9 +194,9 @@ def bold_at(table: Table) -> list[list[float | None]]:
 
 def unresolved(a: Stat, b: Stat) -> bool:
     """True where Welch's two-sided t-test over the seeds does not separate the two means at 95 %:
-    |m_a - m_b| < t_0.975(df) sqrt(s_a^2/n_a + s_b^2/n_b), df by Welch-Satterthwaite (about 7 for 5 seeds
-    each, where t is 2.36, not the normal 1.96). Cells whose seeds agree exactly (std 0) are separated by any
-    gap."""
+    |m_a - m_b| < t_0.975(df) sqrt(s_a^2/n_a + s_b^2/n_b), df by Welch-Satterthwaite: 8 for 5 seeds each with
+    equal stds (t = 2.31, not the normal 1.96), falling towards 4 as one std dominates (t = 2.78). Cells whose
+    seeds agree exactly (std 0 on both sides) are separated by any gap."""
     from scipy.stats import t as student_t
     va, vb = a.std ** 2 / a.n, b.std ** 2 / b.n
     if va + vb == 0:
@@ -203,8 +206,8 @@ def unresolved(a: Stat, b: Stat) -> bool:
 
 
 def within_noise(table: Table) -> list[list[bool | None]]:
-    """Per row and value column of the ranked rows (not the references), against the column's best cell (the
-    first with the top mean): True where `unresolved`, False where resolved, None where untested because
+    """Per row and value column of the ranked rows (not the references), against the column's best cell (of
+    the cells with the top mean as displayed, the first with the most seeds): True where `unresolved`, False where resolved, None where untested because
     either cell has one seed (the paper's cells, n = 0, and the best cell itself are False). A mark says the
     seeds cannot tell the cell from the best; no mark proves no gap beyond the test's 95 %."""
     tops, ranked = best(table), table.rows[table.references:]
@@ -212,7 +215,8 @@ def within_noise(table: Table) -> list[list[bool | None]]:
     for k, top in enumerate(tops):
         if top is None:
             continue
-        winner = next(cells[k] for _, cells in ranked if cells[k] is not None and round(cells[k].mean, 2) == top)
+        tied = [cells[k] for _, cells in ranked if cells[k] is not None and round(cells[k].mean, 2) == top]
+        winner = max(tied, key=lambda c: c.n)  # the first of the most seeds: a one-seed tie tests nothing
         for i, (_, cells) in enumerate(ranked, start=table.references):
             c = cells[k]
             if c is None or c.n == 0 or round(c.mean, 2) == top:
@@ -233,6 +237,8 @@ def seeds_note(table: Table) -> str:
     usual = usual_seeds(table)
     if ns == [1]:
         note = 'one seed per cell, so no std'
+    elif usual == 1:  # e.g. a sweep half done: most cells have one seed so far
+        note = 'one seed per cell (no std) unless shown as (n = k), then mean ± std'
     else:
         note = f'mean ± std over {usual} seeds per cell' + (', other counts shown as (n = k)' if len(ns) > 1 else '')
         note += '; one-seed cells show the value alone' if ns[0] == 1 else ''
@@ -244,7 +250,8 @@ def seeds_note(table: Table) -> str:
     if any(m is None for m in marks) and ns != [1]:
         note += '; cells of one seed, or beside a one-seed best, are not tested'
     if any(c.label.startswith('F ') for c in table.columns):
-        note += '; F: Eq. 22 with L_t = {t..T-1}, the best F1 from the step that learned an environment on'
+        note += ('; F: Eq. 22 with L_t = {t..T-1}: the best F1 on an environment from the step that learned it '
+                 'to the one before the last, minus the final F1')
     return note
 
 
@@ -272,6 +279,18 @@ def markdown(table: Table) -> str:
     return '\n'.join(lines) + '\n'
 
 
+# LaTeX for the text of labels and notes: its special characters escaped, our symbols in math mode
+TEX_TEXT = str.maketrans({'\\': '\\textbackslash{}', '&': '\\&', '%': '\\%', '$': '\\$', '#': '\\#',
+                          '_': '\\_', '{': '\\{', '}': '\\}', '~': '\\textasciitilde{}',
+                          '^': '\\textasciicircum{}', '±': '$\\pm$', '†': '$^\\dagger$', '↑': '$\\uparrow$',
+                          '↓': '$\\downarrow$', '→': '$\\rightarrow$', '≤': '$\\leq$', '≥': '$\\geq$',
+                          '×': '$\\times$'})
+
+
+def tex_text(text: str) -> str:
+    return text.translate(TEX_TEXT)
+
+
 def latex(table: Table) -> str:
     usual = usual_seeds(table)
 
@@ -282,7 +301,7 @@ def latex(table: Table) -> str:
         return f'$\\mathbf{{{text}}}$' if round(s.mean, 2) == top else f'${text}' + ('^\\dagger' if noise else '') + '$'
 
     def tex(label: str) -> str:
-        text = label.replace('%', '\\%').replace('↑', '$\\uparrow$').replace('↓', '$\\downarrow$')
+        text = tex_text(label)
         return '{' + text + '}' if text.startswith('[') else text  # `\\ [a]` would read [a] as a row skip
 
     n_lab = len(table.label_headers)
@@ -299,12 +318,10 @@ def latex(table: Table) -> str:
     for (labels, cells), tops, noise in zip(table.rows, bold_at(table), within_noise(table)):
         marks = [('\\checkmark' if v else '$\\times$') if isinstance(v, bool) else tex(v) for v in labels]
         lines.append(' & '.join(marks + [cell(s, t, z) for s, t, z in zip(cells, tops, noise)]) + ' \\\\')
-    # the note under the table, so that the typeset table explains its † and its cells without ±
-    note = (seeds_note(table).replace('%', '\\%').replace('±', '$\\pm$').replace('†', '$^\\dagger$')
-            .replace('{t..T-1}', '$\\{t..T{-}1\\}$').replace('L_t', '$L_t$'))
-    width = n_lab + len(table.columns)
-    return '\n'.join(lines + ['\\bottomrule', f'\\multicolumn{{{width}}}{{l}}{{\\footnotesize {note}}} \\\\',
-                              '\\end{tabular}']) + '\n'
+    # the note as a paragraph under the table (a table cell would not wrap it, and would widen the table to
+    # its length), so that the typeset table explains its † and its cells without ±
+    return '\n'.join(lines + ['\\bottomrule', '\\end{tabular}', '\\par\\smallskip',
+                              f'{{\\footnotesize {tex_text(seeds_note(table))}\\par}}']) + '\n'
 
 
 # Mechanism counters (results.json 'mechanisms', summed over a run's online environments): column -> key.
@@ -464,7 +481,8 @@ def benchmark(records: list[dict]) -> str:
 
     def cell(method: str, m: int | None = None) -> list[dict]:
         return one_per_seed([r for r in reported if r['method'] == method and (m is None or r['memory_size'] == m)],
-                            f'{method} at M = {m}' if m is not None else method)
+                            f'{method} at M = {m}' if m is not None else method,
+                            REFERENCE_FREE if method in REFERENCES else ())
 
     orders = {tuple(r['envs']): r for r in records}
     if len(orders) > 1:

@@ -74,10 +74,12 @@ def test_table3_has_the_papers_numbers_only_at_the_papers_m():
 def test_latex_is_booktabs_with_bold_best():
     tex = tables.latex(tables.table3(tables.load_records([RUNS]), 'synthetic', False, 500))
     lines = tex.splitlines()
-    assert lines[1] == '\\begin{tabular}{llllcc}' and lines[-3] == '\\bottomrule' and lines[-1] == '\\end{tabular}'
-    # the caption's note under the table, escaped: the typeset table explains its marks
-    assert lines[-2].startswith('\\multicolumn{6}{l}{\\footnotesize mean $\\pm$ std over 2 seeds per cell; ')
-    assert '95 \\%' in lines[-2] and lines[-2].endswith('} \\\\')
+    assert lines[1] == '\\begin{tabular}{llllcc}' and lines[-4:-1] == ['\\bottomrule', '\\end{tabular}',
+                                                                     '\\par\\smallskip']
+    # the caption's note as a paragraph under the table (a cell would not wrap), escaped: L_t, {t..T-1}, %
+    note = lines[-1]
+    assert note.startswith('{\\footnotesize mean $\\pm$ std over 2 seeds per cell; ') and note.endswith('\\par}')
+    assert '95 \\%' in note and 'L\\_t = \\{t..T-1\\}' in note and '$^\\dagger$' in note
     assert '\\toprule' in lines and '\\midrule' in lines
     assert lines[5].startswith('{[a]} & $\\times$') and '$78.67 \\pm 1.89^\\dagger$' in lines[5]
     assert lines[6].count('\\mathbf') == 2  # [d] is best in both columns
@@ -257,6 +259,14 @@ def test_welch_test_uses_the_t_quantile_and_one_seed_is_untested():
     table = tables.Table('t', ['Method'], [tables.Column('mF1 (%) ↑', '', 'max')], rows)
     assert tables.within_noise(table) == [[False], [None], [None]]
     assert 'are not tested' in tables.seeds_note(table) and '(n = 1)' in tables.markdown(table)
+    # Welch's df, not the pooled n_a + n_b - 2 nor min(n) - 1: their bounds would decide these the other way
+    assert tables.unresolved(S(10.0, 3.0, 5), S(6.6, 0.3, 5))       # Welch 3.71 > 3.4; pooled 3.11
+    assert not tables.unresolved(S(10.0, 3.0, 8), S(6.0, 0.3, 3))   # Welch 2.52 < 4.0; pooled 4.06, min-df 4.62
+    assert not tables.unresolved(S(10.0, 0.0, 5), S(5.0, 1.0, 5))   # zero std on one side: df = 4, bound 1.24
+    # of tied best cells, the one with the most seeds is the reference, so the column is still tested
+    rows = [(['A'], [S(70.0, 0.0, 1)]), (['B'], [S(70.0, 1.0, 5)]), (['C'], [S(69.5, 1.0, 5)])]
+    table = tables.Table('t', ['Method'], [tables.Column('mF1 (%) ↑', '', 'max')], rows)
+    assert tables.within_noise(table) == [[False], [False], [True]]
     rows = [(['A'], [S(70.0, 1.0, 5)]), (['B'], [S(69.5, 1.0, 5)]), (['C'], [S(60.0, 0.0, 1)])]
     table = tables.Table('t', ['Method'], [tables.Column('mF1 (%) ↑', '', 'max')], rows)
     assert tables.within_noise(table) == [[False], [True], [None]]
@@ -798,3 +808,44 @@ def test_a_cell_of_runs_with_other_settings_is_refused(tmp_path):
     with pytest.raises(tables.RecordError, match=r'Table II, ER at M = 100: runs of other settings in one cell '
                                                  r'\(ocl\.stream_batch: .* in .*er_m100/s0, 99 in .*er_m100/s1\)'):
         tables.table2(tables.load_records([tmp_path / 'table2']), 'synthetic', with_paper=False)
+
+
+def test_the_settings_check_compares_only_what_reaches_a_cells_numbers():
+    """Free: how a run ran (checkpoint interval, evaluation batch, world workers, the SLAM block, the other
+    protocol's block, other methods' blocks); a key compared among the records that have it, not only
+    against the first; reference rows pool their runs at every M, so memory.size is free for them alone."""
+    from utils.records import RecordError, check_one_setting
+
+    def rec(run, method='er', **cfg):
+        base = {'protocol': 'synthetic', 'memory': {'size': 500}, 'ocl': {'ckpt_every': 100, 'eval_batch': 64},
+                'synthetic': {'world': {'workers': 2}}, 'real': {'data_root': ''}, 'loop_closure': {'top_k': 5},
+                'methods': {'er': {'replay_ratio': 0.5}, 'lwf': {'weight': 100.0}}}
+        for key, value in cfg.items():  # dotted keys, e.g. ocl__ckpt_every -> ocl.ckpt_every
+            *path, leaf = key.split('__')
+            block = base
+            for p in path:
+                block = block.setdefault(p, {})
+            block[leaf] = value
+        return {'method': method, '_dir': run, 'config': base}
+
+    check_one_setting([rec('a'), rec('b', ocl__ckpt_every=7, ocl__eval_batch=8, synthetic__world__workers=1,
+                                     real__data_root='/data', loop_closure__top_k=1, methods__lwf__weight=1.0)],
+                      'cell')
+    with pytest.raises(RecordError, match=r"cell: .*\(methods\.er\.replay_ratio: 0\.5 in a, 0\.25 in b\)"):
+        check_one_setting([rec('a'), rec('b', methods__er__replay_ratio=0.25)], 'cell')
+    old = {'method': 'er', '_dir': 'old', 'config': {}}  # a record from before a key existed
+    with pytest.raises(RecordError, match=r"\(ocl\.stream_batch: 2 in b, 4 in c\)"):
+        check_one_setting([old, rec('b', ocl__stream_batch=2), rec('c', ocl__stream_batch=4)], 'cell')
+    with pytest.raises(RecordError, match=r"memory\.size"):
+        check_one_setting([rec('a'), rec('b', memory__size=100)], 'cell')
+    check_one_setting([rec('a'), rec('b', memory__size=100)], 'cell', free=tables.REFERENCE_FREE)
+
+
+def test_a_caption_of_mostly_one_seed_cells_says_so():
+    S = tables.Stat
+    rows = [(['A'], [S(70.0, 0.0, 1)]), (['B'], [S(69.0, 0.0, 1)]), (['C'], [S(60.0, 1.0, 5)])]
+    table = tables.Table('t', ['Method'], [tables.Column('mF1 (%) ↑', '', 'max')], rows)
+    note = tables.seeds_note(table)
+    assert note.startswith('one seed per cell (no std) unless shown as (n = k)') and '1 seeds' not in note
+    assert tables.markdown(table).splitlines()[4:] == ['| A | **70.00** |', '| B | 69.00 |',
+                                                       '| C | 60.00 ± 1.00 (n = 5) |']

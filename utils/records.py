@@ -146,39 +146,44 @@ def beyond_paper(rec: dict) -> bool:
     return bool(paper_differences(rec))
 
 
-# Config keys in which the seeds of one cell may differ: the seed itself and how and where a run ran (the
-# thread count and device change only last bits; sweep.py keeps the thread count of one sweep fixed).
+# Config keys in which the seeds of one cell may differ: the seed itself, how and where a run ran (the
+# online thread count and device change only last bits; sweep.py keeps the thread count of one sweep fixed),
+# and what does not reach an online run's numbers: how often it checkpoints, the evaluation batch, the world
+# generator's worker count (not part of the world's identity either), the real-data root of a synthetic run
+# and the SLAM demo's loop_closure block. The offline model's own settings (pretrain.*) all count.
 CELL_FREE_KEYS = ('seed', 'progress', 'num_threads', 'device', 'run_dir', 'cache_dir', 'pretrain.run_dir',
-                  'pretrain.num_threads', 'pretrain.checkpoint')
+                  'ocl.ckpt_every', 'ocl.eval_batch', 'synthetic.world.workers', 'loop_closure')
 
 
 def check_one_setting(records: list[dict], cell: str, free: tuple[str, ...] = ()) -> None:
     """RecordError naming two runs and the first config key in which they differ, where the runs of one cell
     (one mean ± std) were made with other settings, say one preset's seeds 0-2 beside another's 3-4 when
-    several record files are given; CELL_FREE_KEYS and `free` aside. A key only one side has (added or
-    removed between their commits) does not count, nor do the blocks of other methods than the cell's."""
+    several record files are given; CELL_FREE_KEYS and `free` (dotted keys or blocks) aside. Not compared
+    either: a key only some records have (added or removed between their commits; each key is compared
+    among the records that have it), the blocks of other methods than the cell's and the block of the
+    protocol the runs did not use."""
     from utils.config import leaves
-    first = next((r for r in records if 'config' in r), None)
-    if first is None:
-        return
-    ref = leaves(first['config'])
-    # other methods' settings (every config holds every method's block) do not change this method's runs
-    others = tuple(f'methods.{m}' for m in first['config'].get('methods', {}) if m != first['method'])
-    skip = CELL_FREE_KEYS + others + free
+    seen: dict[str, tuple] = {}  # key -> (value, run folder) of the first record that has it
     for rec in records:
-        other = leaves(rec.get('config', {}))
-        diff = next((k for k in sorted(ref) if k in other and other[k] != ref[k] and
-                     not any(k == f or k.startswith(f + '.') for f in skip)), None)
-        if diff is not None:
-            raise RecordError(f'{cell}: runs of other settings in one cell ({diff}: {ref[diff]!r} in '
-                              f'{first["_dir"]}, {other[diff]!r} in {rec["_dir"]}); give one preset\'s records '
-                              f'(or --only, --seeds)')
+        cfg = rec.get('config', {})
+        # every config holds every method's block and both protocols' blocks; only the run's own count
+        skip = CELL_FREE_KEYS + free + tuple(f'methods.{m}' for m in cfg.get('methods', {}) if m != rec['method'])
+        skip += tuple(p for p in ('synthetic', 'real') if 'protocol' in cfg and p != cfg['protocol'])
+        for key, value in leaves(cfg).items():
+            if any(key == f or key.startswith(f + '.') for f in skip):
+                continue
+            first = seen.setdefault(key, (value, rec['_dir']))
+            if first[0] != value:
+                raise RecordError(f'{cell}: runs of other settings in one cell ({key}: {first[0]!r} in '
+                                  f'{first[1]}, {value!r} in {rec["_dir"]}); give one preset\'s records '
+                                  f'(or --only, --seeds)')
 
 
-def one_per_seed(records: list[dict], cell: str) -> list[dict]:
-    """The runs of one cell (`cell` names it in errors), checked to share their settings (check_one_setting),
-    keeping the first run of each seed (by path): the same seed twice would count one run twice."""
-    check_one_setting(records, cell)
+def one_per_seed(records: list[dict], cell: str, free: tuple[str, ...] = ()) -> list[dict]:
+    """The runs of one cell (`cell` names it in errors), checked to share their settings (check_one_setting,
+    `free` aside), keeping the first run of each seed (by path): the same seed twice would count one run
+    twice."""
+    check_one_setting(records, cell, free)
     kept: dict[int, dict] = {}
     for rec in records:
         if rec['seed'] in kept:
