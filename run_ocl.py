@@ -41,7 +41,8 @@ from datasets.protocol import (environment_names, load_environments, load_scan_c
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, check_initial_weights, load_weights, set_precision
-from utils.config import ConfigError, config_hash, leaves, load_config, origin, split_args, stored_config
+from utils.config import (ConfigError, config_hash, leaves, load_config, origin, run_settings, split_args,
+                          stored_config)
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint, torch_load
 from utils.locks import build_once
 from utils.runtime import machine, resolve_device, script_main, start_run, stream_blas_limits
@@ -111,11 +112,20 @@ CHECKPOINT_FORMAT = 2
 RUN_FREE_KEYS = ('progress', 'num_threads', 'device', 'run_dir', 'cache_dir')
 
 
-def changed_settings(cfg: dict, stored: dict, source: str) -> list[str]:
-    """The top-level keys (RUN_FREE_KEYS aside) in which cfg differs from a run's saved config, read onto
-    today's defaults (stored_config: ConfigError for a key since removed)."""
-    stored = stored_config(stored, source) if isinstance(stored, dict) else {}
-    return sorted(k for k in cfg if k not in RUN_FREE_KEYS and cfg[k] != stored.get(k))
+def changed_settings(cfg: dict, stored: dict) -> list[str]:
+    """The dotted keys of what the run reads (utils.config.run_settings; RUN_FREE_KEYS and pretrain.run_dir
+    aside) in which cfg differs from a run's saved config, already read onto today's defaults
+    (stored_config). A block only one side reads (another method's, another protocol's) shows as its
+    method.name or protocol."""
+    now, then = run_settings(cfg), run_settings(stored)
+    return [k for k in sorted(set(now) & set(then)) if now[k] != then[k]
+            and k.split('.')[0] not in RUN_FREE_KEYS and k != 'pretrain.run_dir']
+
+
+def changes_text(keys: list[str], cfg: dict, stored: dict) -> str:
+    """'key: old -> new; ...' for the first four keys."""
+    now, then = leaves(cfg), leaves(stored)
+    return '; '.join(f'{k}: {then.get(k)!r} -> {now.get(k)!r}' for k in keys[:4]) + ('; ...' if keys[4:] else '')
 
 
 def check_finished(cfg: dict, origins: dict) -> None:
@@ -128,10 +138,8 @@ def check_finished(cfg: dict, origins: dict) -> None:
         stored = stored_config(yaml.safe_load(saved.read_text()), str(saved))
     except (OSError, yaml.YAMLError, ConfigError):
         stored = None  # no readable config.yaml (an older or hand-made folder): nothing to compare
-    now, then = leaves(cfg), leaves(stored or {})
-    changed = [k for k in sorted(now) if stored is not None and now[k] != then.get(k)
-               and k.split('.')[0] not in RUN_FREE_KEYS and k != 'pretrain.run_dir']
-    diff = '; '.join(f'{k}: {then.get(k)!r} -> {now[k]!r}' for k in changed[:4]) + ('; ...' if changed[4:] else '')
+    changed = [] if stored is None else changed_settings(cfg, stored)
+    diff = changes_text(changed, cfg, stored or {})
     if any(origin(origins, k) == 'command line' for k in changed):
         raise ConfigError(f'{saved}: a finished run made with other settings ({diff}); use another run_dir')
     if changed:
@@ -155,14 +163,17 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     if state.get('format') != CHECKPOINT_FORMAT:
         raise CheckpointError(f'{last}: written by an older run_ocl.py (checkpoint format {state.get("format", 1)}, '
                               f'this one reads {CHECKPOINT_FORMAT}); rerun without --resume in a new run_dir')
+    if not isinstance(state['config'], dict):
+        raise CheckpointError(f'{last}: holds no config to compare; rerun without --resume in a new run_dir')
     try:
-        changed = changed_settings(cfg, state['config'], str(last))
+        stored = stored_config(state['config'], str(last))
     except ConfigError as e:
         raise CheckpointError(f'{last}: written with settings this repository no longer has ({e}); rerun without '
                               '--resume in a new run_dir') from None
+    changed = changed_settings(cfg, stored)
     if changed:
-        raise ConfigError(f'{last}: --resume with a different config (changed: {", ".join(changed)}); use '
-                          'another run_dir or the same settings')
+        raise ConfigError(f'{last}: --resume with a different config (changed: {changes_text(changed, cfg, stored)}'
+                          '); use another run_dir or the same settings')
     return state
 
 

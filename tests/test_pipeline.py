@@ -182,7 +182,7 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     assert mid_env, 'the run ended before it could be killed mid-environment'
     assert not (killed / 'results.json').exists()
     bad = ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', 'memory.size=30', '--resume', check=False)
-    assert bad.returncode != 0 and 'different config (changed: memory)' in bad.stderr
+    assert bad.returncode != 0 and 'different config (changed: memory.size: ' in bad.stderr
     stale = killed / 'checkpoints' / '.last.pth.x1y2z3.tmp'  # as a SIGKILL mid-write leaves it
     stale.write_bytes(b'partial')
     live = killed / 'checkpoints' / f'.env2_eval.json.{os.getpid()}.a1b2.tmp'  # a writer that still runs
@@ -604,9 +604,17 @@ def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path
     moved = {**old, 'run_dir': '/elsewhere/run', 'cache_dir': '/elsewhere/cache'}  # a run folder or cache moved
     write(moved)
     assert run_ocl.check_before_work(cfg, resume=True)['config'] == moved
+    # another method's default changed since (a later commit), and the SLAM block: not read by this run
+    other = {**old, 'methods': {**old['methods'], 'lwf': {**old['methods']['lwf'], 'weight': 1.0}},
+             'loop_closure': {**old['loop_closure'], 'top_k': 99}}
+    write(other)
+    assert run_ocl.check_before_work(cfg, resume=True)['config'] == other
     old['memory']['size'] = 30
     write(old)
-    with pytest.raises(ConfigError, match=r'different config \(changed: memory\)'):
+    with pytest.raises(ConfigError, match=r'different config \(changed: memory\.size: 30 -> 24\)'):
+        run_ocl.check_before_work(cfg, resume=True)
+    write(None)  # a hand-made or foreign checkpoint without a config: nothing to compare, no resume
+    with pytest.raises(CheckpointError, match=r'last.pth: holds no config to compare'):
         run_ocl.check_before_work(cfg, resume=True)
 
 

@@ -372,6 +372,17 @@ def leaves(tree: dict, prefix: str = '') -> dict:
     return out
 
 
+def run_settings(cfg: dict) -> dict:
+    """leaves() of what an online run of cfg reads: every config holds every method's block, both protocols'
+    blocks and the SLAM detector's, so the other methods' blocks (methods.<name> of another name), the other
+    protocol's block and loop_closure are left out. The resume and finished-run checks of run_ocl.py and the
+    reports' one-setting check of a table cell compare these."""
+    method = cfg.get('method', {}).get('name')
+    skip = [f'methods.{m}' for m in cfg.get('methods', {}) if m != method] + ['loop_closure']
+    skip += [p for p in ('synthetic', 'real') if 'protocol' in cfg and p != cfg['protocol']]
+    return {k: v for k, v in leaves(cfg).items() if not any(k == f or k.startswith(f + '.') for f in skip)}
+
+
 def save_config(cfg: dict, path: Path) -> None:
     from utils.io import atomic_write_text
     atomic_write_text(path, yaml.safe_dump(cfg, sort_keys=False))

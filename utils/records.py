@@ -146,30 +146,27 @@ def beyond_paper(rec: dict) -> bool:
     return bool(paper_differences(rec))
 
 
-# Config keys in which the seeds of one cell may differ: the seed itself, how and where a run ran (the
-# online thread count and device change only last bits; sweep.py keeps the thread count of one sweep fixed),
-# and what does not reach an online run's numbers: how often it checkpoints, the evaluation batch, the world
-# generator's worker count (not part of the world's identity either), the real-data root of a synthetic run
-# and the SLAM demo's loop_closure block. The offline model's own settings (pretrain.*) all count.
+# Config keys in which the seeds of one cell may differ, besides what the run does not read
+# (utils.config.run_settings): the seed itself, how and where a run ran (the online thread count and device
+# change only last bits; sweep.py keeps the thread count of one sweep fixed), how often it checkpoints, the
+# evaluation batch and the world generator's worker count (not part of the world's identity either). The
+# offline model's own settings (pretrain.*) all count.
 CELL_FREE_KEYS = ('seed', 'progress', 'num_threads', 'device', 'run_dir', 'cache_dir', 'pretrain.run_dir',
-                  'ocl.ckpt_every', 'ocl.eval_batch', 'synthetic.world.workers', 'loop_closure')
+                  'ocl.ckpt_every', 'ocl.eval_batch', 'synthetic.world.workers')
 
 
 def check_one_setting(records: list[dict], cell: str, free: tuple[str, ...] = ()) -> None:
     """RecordError naming two runs and the first config key in which they differ, where the runs of one cell
     (one mean ± std) were made with other settings, say one preset's seeds 0-2 beside another's 3-4 when
-    several record files are given; CELL_FREE_KEYS and `free` (dotted keys or blocks) aside. Not compared
-    either: a key only some records have (added or removed between their commits; each key is compared
-    among the records that have it), the blocks of other methods than the cell's and the block of the
-    protocol the runs did not use."""
-    from utils.config import leaves
+    several record files are given; CELL_FREE_KEYS and `free` (dotted keys or blocks) aside, and what the
+    runs do not read (utils.config.run_settings). A key only some records have (added or removed between
+    their commits) is compared among the records that have it."""
+    from utils.config import run_settings
     seen: dict[str, tuple] = {}  # key -> (value, run folder) of the first record that has it
+    skip = CELL_FREE_KEYS + free
     for rec in records:
-        cfg = rec.get('config', {})
-        # every config holds every method's block and both protocols' blocks; only the run's own count
-        skip = CELL_FREE_KEYS + free + tuple(f'methods.{m}' for m in cfg.get('methods', {}) if m != rec['method'])
-        skip += tuple(p for p in ('synthetic', 'real') if 'protocol' in cfg and p != cfg['protocol'])
-        for key, value in leaves(cfg).items():
+        cfg = {**rec.get('config', {}), 'method': {'name': rec['method']}}
+        for key, value in run_settings(cfg).items():
             if any(key == f or key.startswith(f + '.') for f in skip):
                 continue
             first = seen.setdefault(key, (value, rec['_dir']))
