@@ -217,21 +217,24 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
     own thread count (pretrain.num_threads).
 
     Each ended run is printed with its wall time, how many have ended and, once a run other than the lead
-    has succeeded, the time left (time_left: the lead's time holds the world and the offline model, and a
-    failure's the seconds until it failed; a run resumed from a checkpoint counts only the part run now, so
-    just after a relaunch the estimate is low)."""
+    has succeeded, the time left (time_left, from the succeeded runs that started from scratch: the lead's
+    time holds the world and the offline model, a failure's the seconds until it failed, and a run resumed
+    from a checkpoint ran only its rest)."""
     threads = local_threads(workers)
     order = prerequisites(jobs)
     lead = stages(jobs)[0]  # the run the others wait for, or None
     waiting, ended, running, failed = list(range(len(order))), set(), {}, []
     started: dict[int, float] = {}
-    took: list[tuple[float, float]] = []  # (cost, wall s) of the runs that succeeded, the lead left out
+    resumed: set[int] = set()  # runs that continue a checkpoint (a relaunched sweep's killed runs)
+    took: list[tuple[float, float]] = []  # (cost, wall s) of the runs that succeeded from scratch, not the lead
     with ThreadPoolExecutor(max_workers=workers) as pool:
         while waiting or running:
             ready = [i for i in waiting if all(k in ended for k in order[i][1])]
             for i in ready[:workers - len(running)]:
                 waiting.remove(i)
                 started[i] = time.time()
+                if (order[i][0].run_dir / 'checkpoints' / 'last.pth').is_file():
+                    resumed.add(i)
                 running[pool.submit(launch, order[i][0], threads)] = i
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in finished:
@@ -239,7 +242,7 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
                 job, code = order[i][0], future.result()
                 ended.add(i)
                 now = time.time()
-                if code == 0 and job is not lead:
+                if code == 0 and job is not lead and i not in resumed:
                     took.append((job.cost, now - started[i]))
                 left = time_left(took, [(order[k][0].cost, now - started[k]) for k in running.values()],
                                  [order[k][0].cost for k in waiting], workers)

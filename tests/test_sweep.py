@@ -228,6 +228,27 @@ def test_each_ended_run_is_printed_with_the_time_left_from_the_runs_after_the_le
                      '5 s; 3 of 4 ended, about 10 min left)', '10 min; 4 of 4 ended)']
 
 
+
+def test_a_run_resumed_from_a_checkpoint_teaches_no_rate(tmp_path, monkeypatch, capsys):
+    """After a relaunch, a killed run that resumes runs only its rest (60 s here): counted as a whole run, it
+    would put the time left at a tenth of the truth."""
+    clock = [0.0]
+    took = {'s0': (10_000.0, 0), 's1': (60.0, 0), 's2': (600.0, 0), 's3': (600.0, 0)}
+
+    def launch(job, threads):
+        clock[0] += took[job.run_dir.name][0]
+        return 0
+    monkeypatch.setattr(sweep, 'launch', launch)
+    monkeypatch.setattr(sweep, 'time', types.SimpleNamespace(time=lambda: clock[0]))
+    jobs = sweep.plan([REPO / CELLS[0]], 4, tmp_path, [], [])
+    (jobs[1].run_dir / 'checkpoints').mkdir(parents=True)
+    (jobs[1].run_dir / 'checkpoints' / 'last.pth').write_bytes(b'x')  # s1 was killed mid-run
+    assert sweep.run_local(jobs, workers=1) == []
+    tails = [line.split('  (')[1] for line in capsys.readouterr().out.splitlines()]
+    assert tails == ['2 h 47 min; 1 of 4 ended)', '1 min; 2 of 4 ended)',
+                     '10 min; 3 of 4 ended, about 10 min left)', '10 min; 4 of 4 ended)']
+
+
 def test_quick_mode_is_table2_at_m500_with_the_reference_rows_3_seeds_quick_preset(tmp_path, fake_launch, capsys):
     assert sweep.main(['--quick', '--dry-run', '--root', str(tmp_path)]) == 0
     out = capsys.readouterr().out
