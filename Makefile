@@ -1,6 +1,7 @@
 # Two commands: `make demo` (the main job on the embedded synthetic world) and `make test`.
-# Both create .venv when missing and install what they need. torch is pinned to the CPU wheel here; on a
-# GPU machine install your own torch build into .venv first (requirements.txt keeps a range).
+# Both create .venv when missing and install what they need. torch is pinned (torch==2.13.0, the CPU build
+# on the project's CI index) only where .venv has none: install your own build into .venv first to keep it
+# (requirements.txt keeps a range).
 PY := .venv/bin/python
 STAMP := .venv/.installed-$(shell cat requirements.txt requirements-extra.txt | cksum | cut -d' ' -f1)
 

@@ -5,8 +5,8 @@ Tables and figures in README.md and REPRODUCE.md are generated from such files (
 
     python collect.py runs/table3_quick --out results/v6_quick_table3.json
     python tables.py results/v6_quick_table3.json --table 3 --paper
-    python collect.py runs/quick --only '*_m100' '*_m200' '*_m1000' --out results/v6_budgets.json
-    python collect.py runs/quick --only '*_m200' --out results/v6_budgets.json --add   # more runs, same file
+    python collect.py runs/quick --only '*_m100' --seeds 0 1 --out results/v6_budgets.json
+    python collect.py runs/quick --only '*_m200' --seeds 0 1 --out results/v6_budgets.json --add   # more runs
     python collect.py runs/quick --only '*_m100' --seeds 2 3 --out results/v6_budgets.json --add   # more seeds
 
 A record keeps what tables and figures read of each results.json (utils.records.RECORD_KEYS: the F1 matrix,

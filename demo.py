@@ -3,7 +3,7 @@
 Generates the six-environment world (cached), pre-trains BEVPlace++ (CPU preset) on the first environment,
 runs OCLPlace through the online protocol beside its two references (the training-free Scan Context and the
 offline model unchanged), and prints their F1 rows, mF1 and forgetting side by side. The baselines take as
-long as OCLPlace each on protocol v2 (6 500 stream frames); `make quick` runs them all.
+long as OCLPlace each on protocol v2 (5 483 stream frames); `make quick` runs them all.
 Every run is a plain `run_ocl.py` call, so any row can be re-run or resumed by hand:
 
     python run_ocl.py --resume configs/demo.yaml method.name=oclplace run_dir=runs/demo/oclplace

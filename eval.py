@@ -9,7 +9,7 @@ over its test sequences.
 
     python eval.py --checkpoint runs/demo/oclplace/checkpoints/env5.pth   # on the protocol the run used
     python eval.py --checkpoint runs/pretrain/model.pth synthetic.order=[roads]   # ... with an override
-    python eval.py configs/cpu.yaml --checkpoint model_best.pth.tar protocol=real real.data_root=/data   # official
+    python eval.py --checkpoint model_best.pth.tar protocol=real real.data_root=/data   # official (paper network)
     python eval.py --scan-context configs/cpu.yaml          # the training-free Scan Context reference row
 
 A checkpoint of this repository stores its config: it is evaluated with the network, images, protocol and

@@ -5,7 +5,7 @@ run_ocl.py writes its resolved config, log, checkpoints, results.json and finall
 skips every run that has `done` and resumes the others from their last checkpoint; `--clean` deletes the
 incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI), hence 5 seeds by default.
 
-    python sweep.py configs/table2/*.yaml --workers 2 --preset configs/cpu.yaml
+    python sweep.py configs/table2/*.yaml --workers 2 --preset configs/cpu.yaml --name table2_cpu
     python sweep.py configs/table3/*.yaml --slurm --slurm-partition gpu
     python sweep.py configs/debug.yaml --seeds 2 --slurm --slurm-cluster local --slurm-gpus 0   # try it here
     python sweep.py --quick              # Table II at M = 500 + the reference rows, 3 seeds, configs/quick.yaml

@@ -26,9 +26,12 @@ file and line, where a block differs from what its records print now. Both fail 
 block of its file prints (`typed_in`), so a quote goes stale loudly.
 
 Table II takes every Table II method at every M, OCLPlace only with its three components on, and the reference
-rows Scan Context (training-free) and source-only (the offline model, no memory), repeated under every M and
-never bold; Table III takes the
-OCLPlace runs at M = --ablation-memory (500, as in the paper). A cell keeps one run per seed.
+rows Scan Context (training-free), source-only (the offline model, no memory) and joint (the upper bound),
+repeated under every M and never bold; Table III takes the OCLPlace runs at M = --ablation-memory (500, as in
+the paper). A cell keeps one run per seed, and its runs must share their settings (utils.records.
+check_one_setting: records of two presets given together stop with the key that differs; pick one with
+--only or --seeds). † marks a cell that Welch's t-test over the seeds does not separate from its column's
+best at 95 % (`unresolved`).
 """
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ of configs/debug.yaml. Progress shows in the test max-F1.
 
     python train_offline.py                                  # synthetic world, environment 'roads'
     python train_offline.py configs/cpu.yaml                 # the CPU preset
-    python train_offline.py --dataset kitti --root /data/kitti/odometry   # real KITTI 00
+    python train_offline.py --dataset kitti --root /data/kitti            # real KITTI 00
     python train_offline.py configs/cpu.yaml --resume        # continue a killed run (same settings; more
                                                              # pretrain.epochs may follow)
 Outputs go to pretrain.run_dir (default runs/pretrain): model.pth (the model to use), checkpoint.pth (resume),

@@ -21,4 +21,4 @@ ocl:
 synthetic:
   world:
     azimuth_scale: 0.2       # a fifth of the native horizontal resolution: 5x fewer rays per scan (the world
-                             # then takes about 1.7 GB on disk)
+                             # then takes 1.8 GB (1.7 GiB) on disk)

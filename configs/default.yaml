@@ -82,7 +82,8 @@ methods:                     # one block per method; a method reads only its own
   ewcpp:                     # Sec. V-C [27]; penalty weight * sum F_hat (theta - theta*)^2, F_hat = F / max F
     weight: 1000.0           # float >= 0; lambda. agem's EWC uses 10 (RWalk 1), but with unit-norm descriptors the
                              # penalty is then ~1e-3 and EWC++ equals finetune; measured on the CPU-preset demo
-                             # protocol (seed 0): 1000 gives mF1 38.9 / F 2.0 vs finetune 40.8 / 12.1
+                             # of the first synthetic protocol (seed 0; not re-checked on v2): 1000 gives
+                             # mF1 38.9 / F 2.0 vs finetune 40.8 / 12.1
     alpha: 0.9               # float in (0, 1]; EMA weight of the newest mean g^2 (agem FISHER_EMA_DECAY)
     update_every: 10         # int >= 1, optimiser steps; g^2 averaged over this many steps per EMA update
                              # (agem FISHER_UPDATE_AFTER; 1 = avalanche RWalkPlugin's per-step update)
