@@ -22,9 +22,7 @@ stream: each environment is evaluated once and, since nothing learns, that row i
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -45,7 +43,8 @@ from utils.config import (ConfigError, config_hash, leaves, load_config, origin,
                           stored_config)
 from utils.io import CheckpointError, atomic_torch_save, atomic_write_json, git_revision, load_checkpoint, torch_load
 from utils.locks import build_once
-from utils.runtime import machine, resolve_device, script_main, start_run, stream_blas_limits
+from utils.runtime import (die_with_parent, machine, resolve_device, script_main, start_run, stream_blas_limits,
+                           usable_cores)
 from utils.seed import rng_state, seed_everything, set_rng_state
 
 
@@ -58,18 +57,6 @@ def parse_args(argv=None):
     return p.parse_intermixed_args(argv)
 
 
-def die_with_parent(parent: int):
-    """preexec_fn for a child that must not outlive this process, even when it is SIGKILLed: Linux sends the
-    child SIGTERM when its parent dies (PR_SET_PDEATHSIG), so an orphaned train_offline.py never trains on
-    beside the restarted run. Elsewhere a no-op."""
-    def preexec() -> None:
-        if sys.platform.startswith('linux'):
-            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
-            if os.getppid() != parent:  # the parent died before prctl took effect
-                os._exit(1)
-    return preexec
-
-
 def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> Path:
     """The offline model for this config: pretrain.checkpoint, or a shared one trained on first use."""
     if cfg['pretrain']['checkpoint']:
@@ -77,7 +64,7 @@ def pretrained_checkpoint(cfg: dict, files: list[str], overrides: list[str]) -> 
     # The run seed is not part of the key: every seed of a setting starts from one offline model (pretrain.seed).
     # What changes the model's numbers is: the data (world settings and generator), the thread count, the memory
     # layout, the precision and the device.
-    threads = cfg['pretrain']['num_threads'] or os.cpu_count() or 1  # not the run's: sweep workers share it
+    threads = cfg['pretrain']['num_threads'] or usable_cores()  # not the run's: sweep workers share it
     settings = offline_model_settings(cfg)
     settings['numerics'] = {'threads': threads, **settings['numerics']}
     key = config_hash(settings)

@@ -19,8 +19,10 @@ import glob
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
@@ -29,6 +31,8 @@ from pathlib import Path
 from methods import REFERENCE_ROWS, get_method
 from utils.config import ConfigError, load_config
 from utils.locks import FolderBusy, folder_holder, hold_folder, release_folder
+from utils.io import atomic_write_json
+from utils.runtime import die_with_parent, usable_cores
 
 REPO = Path(__file__).resolve().parent
 QUICK_CONFIGS = ['configs/table2/*_m500.yaml', 'configs/table2/source_only.yaml', 'configs/table2/scan_context.yaml',
@@ -73,9 +77,12 @@ class Job:
         return {'configs': [os.path.relpath(c, REPO) for c in self.configs], 'sets': self.sets}
 
     def stale(self) -> bool:
-        """Finished by another sweep of the same name with other configs or overrides."""
-        path = self.run_dir / 'sweep.json'
-        return path.is_file() and json.loads(path.read_text()) != self.identity()
+        """Finished by another sweep of the same name with other configs or overrides (an unreadable
+        sweep.json, say after a full disk, cannot tell: not stale)."""
+        try:
+            return json.loads((self.run_dir / 'sweep.json').read_text()) != self.identity()
+        except (OSError, ValueError):
+            return False
 
 
 def expand(patterns: list[str]) -> list[Path]:
@@ -113,15 +120,56 @@ def check_configs(jobs: list[Job]) -> None:
             get_method(cfg['method']['name']).check_config(cfg)
 
 
-def launch(job: Job, threads: int) -> int:
-    """Run one job to completion in a subprocess; stderr (warnings, tracebacks) goes to <run_dir>/stderr.txt.
+# The local runs now running, and whether the sweep is stopping: an interrupt (Ctrl-C, SIGTERM) stops them
+# (stop_running), and no run starts after it; the lock keeps a run from starting while they are stopped.
+RUNNING: set[subprocess.Popen] = set()
+STOPPING = threading.Event()
+RUNNING_LOCK = threading.Lock()
 
-    stdout is discarded because run_ocl.py tees it into <run_dir>/log.txt itself.
+
+def launch(job: Job, threads: int) -> int:
+    """Run one job to completion in a subprocess and return its exit code (1 where it could not start: the
+    error goes to stderr.txt); stderr (warnings, tracebacks) goes to <run_dir>/stderr.txt.
+
+    stdout is discarded because run_ocl.py tees it into <run_dir>/log.txt itself. The child dies with the
+    sweep (die_with_parent), so a killed sweep leaves no run going on that would hold its folder.
     """
     job.run_dir.mkdir(parents=True, exist_ok=True)
-    (job.run_dir / 'sweep.json').write_text(json.dumps(job.identity(), indent=2) + '\n')
+    atomic_write_json(job.run_dir / 'sweep.json', job.identity())
     with open(job.run_dir / 'stderr.txt', 'a') as err:
-        return subprocess.run(job.command(threads), cwd=REPO, stdout=subprocess.DEVNULL, stderr=err).returncode
+        with RUNNING_LOCK:
+            if STOPPING.is_set():
+                return 130
+            try:
+                proc = subprocess.Popen(job.command(threads), cwd=REPO, stdout=subprocess.DEVNULL, stderr=err,
+                                        preexec_fn=die_with_parent(os.getpid()))
+            except OSError as e:
+                print(f'sweep.py: cannot start the run: {e}', file=err)
+                return 1
+            RUNNING.add(proc)
+        try:
+            return proc.wait()
+        finally:
+            RUNNING.discard(proc)
+
+
+def stop_running() -> None:
+    """SIGTERM to every local run still running, then wait for them (a relaunch resumes each from its last
+    checkpoint); no run starts after this."""
+    with RUNNING_LOCK:
+        STOPPING.set()
+        for proc in list(RUNNING):
+            proc.terminate()
+    for proc in list(RUNNING):
+        proc.wait()
+
+
+def finished_method(run_dir: Path) -> str | None:
+    """The method.name of a finished run (its results.json), None where unreadable."""
+    try:
+        return json.loads((run_dir / 'results.json').read_text()).get('method')
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def stages(jobs: list[Job]) -> tuple[Job | None, list[Job], list[Job]]:
@@ -131,22 +179,26 @@ def stages(jobs: list[Job]) -> tuple[Job | None, list[Job], list[Job]]:
     on SLURM, runs on different nodes may share a network file system that ignores the locks.
 
     The lead: one job alone (it generates the synthetic world and the BEV caches, shared by every run, and the
-    offline model, shared by every seed: pretrain.seed). It is a source-only run where the sweep has one: that
-    builds the same and then only evaluates, so the other cores wait minutes, not a whole online run (on
+    offline model, shared by every seed: pretrain.seed), never a training-free row (Scan Context builds no
+    model). It is a source-only run where the sweep has one: that builds the same and then only evaluates, so the other cores wait minutes, not a whole online run (on
     2 cores the first A-GEM run kept one idle for 20 min). The firsts: the first seed of every other cell
     (each builds what only its cell uses, such as Scan Context's descriptors). The rest: the other seeds. A
-    finished run (`done`) has built what its run needs: once the sweep folder holds one, there is no lead, and
+    finished run (`done`) has built what its run needs: once the sweep folder holds one (other than a
+    training-free row's), there is no lead, and
     a cell with one needs no first seed of its own (a relaunch with more seeds starts them all at once). The
     firsts and the rest are each sorted longest first (Method.relative_cost: A-GEM and joint before the
     others, reference rows last). Assumes the cells share data and offline settings, as the table configs do.
     """
     cells = list(dict.fromkeys(j.run_dir.parent for j in jobs))
     built = {cell for cell in cells if any(cell.glob('*/done'))}
-    shared_built = any(any(sweep_dir.glob('*/*/done')) for sweep_dir in {cell.parent for cell in cells})
+    # a training-free row (Scan Context) builds no offline model: it can neither lead nor stand for one built
+    shared_built = any(finished_method(done.parent) not in REFERENCE_ROWS
+                       for sweep_dir in {cell.parent for cell in cells} for done in sweep_dir.glob('*/*/done'))
     firsts = [next(j for j in jobs if j.run_dir.parent == cell) for cell in cells if cell not in built]
     lead = None
-    if firsts and not shared_built:
-        lead = next((j for j in firsts if j.method == 'source_only'), firsts[0])
+    trained = [j for j in firsts if j.method not in REFERENCE_ROWS]
+    if trained and not shared_built:
+        lead = next((j for j in trained if j.method == 'source_only'), trained[0])
     rest = [j for j in jobs if j not in firsts]
     # longest first, so that the sweep does not end on one long run beside idle workers
     by_cost = lambda part: sorted(part, key=lambda j: -j.cost)  # noqa: E731 (stable: config order otherwise)
@@ -182,7 +234,7 @@ def prerequisites(jobs: list[Job]) -> list[tuple[Job, list[int]]]:
 
 def local_threads(workers: int) -> int:
     """Torch threads of every local run: the cores shared by `workers` concurrent runs."""
-    return max(1, (os.cpu_count() or 1) // workers)
+    return max(1, usable_cores() // workers)
 
 
 def time_left(took: list[tuple[float, float]], running: list[tuple[float, float]], waiting: list[float],
@@ -223,36 +275,48 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
     threads = local_threads(workers)
     order = prerequisites(jobs)
     lead = stages(jobs)[0]  # the run the others wait for, or None
-    waiting, ended, running, failed = list(range(len(order))), set(), {}, []
+    failed: list[Job] = []
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        try:
+            _run_all(pool, order, lead, threads, workers, failed)
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM (main): the runs stop with the sweep, not after it
+            pool.shutdown(wait=False, cancel_futures=True)
+            stop_running()
+            raise
+    return failed
+
+
+def _run_all(pool: ThreadPoolExecutor, order: list[tuple[Job, list[int]]], lead: Job | None, threads: int,
+             workers: int, failed: list[Job]) -> None:
+    """run_local's loop: start each ready job on a free worker, print each ended one, append the failed."""
+    waiting, ended, running = list(range(len(order))), set(), {}
     started: dict[int, float] = {}
     resumed: set[int] = set()  # runs that continue a checkpoint (a relaunched sweep's killed runs)
     took: list[tuple[float, float]] = []  # (cost, wall s) of the runs that succeeded from scratch, not the lead
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        while waiting or running:
-            ready = [i for i in waiting if all(k in ended for k in order[i][1])]
-            for i in ready[:workers - len(running)]:
-                waiting.remove(i)
-                started[i] = time.time()
-                if (order[i][0].run_dir / 'checkpoints' / 'last.pth').is_file():
-                    resumed.add(i)
-                running[pool.submit(launch, order[i][0], threads)] = i
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
-            for future in finished:
-                i = running.pop(future)
-                job, code = order[i][0], future.result()
-                ended.add(i)
-                now = time.time()
-                if code == 0 and job is not lead and i not in resumed:
-                    took.append((job.cost, now - started[i]))
-                left = time_left(took, [(order[k][0].cost, now - started[k]) for k in running.values()],
-                                 [order[k][0].cost for k in waiting], workers)
-                rest = f', about {duration(left)} left' if left is not None and (waiting or running) else ''
-                status = 'ok' if code == 0 else f'FAILED (exit {code})'
-                print(f'{status:>16}  {job.run_dir}  ({duration(now - started[i])}; {len(ended)} of {len(order)} '
-                      f'ended{rest})', flush=True)
-                if code != 0:
-                    failed.append(job)
-    return failed
+    while waiting or running:
+        ready = [i for i in waiting if all(k in ended for k in order[i][1])]
+        for i in ready[:workers - len(running)]:
+            waiting.remove(i)
+            started[i] = time.time()
+            if (order[i][0].run_dir / 'checkpoints' / 'last.pth').is_file():
+                resumed.add(i)
+            running[pool.submit(launch, order[i][0], threads)] = i
+        finished, _ = wait(running, return_when=FIRST_COMPLETED)
+        for future in finished:
+            i = running.pop(future)
+            job, code = order[i][0], future.result()
+            ended.add(i)
+            now = time.time()
+            if code == 0 and job is not lead and i not in resumed:
+                took.append((job.cost, now - started[i]))
+            left = time_left(took, [(order[k][0].cost, now - started[k]) for k in running.values()],
+                             [order[k][0].cost for k in waiting], workers)
+            rest = f', about {duration(left)} left' if left is not None and (waiting or running) else ''
+            status = 'ok' if code == 0 else f'FAILED (exit {code})'
+            print(f'{status:>16}  {job.run_dir}  ({duration(now - started[i])}; {len(ended)} of {len(order)} '
+                  f'ended{rest})', flush=True)
+            if code != 0:
+                failed.append(job)
 
 
 def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> list[Job]:
@@ -404,8 +468,16 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if failed else 0
 
 
+def _interrupted(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM (a supervisor, `kill`) stops the runs like Ctrl-C
+
+
 if __name__ == '__main__':
+    signal.signal(signal.SIGTERM, _interrupted)
     try:
         sys.exit(main())
     except (SweepError, ConfigError) as e:
         sys.exit(f'error: {e}')
+    except KeyboardInterrupt:
+        print('interrupted: the runs were stopped; a relaunch resumes them', file=sys.stderr)
+        sys.exit(130)

@@ -313,6 +313,7 @@ def test_offline_model_key_follows_what_changes_its_numbers(tmp_path, monkeypatc
     # thread count does not when pretrain.num_threads fixes the offline training's.
     import run_ocl
     from utils.config import load_config
+    from utils.runtime import usable_cores
     started = []
 
     def fake_train_offline(cmd, **kw):
@@ -333,9 +334,10 @@ def test_offline_model_key_follows_what_changes_its_numbers(tmp_path, monkeypatc
     assert started[0][-1] == 'num_threads=2'  # the offline training's count, after the run's overrides
     assert key('pretrain.num_threads=1', 'num_threads=2') != fixed
     nchw = key('pretrain.num_threads=0', 'num_threads=1', 'channels_last=false')
-    assert nchw != fixed and started[-1][-1] == f'num_threads={os.cpu_count()}'  # 0: every core, not the worker's
+    cores = usable_cores()
+    assert nchw != fixed and started[-1][-1] == f'num_threads={cores}'  # 0: every usable core, not the worker's
     assert key('pretrain.num_threads=0', 'num_threads=2', 'channels_last=false') == nchw
-    assert key(f'pretrain.num_threads={os.cpu_count()}', 'channels_last=false') == nchw
+    assert key(f'pretrain.num_threads={cores}', 'channels_last=false') == nchw
     from datasets.synthetic import world
     monkeypatch.setattr(world, 'GENERATOR_VERSION', world.GENERATOR_VERSION + 1)  # a new world generator
     assert key('pretrain.num_threads=2', 'num_threads=2') != fixed

@@ -1,8 +1,11 @@
 """sweep.py with a fake runner (no training), and the committed Table II / III cell configs."""
 import json
+import os
+import signal
 import subprocess
 import sys
 import threading
+import time
 import types
 from pathlib import Path
 
@@ -83,7 +86,7 @@ def test_incomplete_runs_rerun_or_are_cleaned(tmp_path, fake_launch, monkeypatch
 def test_dry_run_shows_the_thread_count_the_runs_get(tmp_path, fake_launch, capsys, monkeypatch):
     """Wave 1 holds one run, yet it gets cores // workers threads like every other (the count changes the
     numbers); the dry run once printed cores // 1 for it."""
-    monkeypatch.setattr(sweep.os, 'cpu_count', lambda: 4)
+    monkeypatch.setattr(sweep, 'usable_cores', lambda: 4)
     args = [*CELLS, '--seeds', '2', '--workers', '2', '--root', str(tmp_path)]
     assert sweep.main(args + ['--dry-run']) == 0
     shown = [line.split('num_threads=')[1] for line in capsys.readouterr().out.splitlines() if 'run_ocl.py' in line]
@@ -104,6 +107,20 @@ def test_a_source_only_run_leads_the_first_wave(tmp_path):
     names = [[f'{j.run_dir.parent.name}/s{j.seed}' for j in w] for w in sweep.waves(jobs)]
     assert names == [['source_only/s0'], ['er_m500/s0', 'scan_context/s0'],
                      ['er_m500/s1', 'source_only/s1', 'scan_context/s1']]
+
+
+def test_a_training_free_row_neither_leads_nor_counts_as_the_built_offline_model(tmp_path):
+    """Scan Context builds no offline model: first in the list, it must not be the lead, and its finished run
+    must not let the first seeds of two trained cells start together, both building the model."""
+    cells = [REPO / 'configs' / 'table2' / f'{c}.yaml' for c in ('scan_context', 'er_m500', 'agem_m500')]
+    jobs = sweep.plan(cells, 1, tmp_path, [], [])
+    assert [[j.run_dir.parent.name for j in w] for w in sweep.waves(jobs)][0] == ['er_m500']
+    done = tmp_path / 'scan_context' / 's0'
+    done.mkdir(parents=True)
+    (done / 'results.json').write_text(json.dumps({'method': 'scan_context'}))
+    (done / 'done').write_text('ok\n')
+    todo = [j for j in sweep.plan(cells, 1, tmp_path, [], []) if not j.done]
+    assert [[j.run_dir.parent.name for j in w] for w in sweep.waves(todo)] == [['er_m500'], ['agem_m500']]
 
 
 def test_long_runs_start_first_within_a_wave(tmp_path):
@@ -283,7 +300,7 @@ def test_slurm_path_through_submitits_local_executor(tmp_path, capsys):
 
 def test_every_wave_runs_with_the_same_thread_count(tmp_path, fake_launch, monkeypatch):
     # The count changes a run's numbers: the first wave's lone run must not get every core.
-    monkeypatch.setattr(sweep.os, 'cpu_count', lambda: 4)
+    monkeypatch.setattr(sweep, 'usable_cores', lambda: 4)
     assert sweep.main([*CELLS, '--seeds', '2', '--workers', '2', '--root', str(tmp_path)]) == 0
     assert len(fake_launch) == 4 and {threads for _, threads in fake_launch} == {2}
 
@@ -319,3 +336,71 @@ def test_prerequisites_are_the_lead_and_the_cells_first_seed(tmp_path):
     names = [f'{j.run_dir.parent.name}/s{j.seed}' for j, _ in order]
     assert names == ['source_only/s0', 'er_m500/s0', 'er_m500/s1', 'source_only/s1']
     assert [after for _, after in order] == [[], [0], [0, 1], [0]]
+
+
+def _sleeping_jobs(tmp_path, monkeypatch, n):
+    """n jobs whose 'run' sleeps a minute and writes its pid first (a stand-in for run_ocl.py)."""
+    jobs = sweep.plan([REPO / CELLS[0]], n, tmp_path, [], [])
+    monkeypatch.setattr(sweep.Job, 'command', lambda job, threads: [
+        sys.executable, '-c', f'import os, time; open({str(job.run_dir / "pid")!r}, "w").write(str(os.getpid())); '
+        'time.sleep(60)'])
+    return jobs
+
+
+def _pids(jobs, deadline=30.0):
+    end = time.time() + deadline
+    while time.time() < end:
+        if all((j.run_dir / 'pid').is_file() and (j.run_dir / 'pid').read_text() for j in jobs):
+            return [int((j.run_dir / 'pid').read_text()) for j in jobs]
+        time.sleep(0.05)
+    raise AssertionError('the runs did not start')
+
+
+def test_an_interrupted_sweep_stops_its_runs_and_starts_no_more(tmp_path, monkeypatch):
+    """Ctrl-C or SIGTERM of the sweep: the running runs get SIGTERM at once (the sweep used to wait for them
+    to end) and the waiting ones never start."""
+    monkeypatch.setattr(sweep, 'STOPPING', threading.Event())
+    jobs = _sleeping_jobs(tmp_path, monkeypatch, 3)  # 2 workers: two run, the third waits for a free one
+    monkeypatch.setattr(sweep, 'prerequisites', lambda js: [(j, []) for j in js])
+    monkeypatch.setattr(sweep, 'stages', lambda js: (None, js, []))
+    pids = []
+
+    def interrupt():  # Ctrl-C once both runs are up: KeyboardInterrupt in the main thread, inside run_local
+        pids.extend(_pids(jobs[:2]))
+        os.kill(os.getpid(), signal.SIGINT)
+    threading.Thread(target=interrupt).start()
+    t0 = time.time()
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_local(jobs, workers=2)
+    assert time.time() - t0 < 20 and len(pids) == 2  # not the runs' 60 s
+    assert all(not Path(f'/proc/{pid}').exists() or 'State:\tZ' in Path(f'/proc/{pid}/status').read_text()
+               for pid in pids)
+    assert not (jobs[2].run_dir / 'pid').exists()  # never started
+    assert sweep.launch(jobs[2], 1) == 130
+
+
+@pytest.mark.skipif(not sys.platform.startswith('linux'), reason='PR_SET_PDEATHSIG is Linux only')
+def test_a_sigkilled_sweep_takes_its_runs_with_it(tmp_path):
+    """A sweep killed outright (SIGKILL, the OOM killer) runs no handler: its runs get SIGTERM from the
+    kernel (die_with_parent), instead of running on as orphans that hold their folders."""
+    script = tmp_path / 'sweeper.py'
+    script.write_text(f'''import sys, types
+sys.path.insert(0, {str(REPO)!r})
+import sweep
+job = sweep.plan([sweep.Path({str(REPO / CELLS[0])!r})], 1, sweep.Path({str(tmp_path)!r}), [], [])[0]
+sweep.Job.command = lambda self, threads: [sys.executable, '-c', "import os, time; open({str(tmp_path / 'a_none' / 's0' / 'pid')!r}, 'w').write(str(os.getpid())); time.sleep(60)"]
+sweep.launch(job, 1)
+''')
+    parent = subprocess.Popen([sys.executable, str(script)])
+    pid_file = tmp_path / 'a_none' / 's0' / 'pid'
+    end = time.time() + 30
+    while not (pid_file.is_file() and pid_file.read_text()):
+        assert time.time() < end and parent.poll() is None, 'the run did not start'
+        time.sleep(0.05)
+    child = int(pid_file.read_text())
+    parent.kill()
+    parent.wait()
+    end = time.time() + 15
+    while Path(f'/proc/{child}').exists() and 'State:\tZ' not in Path(f'/proc/{child}/status').read_text():
+        assert time.time() < end, 'the run outlived its killed sweep'
+        time.sleep(0.05)

@@ -1,8 +1,10 @@
 """What the three entry scripts share: run folder + log, thread limits, device, one-line failures."""
 from __future__ import annotations
 
+import ctypes
 import os
 import platform
+import signal
 import sys
 import time
 from pathlib import Path
@@ -35,6 +37,33 @@ class Tee:
 
     def isatty(self) -> bool:
         return self.stream.isatty()
+
+
+def die_with_parent(parent: int) -> Callable[[], None] | None:
+    """preexec_fn for a child that must not outlive this process, even when it is SIGKILLed: Linux sends the
+    child SIGTERM when its parent dies (PR_SET_PDEATHSIG; strictly, when the thread that started it ends), so
+    an orphaned train_offline.py or run_ocl.py never runs on beside a restarted one. None elsewhere.
+
+    prctl is looked up here, in the parent: a dlopen between fork and exec of a process with running threads
+    (torch's pool) can deadlock the child."""
+    if not sys.platform.startswith('linux'):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+
+    def preexec() -> None:
+        prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died before prctl took effect
+            os._exit(1)
+    return preexec
+
+
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity (a SLURM allocation, taskset, a container's cpuset),
+    not os.cpu_count(), which counts the whole machine (a 128-core node for an 8-CPU job)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 def set_threads(n: int) -> None:
