@@ -161,6 +161,10 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     if changed:
         raise ConfigError(f'{last}: --resume with a different config (changed: {changes_text(changed, cfg, stored)}'
                           '); use another run_dir or the same settings')
+    if stored['num_threads'] != cfg['num_threads']:  # allowed (another machine), but not without a word
+        print(f'note: {last} ran with num_threads={stored["num_threads"]}, resumed with {cfg["num_threads"]}: '
+              'the rest of the run sums in another order, so its numbers differ in the last bits from an '
+              'uninterrupted run', file=sys.stderr)
     return state
 
 
@@ -215,7 +219,16 @@ def main(argv=None) -> None:
     device = resolve_device(cfg)
 
     # ==== run folder, seed ====
+    last = Path(cfg['run_dir']) / 'checkpoints' / 'last.pth'
+    seen = last.stat().st_mtime_ns if last.is_file() else None
     run_dir = start_run(cfg, 'run_ocl.py')
+    # Checked again now that this process holds the folder: another one (a second launcher) may have
+    # finished the run or written a newer checkpoint between the checks above and the lock.
+    if (run_dir / 'done').is_file():
+        print(f'{run_dir} was finished by another process meanwhile; left as it is')
+        return
+    if (last.stat().st_mtime_ns if last.is_file() else None) != seen:
+        state = check_before_work(cfg, args.resume)
     rng = seed_everything(cfg['seed'])
     t_start = time.time()
 

@@ -580,7 +580,7 @@ def test_sigkill_of_run_ocl_ends_its_pre_training_child(cache, tmp_path):
         time.sleep(0.05)
 
 
-def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path):
+def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path, capsys):
     """A checkpoint whose stored config lacks a key added to default.yaml since (here
     loop_closure.kiss_icp.max_points_per_voxel) resumes with the same settings; one naming a key this
     repository no longer has stops with a line naming it, and a changed value still stops the resume."""
@@ -618,6 +618,25 @@ def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path
     write(None)  # a hand-made or foreign checkpoint without a config: nothing to compare, no resume
     with pytest.raises(CheckpointError, match=r'last.pth: holds no config to compare'):
         run_ocl.check_before_work(cfg, resume=True)
+    old['memory']['size'] = cfg['memory']['size']
+    write({**old, 'num_threads': 7})  # free to differ (another machine), but said: the sums change order
+    run_ocl.check_before_work(cfg, resume=True)
+    assert f"ran with num_threads=7, resumed with {cfg['num_threads']}" in capsys.readouterr().err
+
+
+def test_a_run_finished_by_another_process_while_this_one_waited_for_the_folder(tmp_path, monkeypatch, capsys):
+    # the done check before the lock saw nothing; a second launcher got the folder after the first finished
+    import run_ocl
+
+    def start_run(cfg, script):
+        run = Path(cfg['run_dir'])
+        run.mkdir(parents=True, exist_ok=True)
+        (run / 'done').write_text('ok\n')  # what the other process wrote meanwhile
+        return run
+    monkeypatch.setattr(run_ocl, 'start_run', start_run)
+    monkeypatch.setattr(run_ocl, 'load_environments', lambda cfg: pytest.fail('went on with the run'))
+    run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', f'cache_dir={tmp_path / "cache"}'])
+    assert 'was finished by another process meanwhile' in capsys.readouterr().out
 
 
 def test_seeding_fixes_the_cublas_workspace_but_keeps_a_users_own(monkeypatch):
