@@ -16,6 +16,7 @@ commit the record file is committed with.
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import sys
 from pathlib import Path
@@ -56,17 +57,19 @@ def main(argv=None) -> None:
             raise RecordError(f'{args.sweep}: a run folder; give the sweep folder that holds its setting folder')
         raise RecordError(f'{args.sweep}: a setting folder (its run {bare} lies right below it); give the sweep folder '
                           f'above it, {args.sweep.resolve().parent}, with --only {args.sweep.resolve().name}')
-    kept = []
+    kept, sweeps = [], [args.sweep.name]
     if args.add:
         if not args.out.is_file():
             raise RecordError(f'{args.out}: --add adds to an existing record file; there is none')
         # as tables.py reads it (a bad file is an error here too), less the keys that the loader adds
         kept = [{k: v for k, v in r.items() if k not in LOADER_KEYS} for r in load_record_file(args.out)]
+        # the sweep folders the file's runs came from, this one added (its runs' names are relative to each)
+        sweeps = list(dict.fromkeys(json.loads(args.out.read_text())['sweep'].split(', ') + sweeps))
         clash = sorted({r['run'] for r in kept} & {r['run'] for r in new})
         if clash:
             raise RecordError(f'{args.out} already holds {", ".join(clash)}: leave --add out to replace the file')
     revisions = sorted({r.get('git', '?') for r in kept + new})
-    atomic_write_json(args.out, {'sweep': args.sweep.name, 'git': revisions,
+    atomic_write_json(args.out, {'sweep': ', '.join(sweeps), 'git': revisions,
                                  'records': sorted(kept + new, key=lambda r: r['run'])})
     print(f'{len(new)} runs of {args.sweep} (git {", ".join(revisions)}) -> {args.out}'
           + (f' beside its {len(kept)}' if kept else ''))

@@ -1,5 +1,6 @@
 """collect.py: a sweep's finished runs as one committed record file that tables.py reads like the runs."""
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -65,6 +66,9 @@ def test_add_keeps_the_records_of_the_file_and_refuses_a_run_it_holds(tmp_path):
     with pytest.raises(RecordError, match=r'already holds .*_m200/s0'):
         collect.main([str(RUNS / 'table2'), '--only', '*_m200', '--out', str(out), '--add'])
     assert out.read_bytes() == before  # nothing written
+    shutil.copytree(RUNS / 'table2' / 'er_m100', tmp_path / 'later' / 'er_m100_x')  # another sweep folder
+    collect.main([str(tmp_path / 'later'), '--out', str(out), '--add'])
+    assert json.loads(out.read_text())['sweep'] == 'table2, later'  # where the file's runs came from
 
 
 def test_seeds_keep_only_those_seeds_so_a_later_seed_adds_to_a_file_that_holds_the_others(tmp_path):

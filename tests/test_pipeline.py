@@ -197,6 +197,13 @@ def test_resume_after_sigkill_gives_identical_matrix(cache, tmp_path):
     assert [m['env'] for m in a['mechanisms']] == ['city', 'aerial'] and a['mechanisms'][0]['frames'] > 0
     assert all(m['anchors'] > 0 and m['forget_passes'] > 0 for m in a['mechanisms'])
     assert 'resumed at environment 1' in (killed / 'log.txt').read_text()
+    # killed after its last checkpoint, before results.json and `done` (written in that order, so a `done`
+    # always has its results): a resume writes both again, the same numbers
+    (killed / 'done').unlink()
+    (killed / 'results.json').unlink()
+    ocl(cache, killed, 'method.name=oclplace', 'ocl.ckpt_every=2', '--resume')
+    again = json.loads((killed / 'results.json').read_text())
+    assert (killed / 'done').is_file() and again['f1'] == a['f1'] and again['mechanisms'] == a['mechanisms']
     # an online-protocol checkpoint evaluates on the network, images, protocol and world it was trained with
     res = run('eval.py', f'cache_dir={cache}', '--checkpoint', killed / 'checkpoints' / 'env2.pth')
     assert 'evaluating on the protocol stored in env2.pth: synthetic (roads, city, aerial)' in res.stdout
@@ -286,6 +293,21 @@ def test_results_name_the_code_that_started_the_run(tmp_path, monkeypatch):
     del progress['git']  # a checkpoint of an older run_ocl.py: the revision at the end
     run_ocl.write_results(tmp_path, cfg, progress, time.time())
     assert json.loads((tmp_path / 'results.json').read_text())['git'] == 'later'
+
+
+def test_done_is_written_after_the_results_so_a_done_run_always_has_them(tmp_path, monkeypatch):
+    import run_ocl
+    from utils.config import load_config
+    cfg = load_config(['configs/debug.yaml'], [])
+    progress = {'f1': [[0.5, 0.4], [0.6, 0.5]], 'r1': [[0.5, 0.4], [0.6, 0.5]], 'rows': [[{'env': 'roads'},
+                {'env': 'city'}]] * 2, 'mechanisms': [], 'git': 'g'}
+
+    def full_disk(path, data):
+        raise OSError(28, 'No space left on device')
+    monkeypatch.setattr(run_ocl, 'atomic_write_json', full_disk)
+    with pytest.raises(OSError):
+        run_ocl.write_results(tmp_path, cfg, progress, time.time())
+    assert not (tmp_path / 'done').exists()  # a relaunch resumes it rather than skip a run without results
 
 
 def test_results_name_the_machine_that_started_the_run(tmp_path):

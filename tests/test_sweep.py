@@ -404,3 +404,15 @@ sweep.launch(job, 1)
     while Path(f'/proc/{child}').exists() and 'State:\tZ' not in Path(f'/proc/{child}/status').read_text():
         assert time.time() < end, 'the run outlived its killed sweep'
         time.sleep(0.05)
+
+
+def test_a_finished_run_is_stale_only_when_its_sweep_json_names_other_configs(tmp_path):
+    job = sweep.plan([REPO / CELLS[0]], 1, tmp_path, [], [])[0]
+    job.run_dir.mkdir(parents=True)
+    assert not job.stale()  # no sweep.json (a run made by hand)
+    (job.run_dir / 'sweep.json').write_text(json.dumps(job.identity()))
+    assert not job.stale()  # what launch writes for this job: the same sweep, no warning on a relaunch
+    (job.run_dir / 'sweep.json').write_text(json.dumps({**job.identity(), 'sets': ['seed=9']}))
+    assert job.stale()
+    (job.run_dir / 'sweep.json').write_text('{"configs": [')  # truncated (a full disk): cannot tell
+    assert not job.stale()
