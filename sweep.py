@@ -319,6 +319,21 @@ def _run_all(pool: ThreadPoolExecutor, order: list[tuple[Job, list[int]]], lead:
                 failed.append(job)
 
 
+class SlurmRun:
+    """What a SLURM array task calls: launch(job, threads). At its time limit or on preemption submitit calls
+    checkpoint() (it looks for the method) and requeues the task with what it returns: the same run, which
+    run_ocl.py --resume continues from its last checkpoint (so a run may take several --slurm-time-min slots;
+    submitit gives up after a few timeouts). Without it a run that outlived the limit was never continued."""
+
+    def __call__(self, job: Job, threads: int) -> int:
+        return launch(job, threads)
+
+    def checkpoint(self, job: Job, threads: int):
+        import submitit
+        stop_running()  # the run's checkpoints are written atomically: the requeued task resumes from the last
+        return submitit.helpers.DelayedSubmission(SlurmRun(), job, threads)
+
+
 def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> list[Job]:
     """Submit each wave as a SLURM job array through submitit (an optional dependency imported only here).
 
@@ -341,7 +356,7 @@ def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> list[J
             slurm_additional_parameters={'dependency': f'afterany:{previous}'} if previous else {},
             **({'slurm_partition': args.slurm_partition} if args.slurm_partition else {}))
         with executor.batch():
-            submitted = [executor.submit(launch, job, args.slurm_cpus) for job in wave]
+            submitted = [executor.submit(SlurmRun(), job, args.slurm_cpus) for job in wave]
         previous = submitted[0].job_id.split('_')[0]
         print(f'submitted {len(wave)} runs as {args.slurm_cluster} job array {previous}; logs in {folder}', flush=True)
         if wait:
@@ -391,7 +406,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                         '--preset configs/quick.yaml, sweep name "quick"')
     p.add_argument('--slurm', action='store_true', help='submit to SLURM through submitit instead of running here')
     p.add_argument('--slurm-partition', default='', help='SLURM partition (default: the cluster default)')
-    p.add_argument('--slurm-time-min', type=int, default=240, help='time limit per run in minutes (default: 240)')
+    p.add_argument('--slurm-time-min', type=int, default=240,
+                   help='time limit per task in minutes (default: 240); a run that outlives it is requeued and '
+                        'resumes from its last checkpoint')
     p.add_argument('--slurm-cpus', type=int, default=8, help='CPUs per run, also its torch threads (default: 8)')
     p.add_argument('--slurm-gpus', type=int, default=1, help='GPUs per run (default: 1; 0 for CPU nodes)')
     p.add_argument('--slurm-parallel', type=int, default=64, help='most runs at once in the array (default: 64)')

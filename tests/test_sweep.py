@@ -416,3 +416,18 @@ def test_a_finished_run_is_stale_only_when_its_sweep_json_names_other_configs(tm
     assert job.stale()
     (job.run_dir / 'sweep.json').write_text('{"configs": [')  # truncated (a full disk): cannot tell
     assert not job.stale()
+
+
+def test_a_slurm_task_at_its_time_limit_is_requeued_as_the_same_run(tmp_path, monkeypatch):
+    """submitit requeues a task whose callable has checkpoint(): the same job and threads, which run_ocl.py
+    --resume continues; the running run is stopped first (its last checkpoint stays)."""
+    submitit = pytest.importorskip('submitit')
+    job = sweep.plan([REPO / CELLS[0]], 1, tmp_path, [], [])[0]
+    calls, stopped = [], []
+    monkeypatch.setattr(sweep, 'launch', lambda j, t: calls.append((j, t)) or 0)
+    monkeypatch.setattr(sweep, 'stop_running', lambda: stopped.append(True))
+    task = sweep.SlurmRun()
+    assert task(job, 8) == 0 and calls == [(job, 8)]
+    again = task.checkpoint(job, 8)
+    assert isinstance(again, submitit.helpers.DelayedSubmission) and stopped == [True]
+    assert isinstance(again.function, sweep.SlurmRun) and again.args == (job, 8)
