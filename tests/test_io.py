@@ -114,3 +114,22 @@ def test_a_folder_removed_while_a_run_waits_for_it_is_taken_anew(tmp_path):
     hold_folder(run, 'late')
     assert run.is_dir() and (run / '.lock').read_text().startswith(f'pid {os.getpid()} (late)')
     assert os.path.samestat(os.fstat(_held[run.resolve()].fileno()), os.stat(run / '.lock'))
+
+
+def test_a_file_system_without_locks_is_one_error_naming_the_lock_file(tmp_path, monkeypatch):
+    """Lustre mounted without -o flock answers flock with ENOSYS: an error naming the file and what to do,
+    not a bare '[Errno 38] Function not implemented'."""
+    import errno
+    import fcntl
+    from utils import locks
+
+    def no_flock(f, flags):
+        raise OSError(errno.ENOSYS, 'Function not implemented')
+    monkeypatch.setattr(fcntl, 'flock', no_flock)
+    with pytest.raises(OSError, match=r'cannot lock .*x\.lock: Function not implemented \(a file system without '
+                                      r'flock\?') as e:
+        with locks.file_lock(tmp_path / 'x.lock'):
+            pass
+    assert e.value.errno == errno.ENOSYS
+    with pytest.raises(OSError, match=r'cannot lock .*run/\.lock'):
+        locks.hold_folder(tmp_path / 'run', 'test')

@@ -10,6 +10,18 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 
+def _flock(f, path: Path, flags: int) -> None:
+    """fcntl.flock, BlockingIOError (held elsewhere) passed on; any other failure (ENOSYS, ENOLCK: a network
+    file system mounted without locks, e.g. Lustre without -o flock) as an OSError naming the file."""
+    try:
+        fcntl.flock(f, flags)
+    except BlockingIOError:
+        raise
+    except OSError as e:
+        raise OSError(e.errno, f'cannot lock {path}: {e.strerror} (a file system without flock? put cache_dir '
+                               'and the run folders on one that has it)') from None
+
+
 @contextmanager
 def file_lock(path: Path) -> Iterator[None]:
     """Hold an exclusive advisory lock (fcntl.flock) on the file `path` for the with-block.
@@ -20,7 +32,7 @@ def file_lock(path: Path) -> Iterator[None]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, 'a') as f:
-        fcntl.flock(f, fcntl.LOCK_EX)  # released when f is closed
+        _flock(f, path, fcntl.LOCK_EX)  # released when f is closed
         yield
 
 
@@ -53,7 +65,7 @@ def hold_folder(folder: Path, script: str) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         f = open(folder / '.lock', 'a+')
         try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _flock(f, folder / '.lock', fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             if attempt == 19:
                 f.seek(0)
@@ -91,7 +103,7 @@ def folder_holder(folder: Path) -> str | None:
         return None
     with open(path, 'a+') as f:
         try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _flock(f, path, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             f.seek(0)
             return f.read().strip() or 'another process'
