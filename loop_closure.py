@@ -14,8 +14,8 @@ query network, the search (L2 over database frames older than loop_closure.exclu
 accepted when their distance is <= loop_closure.threshold), geometric verification of each accepted candidate
 (BEV yaw estimate, slam/yaw.py, then ICP of the two stored scans, slam/icp.py), then the scan joins the
 database and the answer is complete. Only then does the configured method (method.name, OCLPlace by default)
-learn from the scan (slam/learner.py: inline or in a background thread), with odometry positions and verified
-closures only, never ground truth. The query network is a copy of the learner's, refreshed every
+learn from the scan (slam/learner.py: inline or in a background thread), with odometry positions and closures
+that ICP verified only, never ground truth. The query network is a copy of the learner's, refreshed every
 loop_closure.publish_every optimiser steps, when the database is re-embedded with it (feature refreshing of
 Sec. IV-B3 applied to the database), so database and query descriptors always come from one network.
 
@@ -64,7 +64,8 @@ class Closure:
     match_stamp: float   # s
     distance: float      # L2 descriptor distance, [0, 2]
     yaw_deg: float       # BEV estimate of the yaw from the query's sensor frame to the match's, (-180, 180]
-    verified: bool       # passed geometric verification (always True when loop_closure.verify.enabled is off)
+    verified: bool       # passed geometric verification (always True when loop_closure.verify.enabled is off;
+                         # the learner then takes no loop from it: it learns loops from ICP only)
     fitness: float       # ICP inlier share (nan without verification)
     rmse_m: float        # ICP inlier RMS distance, m (nan without verification)
     pose: np.ndarray | None  # (4, 4) match <- query from ICP; None without verification
@@ -208,8 +209,12 @@ class LoopDetector:
     def new_session(self) -> None:
         """Start another mapping session (another sequence): an empty database, odometry from a new origin;
         the networks and the learner's memories carry over (each session is one environment id of the method,
-        so pairs never join two sessions' coordinate frames)."""
-        self.drain()
+        so pairs never join two sessions' coordinate frames). The old session ends as an environment of
+        run_ocl.py does: its last, partial stream batch is learnt, then the method's end_env (OCLPlace's LTM
+        consolidation, EWC++'s importance), then begin_env of the new one."""
+        if self.method is not None:
+            self.learner.flush()  # waits for the background learner; a publish re-embeds the old database
+            self.method.end_env(self.session)
         with self._lock:
             self.first_id += self.db.size
             self.db = Database(self.db.desc.shape[1], self.db.images.shape[1])
@@ -246,8 +251,9 @@ class LoopDetector:
         if self.learner is not None:  # after the answer: learning never delays this query
             query = Frame(index=self.first_id + qid, image=image, position=pose[:3, 3].copy(), time=float(stamp),
                           env=self.session)
+            # only closures ICP verified: with loop_closure.verify.enabled off every candidate is `verified`
             loops = [(query, self._placed_match(c, pose)) for c in closures
-                     if c.verified and self.lc['learn_loops']]
+                     if c.verified and c.pose is not None and self.lc['learn_loops']]
             self.learner.submit(query, loops)
         t['learning'] = time.perf_counter() - t5
         self.timings.append(t)
@@ -289,11 +295,8 @@ class LoopDetector:
     def _placed_match(self, c: Closure, query_pose: np.ndarray) -> Frame:
         """The matched frame as a learning sample: at the position the registration gives it relative to the
         query, in the query's odometry frame (odometry drift since the first visit does not move it away)."""
-        if c.pose is None:  # no verification: trust the database pose
-            position = self.db.poses[c.match_id][:3, 3].copy()
-        else:  # match origin in query coordinates is -R^T t (p_match = R p_query + t)
-            rot, t = c.pose[:3, :3], c.pose[:3, 3]
-            position = query_pose[:3, :3] @ (-rot.T @ t) + query_pose[:3, 3]
+        rot, t = c.pose[:3, :3], c.pose[:3, 3]  # c.pose: (4, 4) match <- query, p_match = R p_query + t
+        position = query_pose[:3, :3] @ (-rot.T @ t) + query_pose[:3, 3]  # match origin: -R^T t in query coords
         return Frame(index=self.first_id + c.match_id, image=self.db.images[c.match_id].copy(), position=position,
                      time=c.match_stamp, env=self.session)
 
@@ -345,7 +348,8 @@ class LoopDetector:
             self.learner.drain()
 
     def close(self) -> None:
-        """Stop the background learner (after the frames it has queued)."""
+        """Learn the pending partial stream batch and stop the background learner (after the frames it has
+        queued). The session's end_env waits for new_session (a detector saved after close may go on)."""
         if self.learner is not None:
             self.learner.close()
 

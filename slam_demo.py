@@ -2,7 +2,7 @@
 
 For each environment (default: every shifted one, i.e. not the pre-training environment, with single-scan BEV
 images), with KISS-ICP odometry on the raw scans (`pip install kiss-icp`; without it the ground-truth poses
-stand in, and a line says so) and no ground truth in the loop. The world saves a scan every 2 m; the
+stand in, and a line and the rows that rest on the odometry say so) and no ground truth in the loop. The world saves a scan every 2 m; the
 odometry also sees --odometry-substeps - 1 scans cast in between (datasets.synthetic.odometry_scans), as a
 front end sees every scan of its sensor (3 by default; 15 and a lighter KISS-ICP map in the handheld forest,
 HANDHELD below), while only the saved scans are keyframes of the detector:
@@ -56,6 +56,7 @@ PRESET = 'configs/cpu.yaml'
 HANDHELD = {'forest': (16, ['loop_closure.kiss_icp.max_range_m=40.0', 'loop_closure.kiss_icp.max_points_per_voxel=5'])}
 MAP_TRAVEL_M = 40.0  # MapClosures: a new local map this far from the last one's origin (the BEV's half width)
 SC_THRESHOLD = 0.4   # Scan Context distance accepted as a candidate (its usual operating point, 0.3-0.5)
+GT_ODOMETRY = ' (ground-truth odometry)'  # on the rows whose scores rest on the odometry, without kiss-icp
 
 
 def parse_args(argv=None):
@@ -256,8 +257,9 @@ def main(argv=None) -> None:
     if args.checkpoint:  # missing, unreadable or another network: CheckpointError names the file
         load_weights(build_model(cfg['model']), args.checkpoint)
     ckpt = Path(args.checkpoint) if args.checkpoint else offline_model(files, overrides, out)
-    substeps = {env: odometry_settings(env, args.odometry_substeps)[0] for env in envs}
     kiss = kiss_icp_available()
+    # scans per saved frame the odometry sees: without kiss-icp only the saved frames' ground-truth poses
+    substeps = {env: odometry_settings(env, args.odometry_substeps)[0] if kiss else 1 for env in envs}
     print('odometry: KISS-ICP on the raw scans, ' + ', '.join(f'{k} per saved frame in {e}'
                                                               for e, k in substeps.items())
           if kiss else 'odometry: kiss-icp is not installed (pip install kiss-icp): the ground-truth poses stand in')
@@ -265,7 +267,7 @@ def main(argv=None) -> None:
 
     def between(env: str, seq):
         """The odometry's scans between saved frames of seq (session = its sequence number), or None."""
-        if not kiss or substeps[env] == 1:
+        if substeps[env] == 1:
             return None
         return lambda i: odometry_scans(env, world, int(seq.seq), i, substeps[env])
     try:
@@ -280,7 +282,11 @@ def main(argv=None) -> None:
         mapc = False
         print('MapClosures: not installed (pip install map-closures): its column is left out')
 
-    rows = {'OCLPlace online': {}, 'frozen offline': {}, 'Scan Context': {}, 'MapClosures (per local map)': {}}
+    # The online learner forms its pairs at odometry positions and MapClosures builds its local maps from them;
+    # the frozen model and Scan Context never read the odometry.
+    label = '' if kiss else GT_ODOMETRY
+    online_row, mapc_row = 'OCLPlace online' + label, 'MapClosures (per local map)' + label
+    rows = {online_row: {}, 'frozen offline': {}, 'Scan Context': {}, mapc_row: {}}
     latency, panels, lag, drift, kiss_settings = [], [], None, {}, {}
     t_start = time.time()
     for env in envs:
@@ -304,12 +310,12 @@ def main(argv=None) -> None:
             print(f'{seq.name}: odometry error {error["max_m"]:.1f} m at most', flush=True)
             score = lambda m: metrics.detection_scores(m, gt, seq.times, ev['revisit_radius_m'],  # noqa: E731
                                                        ev['exclusion_s'], ev['fp_radius_m'], ev['min_support'])
-            per['OCLPlace online'].append(score(match))
+            per[online_row].append(score(match))
             per['frozen offline'].append(score(stream(frozen, seq, odom, label='frozen offline')))
             if sc is not None:
                 per['Scan Context'].append(score(scan_context_run(seq, online.cfg, sc)))
             if mapc:
-                per['MapClosures (per local map)'].append(map_closures_run(seq, odom, seq.poses, ev))
+                per[mapc_row].append(map_closures_run(seq, odom, seq.poses, ev))
             if s == 0:
                 panels.append((env, gt, aligned_positions(odom, seq.poses), match, ev['revisit_radius_m']))
                 if lag is None:

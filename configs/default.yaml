@@ -45,8 +45,8 @@ pretrain:                    # train_offline.py: BEVPlace++ recipe on the first 
   max_queries: 0             # int >= 0; cap on queries per epoch (0 = all)
   eval_every: 1              # int >= 0; epochs between test-set evaluations in the log (0 = last epoch only)
   num_threads: 0             # int >= 0; torch CPU threads of offline training (0: train_offline.py takes num_threads,
-                             # run_ocl.py's shared model every core). The count sets the order of the gradient sums,
-                             # so the model: the cache key holds it, never the run's own num_threads
+                             # run_ocl.py's shared model every usable core). The count sets the order of the
+                             # gradient sums, so the model: the cache key holds it, never the run's own num_threads
 
 ocl:                         # run_ocl.py: the online protocol (Sec. V-D)
   stream_batch: 1            # int >= 1; frames delivered per observe() call
@@ -132,12 +132,13 @@ loop_closure:                # loop_closure.py / slam_demo.py: online loop detec
                              # fewer for a dense, slow handheld stream: a registration's cost grows with it)
   learning: background       # frozen | sync | background: online learning after each answer (sync: inline,
                              # reproducible; background: a worker thread, frames skipped when it falls behind)
-  learn_loops: true          # bool; verified closures become loop positives of the learner (slam/learner.py)
+  learn_loops: true          # bool; closures verified by ICP become loop positives of the learner (slam/learner.py;
+                             # none while verify.enabled is off)
   publish_every: 10          # int >= 1, optimiser steps; the query network takes the learner's weights this
                              # often and the database is re-embedded with them
   max_lag_frames: 50         # int >= 1; frames the background learner may have queued; later ones are skipped
   verify:                    # geometric verification: point-to-point ICP of the two scans (slam/icp.py)
-    enabled: true            # bool; off: every accepted candidate counts as verified
+    enabled: true            # bool; off: every accepted candidate counts as verified, and none is learnt as a loop
     voxel_m: 1.0             # float > 0, m; voxel size of the stored scans
     max_range_m: 40.0        # float > 0, m; horizontal range of the stored scans (the BEV's crop)
     ground_m: 0.5            # float >= 0, m; points this close above the scan's ground (10th height percentile)

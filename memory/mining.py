@@ -81,8 +81,8 @@ def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, pool: Items, tau
                    k: int, loops: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The k hardest valid negatives per anchor, k distinct frames: returns neg int64 (B, k), valid bool (B, k).
 
-    Valid negatives of anchor i: rows of other frames than i and its positive pos_idx[i] (-1: none) that are
-    not same-environment items within tau_neg_m (|p_i - p_j|^2 <= tau_neg_m^2). Each frame is ranked by
+    Valid negatives of anchor i: frames other than i and its positive pos_idx[i] (-1: none) none of whose
+    copies is a same-environment item within tau_neg_m (|p_i - p_j|^2 <= tau_neg_m^2). Each frame is ranked by
     the squared L2 distance of its closest copy's cached descriptor (pool.desc (n, D)), closest first, and
     that copy's row is returned. Rows with fewer than k valid frames are padded with neg = -1,
     valid = False; mask the loss with `valid`.
@@ -118,15 +118,18 @@ def mine_negatives(anchor_idx: np.ndarray, pos_idx: np.ndarray, pool: Items, tau
                                   pool.env) <= tau_neg_m ** 2
     if loops is not None:
         excluded |= loops
-    d_feat[excluded] = np.inf
 
     # One column per frame: the distance of its closest copy and that copy's row.
     frames, group = np.unique(fid, return_inverse=True)  # (G,), (n,)
     order = np.argsort(group, kind="stable")  # rows grouped by frame, in row order within a frame
     starts = np.flatnonzero(np.r_[True, np.diff(group[order]) != 0])  # (G,)
-    d_sorted = d_feat[:, order]  # (B, n)
+    sizes = np.diff(np.r_[starts, n])  # (G,) copies per frame
+    # A frame is excluded when any copy is: a loop match placed at the query's drifted odometry position
+    # (loop_closure.py) lies far from its first visit's row, which the tau_neg rule excludes.
+    excluded_frame = np.logical_or.reduceat(excluded[:, order], starts, axis=1)  # (B, G)
+    d_sorted = np.where(np.repeat(excluded_frame, sizes, axis=1), np.inf, d_feat[:, order])  # (B, n)
     d_frame = np.minimum.reduceat(d_sorted, starts, axis=1)  # (B, G)
-    is_min = d_sorted == np.repeat(d_frame, np.diff(np.r_[starts, n]), axis=1)
+    is_min = d_sorted == np.repeat(d_frame, sizes, axis=1)
     first = np.minimum.reduceat(np.where(is_min, np.arange(n), n), starts, axis=1)  # (B, G) into order
     best_row = order[np.minimum(first, n - 1)]  # (B, G) pool row of each frame's closest copy
 

@@ -6,7 +6,8 @@ Modes (loop_closure.learning, besides frozen): `sync` learns right after each an
 queue of at most loop_closure.max_lag_frames frames and skips (counts) frames that arrive while it is full, so
 a slow learner falls behind instead of slowing the stream. Frames reach the method in stream batches of
 ocl.stream_batch consecutive frames of one session (the method's environment id), with the detector's running
-scan count as frame id (`Method.frames_seen` numbers the frames).
+scan count as frame id (`Method.frames_seen` numbers the frames); `flush` learns the last, partial batch of a
+session (LoopDetector.new_session, close), so no frame waits in it for the next session or is lost.
 
 No ground truth: frames carry odometry positions, so pair formation and mining see only odometry. A verified
 closure (slam/icp.py) becomes a loop pair: the query and the matched database frame, placed where the
@@ -26,6 +27,8 @@ import numpy as np
 
 from datasets.stream import Frame
 from memory.items import Items
+
+_FLUSH = object()  # a queue entry: the worker learns its pending partial batch (OnlineLearner.flush)
 
 
 def _keys(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -93,8 +96,22 @@ class OnlineLearner:
             self._queue.join()
         self._raise()
 
+    def flush(self) -> None:
+        """Learn the pending partial stream batch now (a session's end, close) and wait for it. In background
+        mode the worker does it, after the frames queued before: it alone touches `pending` and the method."""
+        if self._worker is None:
+            self._flush()
+        else:
+            self._queue.put(_FLUSH)  # waits for a free slot when the queue is full: a boundary may wait
+            self._queue.join()
+        self._raise()
+
     def close(self) -> None:
-        if self._worker is not None:
+        """Learn the pending frames, then stop the worker (which does both, after the frames queued before)."""
+        if self._worker is None:
+            self._flush()
+        else:
+            self._queue.put(_FLUSH)
             self._queue.put(None)
             self._worker.join()
             self._worker = None
@@ -107,7 +124,9 @@ class OnlineLearner:
     def _run(self) -> None:
         while (item := self._queue.get()) is not None:
             try:
-                if self._error is None:
+                if self._error is None and item is _FLUSH:
+                    self._flush()
+                elif self._error is None:
                     self._learn(*item[:2])
             except BaseException as e:  # reported to the stream at its next submit/drain
                 self._error = e
@@ -128,6 +147,10 @@ class OnlineLearner:
             self._add_loop_pair(query, match)
         self.learn_s.append(time.perf_counter() - t0)
         self.learned += 1
+
+    def _flush(self) -> None:
+        if self.pending:
+            self._observe()
 
     def _observe(self) -> None:
         m = self.method

@@ -3,6 +3,7 @@ inside the exclusion window is; save/load continues with the same closures; lear
 positions and takes loop positives only from verified closures; the optional extras skip cleanly."""
 import builtins
 import sys
+import threading
 import types
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 from datasets.synthetic import sensor_scan, session_trajectory
-from loop_closure import LoopDetector
+from loop_closure import Closure, LoopDetector
 from memory.batches import mine_triplets
 from memory.items import Items
 from memory.mining import BRANCH_LOOP, BRANCH_NEAREST, BRANCH_PARTNER, mine_negatives, select_positives
@@ -71,19 +72,28 @@ def test_revisit_is_closed_and_nothing_inside_the_exclusion_window(ckpt, scans):
 
 
 def test_save_and_load_continue_with_the_same_closures(ckpt, scans, tmp_path):
-    n = len(scans[2])
-    whole = feed(detector(ckpt, 'loop_closure.learning=sync', 'loop_closure.publish_every=2'), scans, range(n))
-    first = detector(ckpt, 'loop_closure.learning=sync', 'loop_closure.publish_every=2')
-    feed(first, scans, range(20))
+    """Saved after 21 scans, mid stream batch (debug's ocl.stream_batch is 2): the pending frame is part of
+    the file, and the resumed detector closes and learns as the one that never stopped."""
+    n, cut = len(scans[2]), 21
+    args = ('loop_closure.learning=sync', 'loop_closure.publish_every=2')
+    uninterrupted = detector(ckpt, *args)
+    whole = feed(uninterrupted, scans, range(n))
+    first = detector(ckpt, *args)
+    feed(first, scans, range(cut))
+    assert [f.index for f in first.learner.pending] == [cut - 1]
     first.save(tmp_path / 'det.pth')
-    rest = feed(LoopDetector.load(tmp_path / 'det.pth'), scans, range(20, n))
+    resumed = LoopDetector.load(tmp_path / 'det.pth')
+    rest = feed(resumed, scans, range(cut, n))
     key = lambda per: [(c.query_id, c.match_id, c.verified) for c in per]  # noqa: E731
-    assert [key(p) for p in whole[20:]] == [key(p) for p in rest] and any(rest)
+    assert [key(p) for p in whole[cut:]] == [key(p) for p in rest] and any(rest)
     # Distances agree to float32 rounding, not bitwise: the database search is a BLAS product over a buffer
     # that the loaded detector allocates anew, and the kernel's summation order follows its alignment.
     dist = lambda outs: [c.distance for per in outs for c in per]  # noqa: E731
-    assert dist(rest) == pytest.approx(dist(whole[20:]), abs=1e-5)
+    assert dist(rest) == pytest.approx(dist(whole[cut:]), abs=1e-5)
     assert first.lag()['publishes'] >= 1  # the round trip covers refreshed query weights too
+    assert resumed.method.steps == uninterrupted.method.steps  # the pending frame was learnt, in its batch
+    for a, b in zip(resumed.method.model.parameters(), uninterrupted.method.model.parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
 
 
 def test_a_detector_saved_before_a_new_config_key_loads_with_its_default(ckpt, scans, tmp_path):
@@ -141,6 +151,36 @@ def test_a_checkpoint_brings_its_network_and_data_not_the_run_that_wrote_it(scan
     assert cfg['model'] == stored['model']  # and its network
     feed(det, scans, range(len(scans[2])))
     assert det.method.name == 'oclplace' and det.method.steps > 0
+
+
+def test_without_verification_no_closure_is_learnt_as_a_loop(ckpt, scans):
+    """loop_closure.verify.enabled=false marks every accepted candidate verified for the caller, but only
+    closures ICP verified become loop positives (DESIGN: drift cannot teach a wrong loop)."""
+    det = detector(ckpt, 'loop_closure.learning=sync', 'loop_closure.verify.enabled=false')
+    out = feed(det, scans, range(12))
+    assert any(c.verified for per in out for c in per)
+    assert det.learner.loop_pairs == 0 and len(det.learner.loops) == 0
+
+
+def test_the_match_is_placed_where_the_registration_puts_it():
+    """A match <- query pose of 90 deg yaw and t = (2, 0, 0) puts the match's origin at -R^T t = (0, 2, 0) in
+    the query's frame; a query at (10, 0, 0) turned by 90 deg puts it at (8, 0, 0) in odometry."""
+    cfg = load_config(['configs/debug.yaml'], ['loop_closure.learning=frozen'])
+    from models.bevplace import build_model
+    det = LoopDetector(cfg, build_model(cfg['model']).state_dict())
+    image = np.full(det.db.images.shape[1:], 7, np.uint8)
+    det.db.append(np.zeros(det.db.desc.shape[1], np.float32), image, 1.5, np.eye(4), np.zeros((0, 3), np.float32))
+    det.first_id, det.session = 40, 2
+    rz90 = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    pose, query_pose = np.eye(4), np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rz90, [2.0, 0, 0]
+    query_pose[:3, :3], query_pose[:3, 3] = rz90, [10.0, 0, 0]
+    c = Closure(query_id=5, match_id=0, query_stamp=9.0, match_stamp=1.5, distance=0.1, yaw_deg=90.0,
+                verified=True, fitness=1.0, rmse_m=0.1, pose=pose)
+    f = det._placed_match(c, query_pose)
+    np.testing.assert_allclose(f.position, [8.0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(f.position, (query_pose @ np.linalg.inv(pose))[:3, 3], atol=1e-12)  # world <- match
+    assert (f.index, f.time, f.env) == (40, 1.5, 2) and (f.image == 7).all()
 
 
 def test_loop_gate_decides_revisits_whatever_the_positions_say():
@@ -214,6 +254,46 @@ def test_new_session_starts_an_empty_database_and_keeps_learning(ckpt, scans):
     det.new_session()
     assert det.db.size == 0 and det.first_id == 10 and det.method.env == 1
     assert feed(det, scans, range(3)) == [[], [], []]  # no match into the earlier session
+
+
+def spy_on_boundaries(det) -> list:
+    """Records ('end', env, frames the method observed in env, frames pending) and ('begin', env) calls."""
+    calls, m = [], det.method
+    end, begin = m.end_env, m.begin_env
+    m.end_env = lambda env: (calls.append(('end', env, m.counters['frames'], len(det.learner.pending))),
+                             end(env))
+    m.begin_env = lambda env: (calls.append(('begin', env)), begin(env))
+    return calls
+
+
+def test_a_session_ends_as_an_environment_of_run_ocl(ckpt, scans):
+    """new_session learns the pending partial batch (21 scans, batches of 2), then ends the old session
+    (OCLPlace consolidates its LTM to the budget), then begins the new one; close learns the last batch."""
+    det = detector(ckpt, 'loop_closure.learning=sync', 'memory.tau_neg_m=3.0', 'methods.oclplace.ltm_budget=3')
+    calls = spy_on_boundaries(det)
+    feed(det, scans, range(21))
+    assert len(det.learner.pending) == 1 and len(det.method.ltm) > 3
+    det.new_session()
+    assert calls == [('end', 0, 21, 0), ('begin', 1)] and len(det.method.ltm) == 3
+    feed(det, scans, range(3))
+    det.close()
+    assert det.method.counters['frames'] == 3 and not det.learner.pending
+
+
+def test_background_learning_flushes_in_its_worker_at_a_session_boundary(ckpt, scans):
+    """The worker learns the pending batch after the frames queued before it, and new_session waits for it."""
+    det = detector(ckpt, 'loop_closure.learning=background', 'loop_closure.max_lag_frames=50')
+    calls = spy_on_boundaries(det)
+    threads, observe = [], det.method.observe
+    det.method.observe = lambda frames: (threads.append(threading.current_thread().name), observe(frames))[1]
+    feed(det, scans, range(5))
+    det.new_session()
+    assert calls == [('end', 0, 5, 0), ('begin', 1)]
+    feed(det, scans, range(3))
+    det.close()
+    assert det.method.counters['frames'] == 3 and det.lag()['skipped'] == 0
+    # session 0: two full batches and the flushed one; session 1: one full, one flushed at close
+    assert len(threads) == 5 and set(threads) == {'oclplace-learner'}
 
 
 def test_bev_yaw_and_icp_recover_a_known_motion(scans):

@@ -170,3 +170,14 @@ def test_distinct_negatives_over_a_row_stack_of_stm_and_ltm_copies():
         assert len(set(row.tolist())) == 5
     expected, _ = mine_negatives(anchors, np.full(len(anchors), -1), stm, tau_neg_m=5.0, k=5)
     np.testing.assert_array_equal(pool.frame_id[neg], stm.frame_id[expected])
+
+
+def test_a_frame_is_no_negative_when_any_of_its_copies_is_near():
+    # SLAM (loop_closure.py): a loop match's copy placed at the query's drifted odometry position, 30.5 m from
+    # its first visit (row 4, frame 1). Anchor 3 (x = 6) excludes frame 1 by its row 1 (4 m away), so the far
+    # copy, the closest descriptor, must not make frame 1 its hardest negative; frame 4 (x = 40) still is one.
+    placed = make_items([0.0, 2, 4, 6, 30.5, 40], frame_id=[0, 1, 2, 3, 1, 4],
+                        desc=[[0.5], [0.4], [0.2], [0.0], [0.1], [0.3]])
+    neg, valid = mine_negatives(np.array([3]), np.array([2]), placed, tau_neg_m=7.0, k=2)
+    np.testing.assert_array_equal(neg, [[5, -1]])
+    np.testing.assert_array_equal(valid, [[True, False]])

@@ -13,6 +13,7 @@ import pytest
 
 import slam_demo
 from loop_closure import STAGES
+from slam.odometry import kiss_icp_available
 
 EVAL = {'revisit_radius_m': 5.0, 'exclusion_s': 30.0}
 REPO = Path(__file__).resolve().parents[1]
@@ -110,16 +111,19 @@ def test_slam_demo_runs_on_the_debug_world_and_writes_its_record(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     rec = json.loads((out / 'results.json').read_text())
     assert rec['envs'] == ['city'] and (out / 'trajectories.png').stat().st_size > 0
-    rows = {'OCLPlace online', 'frozen offline', 'Scan Context'}
+    kiss = kiss_icp_available()  # without it the ground-truth poses are the odometry, and the rows say so
+    online = 'OCLPlace online' + ('' if kiss else slam_demo.GT_ODOMETRY)
+    rows = {online, 'frozen offline', 'Scan Context'}
     assert rows <= set(rec['scores'])
     for row in rows:
         assert 0.0 <= rec['scores'][row]['city']['f1'] <= 1.0
     assert rec['scores']['Scan Context']['city']['f1'] > 0.0  # the debug city's revisits are closed
     assert set(rec['latency_ms']) == {*STAGES, 'query (BEV + descriptor + search)'}
     assert rec['lag']['learned'] + rec['lag']['skipped'] > 0 and rec['lag']['steps'] > 0
-    assert list(rec['odometry_error_m']) == ['city/01'] and rec['odometry_substeps'] == {'city': 4}
+    assert list(rec['odometry_error_m']) == ['city/01'] and rec['odometry_substeps'] == {'city': 4 if kiss else 1}
+    assert rec['odometry'] == ('kiss_icp' if kiss else 'ground truth')
     assert rec['kiss_icp']['city'] == {'max_range_m': 100.0, 'voxel_m': 1.0, 'max_points_per_voxel': 20}
-    assert '| OCLPlace online |' in res.stdout
+    assert f'| {online} |' in res.stdout
     assert re.search(r'Odometry error \(m, against the ground truth\): city/01 \d+\.\d at most', res.stdout)
 
 
