@@ -92,14 +92,19 @@ def position_sq_dists(pos_a: np.ndarray, env_a: np.ndarray, pos_b: np.ndarray,
 
 
 def hardness(z: np.ndarray, positions: np.ndarray, env: np.ndarray, margin: float,
-             tau_neg_m: float) -> tuple[np.ndarray, np.ndarray]:
+             tau_neg_m: float, frame_id: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per-item hardness (Eq. 8-12) and hardest valid negative of the flattened STM.
 
     z (2N, D') descriptors (PCA space in Algorithm 1), positions (2N, 3) m, env (2N,) int; item i's positive
     is i ^ 1. Valid negatives of i: items j with (D_p)_ij > tau_neg_m^2 (Eq. 9; other environments always),
-    never i's own partner. h_i = margin + (D_f)_{i,i^1} - min_j (D_f)_ij over valid j, which is the row max
-    of S (Eq. 11-12) without building S. Returns h float64 (2N,) and hardest_neg int64 (2N,): argmin j, or
-    -1 with h_i = -inf when i has no valid negative.
+    never i's own partner. With frame_id (2N,) the rule holds per frame, as in negative mining
+    (memory.mining.mine_negatives): no copy of a frame is a negative of i when any copy lies within tau_neg_m,
+    or is i or its partner. Copies of one frame share its position in the online protocol (a frame is the
+    positive of one pair and the query of the next), so there it changes nothing; the SLAM detector places a
+    loop match at the query's drifted odometry position, far from the match's first-visit copy.
+    h_i = margin + (D_f)_{i,i^1} - min_j (D_f)_ij over valid j, which is the row max of S (Eq. 11-12)
+    without building S. Returns h float64 (2N,) and hardest_neg int64 (2N,): argmin j, or -1 with
+    h_i = -inf when i has no valid negative.
     """
     z = np.asarray(z)
     n = len(z)
@@ -113,6 +118,12 @@ def hardness(z: np.ndarray, positions: np.ndarray, env: np.ndarray, margin: floa
     z64 = z.astype(np.float64)  # (2N, D'), D' small after PCA: float64 costs little
     is_neg = position_sq_dists(positions, env, positions, env) > tau_neg_m ** 2  # Eq. 9; excludes i itself
     is_neg[items, partner] = False
+    if frame_id is not None and n:
+        group = np.unique(np.asarray(frame_id), return_inverse=True)[1].reshape(-1)  # (2N,) frame of each item
+        order = np.argsort(group, kind='stable')
+        starts = np.flatnonzero(np.r_[True, np.diff(group[order]) != 0])
+        blocked = np.logical_or.reduceat(~is_neg[:, order], starts, axis=1)  # (2N, G): some copy is no negative
+        is_neg &= ~blocked[:, group]
     d_neg = np.where(is_neg, feature_sq_dists(z64, z64), np.inf)  # Eq. 10 (D_f masked)
     hardest = d_neg.argmin(axis=1) if n else np.zeros(0, dtype=np.int64)
     found = np.isfinite(d_neg[items, hardest])
@@ -139,16 +150,17 @@ class ForgettingResult(NamedTuple):
 
 
 def forgetting_step(desc: np.ndarray, positions: np.ndarray, env: np.ndarray, margin: float,
-                    tau_neg_m: float, pca_dim: int) -> ForgettingResult:
+                    tau_neg_m: float, pca_dim: int, frame_id: np.ndarray | None = None) -> ForgettingResult:
     """Algorithm 1 lines 5-12: exact PCA (Eq. 7), hardness (Eq. 8-12) and the pairs to forget.
 
-    desc (2N, D) cached STM descriptors, positions (2N, 3) m, env (2N,). Every pair whose hardness is <= 0
+    desc (2N, D) cached STM descriptors, positions (2N, 3) m, env (2N,), frame_id (2N,) (see `hardness`).
+    Every pair whose hardness is <= 0
     is pruned (line 12), including a pair neither of whose items has a valid negative (h = -inf): such a pair
     cannot form a triplet, so replaying it gives no loss. The candidate hard triplets of line 13 are
     (i, i ^ 1, hardest[i]) for the items with item_hardness > tau_hard; the caller selects and copies them out
     of the STM before `ShortTermMemory.remove_pairs`, which re-indexes.
     """
-    h, hardest = hardness(pca_project(desc, pca_dim), positions, env, margin, tau_neg_m)
+    h, hardest = hardness(pca_project(desc, pca_dim), positions, env, margin, tau_neg_m, frame_id)
     per_pair = pair_hardness(h)
     return ForgettingResult(prune_pairs=np.flatnonzero(per_pair <= 0.0), item_hardness=h, hardest=hardest,
                             pair_hardness=per_pair)

@@ -63,7 +63,7 @@ class OCLPlace(Method):
     def forget_and_consolidate(self) -> None:
         hp, items = self.hp, self.stm.items
         res = forgetting_step(items.desc, items.positions, items.env, self.mem['margin'], self.mem['tau_neg_m'],
-                              hp['pca_dim'])
+                              hp['pca_dim'], items.frame_id)
         judged = np.flatnonzero(np.isfinite(res.item_hardness))  # items with a valid negative
         hard = judged[res.item_hardness[judged] > hp['tau_hard']]  # selection in the PCA space (line 13)
         if hp['hardness_consolidation']:

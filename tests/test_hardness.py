@@ -149,3 +149,21 @@ def test_pca_degenerate_inputs():
     assert pca_project(np.zeros((0, 100)), 8).shape == (0, 0)
     with pytest.raises(ValueError, match="d_out"):
         pca_project(np.ones((5, 10)), 0)
+
+
+def test_a_copy_of_a_frame_is_no_negative_where_another_copy_is_near():
+    """The SLAM detector's loop pair (4, 5) holds the match, frame 1, placed at the query's drifted position
+    (item 5, x = 30.5). With frame ids, neither frame 1 itself (item 1) nor its first-visit neighbour (item 0)
+    takes that copy as its hardest negative, nor does the query take frame 1's first copy (item 1, a copy of
+    its own positive); without them all three would (the nearest descriptors)."""
+    x = np.array([0.0, 1.0, 2.0, 3.0, 30.0, 30.5, 60.0, 61.0])
+    positions = np.stack([x, np.zeros(8), np.zeros(8)], axis=1)
+    z = np.array([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [0.1, 0.9], [0.8, 0.2], [0.95, 0.05], [0.5, -0.5],
+                  [0.6, -0.4]])
+    env = np.zeros(8, dtype=int)
+    _, blind = hardness(z, positions, env, 0.3, 10.0)
+    assert (blind[0], blind[1], blind[4]) == (5, 5, 1)
+    _, hardest = hardness(z, positions, env, 0.3, 10.0, np.array([0, 1, 2, 3, 4, 1, 6, 7]))
+    assert (hardest[0], hardest[1], hardest[4]) == (4, 4, 0)  # the next nearest real negatives
+    # frame ids that are all distinct change nothing
+    np.testing.assert_array_equal(hardness(z, positions, env, 0.3, 10.0, np.arange(8))[1], blind)
