@@ -431,3 +431,33 @@ def test_a_slurm_task_at_its_time_limit_is_requeued_as_the_same_run(tmp_path, mo
     again = task.checkpoint(job, 8)
     assert isinstance(again, submitit.helpers.DelayedSubmission) and stopped == [True]
     assert isinstance(again.function, sweep.SlurmRun) and again.args == (job, 8)
+
+
+def test_slurm_waves_without_waiting_chain_each_array_after_the_previous_one(tmp_path, monkeypatch):
+    """On a real cluster the sweep submits every wave at once: each array must start after the previous one
+    has ended, failed or not (afterany), or the firsts would build the offline model beside the lead."""
+    import contextlib
+    submitit = pytest.importorskip('submitit')
+    params, ids = [], iter(['101', '102', '103'])
+
+    class FakeExecutor:  # submitit.AutoExecutor's calls that run_slurm makes; array n gets job id 10n
+        def __init__(self, folder, cluster):
+            self.array = None
+
+        def update_parameters(self, **kw):
+            params.append(kw)
+            self.array = next(ids)
+
+        def batch(self):
+            return contextlib.nullcontext()
+
+        def submit(self, fn, job, cpus):
+            assert isinstance(fn, sweep.SlurmRun) and cpus == 4
+            return types.SimpleNamespace(job_id=f'{self.array}_0')
+    monkeypatch.setattr(submitit, 'AutoExecutor', FakeExecutor)
+    jobs = sweep.plan([Path(c) for c in CELLS], 2, tmp_path, [], [])  # waves: lead, the other first, the rest
+    args = types.SimpleNamespace(slurm_cluster='slurm', slurm_wait=False, slurm_time_min=60, slurm_cpus=4,
+                                 slurm_gpus=0, slurm_parallel=8, slurm_partition='')
+    assert sweep.run_slurm(jobs, tmp_path / '_slurm', args) == []
+    deps = [p['slurm_additional_parameters'] for p in params]
+    assert deps == [{}, {'dependency': 'afterany:101'}, {'dependency': 'afterany:102'}]
