@@ -189,7 +189,9 @@ def write_results(run_dir: Path, cfg: dict, progress: dict, t_start: float) -> N
 def run_reference(cfg: dict) -> None:
     """A training-free reference row (Scan Context): every environment's test sequences are evaluated once,
     and that row stands for each step of the matrix (it scores the same after every step; forgetting 0)."""
-    run_dir = start_run(cfg, 'run_ocl.py')
+    run_dir = start_run(cfg, 'run_ocl.py', finished='done')
+    if run_dir is None:  # finished by another process meanwhile
+        return
     t_start, revision = time.time(), git_revision()
     rows = metrics.evaluate_scan_context(load_scan_contexts(cfg), cfg['methods']['scan_context']['num_candidates'])
     print(f'{cfg["method"]["name"]}: F1 ' + ' '.join(f'{r["env"]}={r["max_f1"]:.3f}' for r in rows))
@@ -215,19 +217,19 @@ def main(argv=None) -> None:
     if cfg['method']['name'] in REFERENCE_ROWS:
         run_reference(cfg)
         return
+    last = Path(cfg['run_dir']) / 'checkpoints' / 'last.pth'
+    version = lambda: (last.stat().st_ino, last.stat().st_mtime_ns) if last.is_file() else None  # noqa: E731
+    seen = version()  # before the checkpoint is read: a rewrite during the read shows below
     state = check_before_work(cfg, args.resume)
     device = resolve_device(cfg)
 
     # ==== run folder, seed ====
-    last = Path(cfg['run_dir']) / 'checkpoints' / 'last.pth'
-    seen = last.stat().st_mtime_ns if last.is_file() else None
-    run_dir = start_run(cfg, 'run_ocl.py')
-    # Checked again now that this process holds the folder: another one (a second launcher) may have
-    # finished the run or written a newer checkpoint between the checks above and the lock.
-    if (run_dir / 'done').is_file():
-        print(f'{run_dir} was finished by another process meanwhile; left as it is')
+    # Checked again once this process holds the folder: another one (a second launcher) may have finished the
+    # run (start_run then writes nothing) or written a newer checkpoint since the checks above.
+    run_dir = start_run(cfg, 'run_ocl.py', finished='done')
+    if run_dir is None:
         return
-    if (last.stat().st_mtime_ns if last.is_file() else None) != seen:
+    if version() != seen:
         state = check_before_work(cfg, args.resume)
     rng = seed_everything(cfg['seed'])
     t_start = time.time()

@@ -132,17 +132,24 @@ def launch(job: Job, threads: int) -> int:
     error goes to stderr.txt); stderr (warnings, tracebacks) goes to <run_dir>/stderr.txt.
 
     stdout is discarded because run_ocl.py tees it into <run_dir>/log.txt itself. The child dies with the
-    sweep (die_with_parent), so a killed sweep leaves no run going on that would hold its folder.
+    sweep (die_with_parent), so a killed sweep leaves no run going on that would hold its folder, and ignores
+    SIGUSR2: SLURM sends it to every process of a task before its time limit, and it is the task's to handle
+    (SlurmRun.checkpoint), not the run's, which it would kill before submitit could requeue it.
     """
-    job.run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(job.run_dir / 'sweep.json', job.identity())
-    with open(job.run_dir / 'stderr.txt', 'a') as err:
+    try:
+        job.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(job.run_dir / 'sweep.json', job.identity())
+        err = open(job.run_dir / 'stderr.txt', 'a')
+    except OSError as e:  # a full disk, a read-only folder: this run fails, the sweep goes on
+        print(f'sweep.py: cannot prepare {job.run_dir}: {e}', file=sys.stderr)
+        return 1
+    with err:
         with RUNNING_LOCK:
             if STOPPING.is_set():
                 return 130
             try:
                 proc = subprocess.Popen(job.command(threads), cwd=REPO, stdout=subprocess.DEVNULL, stderr=err,
-                                        preexec_fn=die_with_parent(os.getpid()))
+                                        preexec_fn=_child_setup(os.getpid()))
             except OSError as e:
                 print(f'sweep.py: cannot start the run: {e}', file=err)
                 return 1
@@ -151,6 +158,26 @@ def launch(job: Job, threads: int) -> int:
             return proc.wait()
         finally:
             RUNNING.discard(proc)
+
+
+def _child_setup(parent: int):
+    """preexec_fn of a run: die with the sweep (die_with_parent) and ignore SIGUSR2 (launch)."""
+    die = die_with_parent(parent)
+
+    def preexec() -> None:
+        signal.signal(signal.SIGUSR2, signal.SIG_IGN)  # kept across exec
+        if die is not None:
+            die()
+    return preexec
+
+
+def terminate_running() -> None:
+    """SIGTERM to every local run, no lock and no wait: callable from a signal handler that interrupted this
+    thread inside launch (its proc.wait holds the Popen's lock, a with RUNNING_LOCK block would hold that);
+    no run starts after it."""
+    STOPPING.set()
+    for proc in list(RUNNING):
+        proc.terminate()
 
 
 def stop_running() -> None:
@@ -279,7 +306,7 @@ def run_local(jobs: list[Job], workers: int) -> list[Job]:
     with ThreadPoolExecutor(max_workers=workers) as pool:
         try:
             _run_all(pool, order, lead, threads, workers, failed)
-        except KeyboardInterrupt:  # Ctrl-C or SIGTERM (main): the runs stop with the sweep, not after it
+        except BaseException:  # Ctrl-C, SIGTERM (main) or a crash here: the runs stop with the sweep, not after
             pool.shutdown(wait=False, cancel_futures=True)
             stop_running()
             raise
@@ -329,8 +356,10 @@ class SlurmRun:
         return launch(job, threads)
 
     def checkpoint(self, job: Job, threads: int):
+        """Called by submitit's signal handler in the thread that is running launch: stop the run without
+        waiting for it (its checkpoints are written atomically: the requeued task resumes from the last)."""
         import submitit
-        stop_running()  # the run's checkpoints are written atomically: the requeued task resumes from the last
+        terminate_running()
         return submitit.helpers.DelayedSubmission(SlurmRun(), job, threads)
 
 
@@ -496,5 +525,6 @@ if __name__ == '__main__':
     except (SweepError, ConfigError) as e:
         sys.exit(f'error: {e}')
     except KeyboardInterrupt:
-        print('interrupted: the runs were stopped; a relaunch resumes them', file=sys.stderr)
+        print('interrupted: the local runs were stopped (a relaunch resumes them); SLURM arrays already '
+              'submitted go on', file=sys.stderr)
         sys.exit(130)

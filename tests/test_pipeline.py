@@ -647,18 +647,23 @@ def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path
 
 
 def test_a_run_finished_by_another_process_while_this_one_waited_for_the_folder(tmp_path, monkeypatch, capsys):
-    # the done check before the lock saw nothing; a second launcher got the folder after the first finished
+    """The done check before the lock saw nothing; a second launcher got the folder after the first finished:
+    nothing of the finished run is touched (its config.yaml and log stay), for a method and for Scan Context."""
     import run_ocl
 
-    def start_run(cfg, script):
-        run = Path(cfg['run_dir'])
-        run.mkdir(parents=True, exist_ok=True)
-        (run / 'done').write_text('ok\n')  # what the other process wrote meanwhile
-        return run
-    monkeypatch.setattr(run_ocl, 'start_run', start_run)
+    def hold_folder(folder, script):  # the other process finished while this one waited for the lock
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / 'done').write_text('ok\n')
+        (folder / 'log.txt').write_text('the finished run\n')
+    monkeypatch.setattr('utils.runtime.hold_folder', hold_folder)
     monkeypatch.setattr(run_ocl, 'load_environments', lambda cfg: pytest.fail('went on with the run'))
-    run_ocl.main(['configs/debug.yaml', f'run_dir={tmp_path / "run"}', f'cache_dir={tmp_path / "cache"}'])
-    assert 'was finished by another process meanwhile' in capsys.readouterr().out
+    monkeypatch.setattr(run_ocl, 'load_scan_contexts', lambda cfg: pytest.fail('went on with the run'))
+    for method in ('oclplace', 'scan_context'):
+        run = tmp_path / method
+        run_ocl.main(['configs/debug.yaml', f'run_dir={run}', f'cache_dir={tmp_path / "cache"}',
+                      f'method.name={method}'])
+        assert 'was finished by another process meanwhile' in capsys.readouterr().out
+        assert (run / 'log.txt').read_text() == 'the finished run\n' and not (run / 'config.yaml').exists()
 
 
 def test_seeding_fixes_the_cublas_workspace_but_keeps_a_users_own(monkeypatch):

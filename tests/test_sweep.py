@@ -419,18 +419,39 @@ def test_a_finished_run_is_stale_only_when_its_sweep_json_names_other_configs(tm
 
 
 def test_a_slurm_task_at_its_time_limit_is_requeued_as_the_same_run(tmp_path, monkeypatch):
-    """submitit requeues a task whose callable has checkpoint(): the same job and threads, which run_ocl.py
-    --resume continues; the running run is stopped first (its last checkpoint stays)."""
+    """SLURM's SIGUSR2 before the limit reaches the task and its run: the run ignores it, and submitit's
+    handler (here a stand-in, in the main thread, which is inside launch's proc.wait) calls checkpoint(),
+    which stops the run without waiting on it (a wait there deadlocked on the Popen's own lock) and returns
+    the same run for the requeue, which run_ocl.py --resume continues."""
     submitit = pytest.importorskip('submitit')
-    job = sweep.plan([REPO / CELLS[0]], 1, tmp_path, [], [])[0]
-    calls, stopped = [], []
-    monkeypatch.setattr(sweep, 'launch', lambda j, t: calls.append((j, t)) or 0)
-    monkeypatch.setattr(sweep, 'stop_running', lambda: stopped.append(True))
-    task = sweep.SlurmRun()
-    assert task(job, 8) == 0 and calls == [(job, 8)]
-    again = task.checkpoint(job, 8)
-    assert isinstance(again, submitit.helpers.DelayedSubmission) and stopped == [True]
-    assert isinstance(again.function, sweep.SlurmRun) and again.args == (job, 8)
+    monkeypatch.setattr(sweep, 'STOPPING', threading.Event())
+    job = _sleeping_jobs(tmp_path, monkeypatch, 1)[0]
+    requeued = []
+
+    def usr2(signum, frame):  # what submitit's checkpoint_and_try_requeue does first
+        requeued.append(sweep.SlurmRun().checkpoint(job, 8))
+
+    def too_long(signum, frame):
+        raise AssertionError('launch did not return: the checkpoint handler deadlocked')
+    old = signal.signal(signal.SIGUSR2, usr2), signal.signal(signal.SIGALRM, too_long)
+
+    def warn():
+        child = _pids([job])[0]
+        os.kill(child, signal.SIGUSR2)  # SLURM signals every process of the step
+        time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGUSR2)
+    try:
+        threading.Thread(target=warn).start()
+        signal.alarm(30)
+        code = sweep.launch(job, 8)
+        signal.alarm(0)
+    finally:
+        signal.signal(signal.SIGUSR2, old[0])
+        signal.signal(signal.SIGALRM, old[1])
+    assert code == -signal.SIGTERM  # stopped by the checkpoint, not killed by SIGUSR2 (-12)
+    again = requeued[0]
+    assert isinstance(again, submitit.helpers.DelayedSubmission) and isinstance(again.function, sweep.SlurmRun)
+    assert again.args == (job, 8)
 
 
 def test_slurm_waves_without_waiting_chain_each_array_after_the_previous_one(tmp_path, monkeypatch):

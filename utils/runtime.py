@@ -90,11 +90,17 @@ def stream_blas_limits() -> threadpool_limits:
     return threadpool_limits(1, user_api='blas')
 
 
-def start_run(cfg: dict, script: str, run_dir: str | Path | None = None) -> Path:
+def start_run(cfg: dict, script: str, run_dir: str | Path | None = None, finished: str | None = None) -> Path | None:
     """Create and lock the run folder (default cfg['run_dir']; FolderBusy when another process holds it), remove
-    what a killed run left half-written, tee the log, save the resolved config and print what runs where."""
+    what a killed run left half-written, tee the log, save the resolved config and print what runs where.
+
+    finished: a file that marks the run done (run_ocl.py's `done`). Found once the folder is held (another
+    process finished the run while this one waited for the folder), nothing is written and None returned."""
     run_dir = Path(run_dir or cfg['run_dir'])
     hold_folder(run_dir, script)
+    if finished is not None and (run_dir / finished).is_file():
+        print(f'{run_dir} was finished by another process meanwhile; left as it is')
+        return None
     stale = remove_stale_temps(run_dir) + remove_stale_temps(run_dir / 'checkpoints')
     sys.stdout = Tee(run_dir / 'log.txt', sys.stdout)
     save_config(cfg, run_dir / 'config.yaml')
