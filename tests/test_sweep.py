@@ -368,10 +368,16 @@ def test_an_interrupted_sweep_stops_its_runs_and_starts_no_more(tmp_path, monkey
     def interrupt():  # Ctrl-C once both runs are up: KeyboardInterrupt in the main thread, inside run_local
         pids.extend(_pids(jobs[:2]))
         os.kill(os.getpid(), signal.SIGINT)
-    threading.Thread(target=interrupt).start()
-    t0 = time.time()
-    with pytest.raises(KeyboardInterrupt):
-        sweep.run_local(jobs, workers=2)
+    # Python's own Ctrl-C handler: a shell without job control starts background jobs (a CI runner's, a
+    # nohup'd make test) with SIGINT ignored, and pytest inherits that
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=interrupt).start()
+        t0 = time.time()
+        with pytest.raises(KeyboardInterrupt):
+            sweep.run_local(jobs, workers=2)
+    finally:
+        signal.signal(signal.SIGINT, old)
     assert time.time() - t0 < 20 and len(pids) == 2  # not the runs' 60 s
     assert all(not Path(f'/proc/{pid}').exists() or 'State:\tZ' in Path(f'/proc/{pid}/status').read_text()
                for pid in pids)
