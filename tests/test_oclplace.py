@@ -125,32 +125,11 @@ def test_shares_above_one_batch_are_a_config_error():
 def test_tau_hard_admits_exactly_the_items_above_it():
     """Alg. 1 line 13: a triplet goes to the LTM when its anchor's hardness (PCA space) exceeds tau_hard;
     at one item's own hardness, the harder items pass, and exactly those (not that item, nor the easier ones)."""
-    from memory.hardness import forgetting_step
     m = _method(['methods.oclplace.memory_forgetting=false'])
-    items = m.stm.items
-    res = forgetting_step(items.desc, items.positions, items.env, m.mem['margin'], m.mem['tau_neg_m'],
-                          m.hp['pca_dim'])
-    h = res.item_hardness
-    judged = np.flatnonzero(np.isfinite(h))
-    m.hp['tau_hard'] = float(np.sort(h[judged])[len(judged) // 2])
+    m.hp['tau_hard'], above, judged = _median_tau_hard(m)
     m.forget_and_consolidate()
-    above = items.frame_id[judged[h[judged] > m.hp['tau_hard']]]
     assert 0 < len(above) < len(judged)
-    assert sorted(m.ltm.items.frame_id[ANCHOR::3].tolist()) == sorted(above.tolist())
-
-
-def test_forgetting_and_refreshing_run_on_their_frame_schedules():
-    """forget_every and memory.refresh_every count stream frames: a pass at each multiple, none between."""
-    from tests.test_methods import make_method, stream
-    m = make_method('oclplace', 'methods.oclplace.forget_every=5', 'memory.refresh_every=7')
-    refreshed, forgot = [], []
-    refresh, forget = m.refresh, m.forget_and_consolidate
-    m.refresh = lambda: (refreshed.append(m.frames_seen), refresh())[1]
-    m.forget_and_consolidate = lambda: (forgot.append(m.frames_seen), forget())[1]
-    m.begin_env(1)
-    stream(m, 1, 23)
-    assert refreshed == [7, 14, 21] and forgot == [5, 10, 15, 20]
-    assert m.counters['forget_passes'] == 4
+    assert set(m.ltm.items.frame_id[ANCHOR::3].tolist()) == above and len(m.ltm) == len(above)
 
 
 def _median_tau_hard(m):

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 import sweep
+from tests.test_pipeline import alive
 from utils.config import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -379,8 +380,7 @@ def test_an_interrupted_sweep_stops_its_runs_and_starts_no_more(tmp_path, monkey
     finally:
         signal.signal(signal.SIGINT, old)
     assert time.time() - t0 < 20 and len(pids) == 2  # not the runs' 60 s
-    assert all(not Path(f'/proc/{pid}').exists() or 'State:\tZ' in Path(f'/proc/{pid}/status').read_text()
-               for pid in pids)
+    assert not any(alive(pid) for pid in pids)
     assert not (jobs[2].run_dir / 'pid').exists()  # never started
     assert sweep.launch(jobs[2], 1) == 130
 
@@ -407,7 +407,7 @@ sweep.launch(job, 1)
     parent.kill()
     parent.wait()
     end = time.time() + 15
-    while Path(f'/proc/{child}').exists() and 'State:\tZ' not in Path(f'/proc/{child}/status').read_text():
+    while alive(child):
         assert time.time() < end, 'the run outlived its killed sweep'
         time.sleep(0.05)
 
