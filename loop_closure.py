@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +69,24 @@ class Closure:
     fitness: float       # ICP inlier share (nan without verification)
     rmse_m: float        # ICP inlier RMS distance, m (nan without verification)
     pose: np.ndarray | None  # (4, 4) match <- query from ICP; None without verification
+
+
+_CLOSURE_FIELDS = [f.name for f in fields(Closure) if f.name != 'pose']
+
+
+def _closures_state(closures: list[Closure]) -> dict:
+    """Closures as one array per field (what a weights_only checkpoint holds); a missing pose is NaN."""
+    state = {k: np.array([getattr(c, k) for c in closures], dtype=np.bool_ if k == 'verified' else
+                         np.int64 if k.endswith('_id') else np.float64) for k in _CLOSURE_FIELDS}
+    state['pose'] = np.array([np.full((4, 4), np.nan) if c.pose is None else c.pose for c in closures],
+                             dtype=np.float64).reshape(-1, 4, 4)
+    return state
+
+
+def _closures_of(state: dict) -> list[Closure]:
+    """The inverse of _closures_state."""
+    rows = zip(*(state[k].tolist() for k in _CLOSURE_FIELDS), state['pose'])
+    return [Closure(*row[:-1], pose=None if np.isnan(row[-1]).all() else row[-1]) for row in rows]
 
 
 class Database:
@@ -140,7 +158,9 @@ class LoopDetector:
         size = 2 * round(bev['range_m'] / bev['pixel_m']) + 1
         self.db = Database(self.query_model.descriptor_dim, size)
         self.closures: list[Closure] = []
-        self.timings: list[dict] = []  # per scan: stage -> wall seconds
+        self.timings: list[dict] = []  # per added scan: stage -> wall seconds
+        self.track_s: list[float] = []  # per tracked scan (track): wall seconds of its odometry
+        self.closed = False  # close() ended the session: add and track wait for new_session
         self._lock = threading.Lock()  # query network and database descriptors change together (publish)
         self._odometry = None
         self._stamp = None  # of the last scan, added or tracked, of this session (after a load: the database's)
@@ -178,6 +198,9 @@ class LoopDetector:
         return KissOdometry(k['max_range_m'], k['voxel_m'], k['max_points_per_voxel'], origin)
 
     def _pose(self, points: np.ndarray, stamp: float, pose: np.ndarray | None, caller: str = 'add') -> np.ndarray:
+        if self.closed:
+            raise RuntimeError(f'LoopDetector.{caller}: the detector was closed, which ended its session; '
+                               'call new_session() to map another one')
         mode = self.lc['odometry']
         previous = self._stamp if self._stamp is not None else (
             self.db.stamps[self.db.size - 1] if self.db.size else None)
@@ -202,8 +225,10 @@ class LoopDetector:
 
         KISS-ICP registers it; nothing is queried, stored or learnt. A front end that keeps one keyframe in
         several scans passes the others here: scan matching needs the overlap of neighbouring scans, and on
-        keyframes 2 m apart it slips by one spacing along periodic facades. Not timed in latency()."""
+        keyframes 2 m apart it slips by one spacing along periodic facades. Timed as latency()'s `track`."""
+        t0 = time.perf_counter()
         self.last_pose = self._pose(points, stamp, None, caller='track')
+        self.track_s.append(time.perf_counter() - t0)
         return self.last_pose
 
     def new_session(self) -> None:
@@ -211,8 +236,9 @@ class LoopDetector:
         the networks and the learner's memories carry over (each session is one environment id of the method,
         so pairs never join two sessions' coordinate frames). The old session ends as an environment of
         run_ocl.py does: its last, partial stream batch is learnt, then the method's end_env (OCLPlace's LTM
-        consolidation, EWC++'s importance), then begin_env of the new one."""
-        if self.method is not None:
+        consolidation, EWC++'s importance), then begin_env of the new one. After close() the session has
+        already ended (and the background learner starts again)."""
+        if self.method is not None and not self.closed:
             self.learner.flush()  # waits for the background learner; a publish re-embeds the old database
             self.method.end_env(self.session)
         with self._lock:
@@ -221,7 +247,9 @@ class LoopDetector:
         self.closures, self.last_pose, self._stamp = [], np.eye(4), None
         self._odometry = self._make_odometry(self.last_pose) if self.lc['odometry'] == 'kiss_icp' else None
         self.session += 1
+        self.closed = False
         if self.method is not None:
+            self.learner.start()
             self.method.begin_env(self.session)
 
     # ---- the stream ----
@@ -318,11 +346,14 @@ class LoopDetector:
 
     # ---- reports ----
     def latency(self) -> dict:
-        """Per stage (and `query` = BEV + descriptor + search): p50 / p95 / max wall milliseconds per scan."""
-        if not self.timings:
-            return {}
-        per = {s: np.array([t[s] for t in self.timings]) for s in STAGES}
-        per['query'] = sum(per[s] for s in QUERY_STAGES)
+        """Per stage of add (and `query` = BEV + descriptor + search): p50 / p95 / max wall milliseconds per
+        added scan; `track`: the same per scan given to track, when there were any."""
+        per = {}
+        if self.timings:
+            per = {s: np.array([t[s] for t in self.timings]) for s in STAGES}
+            per['query'] = sum(per[s] for s in QUERY_STAGES)
+        if self.track_s:
+            per['track'] = np.array(self.track_s)
         return {s: {'p50_ms': 1e3 * float(np.percentile(v, 50)), 'p95_ms': 1e3 * float(np.percentile(v, 95)),
                     'max_ms': 1e3 * float(v.max())} for s, v in per.items()}
 
@@ -348,18 +379,27 @@ class LoopDetector:
             self.learner.drain()
 
     def close(self) -> None:
-        """Learn the pending partial stream batch and stop the background learner (after the frames it has
-        queued). The session's end_env waits for new_session (a detector saved after close may go on)."""
+        """End the stream: the learner learns the pending partial stream batch and stops (after the frames it
+        has queued), and the session ends as new_session ends it (the method's end_env: OCLPlace consolidates
+        its LTM). add and track then refuse until new_session; so does a detector saved after close and loaded."""
+        if self.closed:
+            return
         if self.learner is not None:
             self.learner.close()
+            self.method.end_env(self.session)
+        self.closed = True
 
     def save(self, path: str | Path) -> None:
-        """Database, memories, both networks, optimiser, RNG and the last pose, atomically in one file (the
-        background learner finishes its queue first)."""
+        """Database, memories, both networks, optimiser, RNG, the last pose and stamp, the session's closures
+        and the timings and lag so far, atomically in one file (the background learner finishes its queue
+        first)."""
         self.drain()
         with self._lock:
             state = {'format': FORMAT, 'config': self.cfg, 'query_model': self.query_model.state_dict(),
-                     'db': self.db.state_dict(), 'last_pose': self.last_pose,
+                     'db': self.db.state_dict(), 'last_pose': self.last_pose, 'stamp': self._stamp,
+                     'closed': self.closed, 'closures': _closures_state(self.closures),
+                     'timings': {s: np.array([t[s] for t in self.timings], dtype=np.float64) for s in STAGES},
+                     'track_s': np.array(self.track_s, dtype=np.float64),
                      'session': [self.session, self.first_id], 'rng': self.rng.bit_generator.state,
                      'torch_rng': torch.get_rng_state(),
                      'odometry': self._odometry.state_dict() if self._odometry is not None else {},
@@ -381,6 +421,14 @@ class LoopDetector:
         detector.db.load_state_dict(numpy_tree(sd['db']))
         detector.last_pose = np.asarray(sd['last_pose'], dtype=np.float64)
         detector.session, detector.first_id = (int(v) for v in sd['session'])
+        # files saved before these were kept: the stamp check falls back to the database's last stamp
+        detector._stamp = None if sd.get('stamp') is None else float(sd['stamp'])
+        detector.closed = bool(sd.get('closed', False))
+        detector.closures = _closures_of(numpy_tree(sd['closures'])) if 'closures' in sd else []
+        timings = numpy_tree(sd.get('timings', {}))
+        detector.timings = [dict(zip(STAGES, row)) for row in zip(*(timings[s].tolist() for s in STAGES))] \
+            if timings else []
+        detector.track_s = np.asarray(numpy_tree(sd.get('track_s', [])), dtype=np.float64).tolist()
         odometry = sd.get('odometry')
         if odometry or detector._odometry is not None:  # a file without KISS-ICP's state restarts at the last pose
             detector._odometry = detector._make_odometry(detector.last_pose)

@@ -143,12 +143,14 @@ def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> d
     (overlapping maps). The pipeline uses KISS-ICP's max range (100 m) as that distance; the synthetic test
     sessions turn back within 100 m, so they would hold one or two maps. A map is a revisit when one of its
     scans lies within the radius of an older map's scan: eval.min_support applies to scans, not maps, so this
-    row counts no marginal revisits."""
+    row counts no marginal revisits. Scored as detection_scores scores scans, with maps as the unit: a map's
+    decision is its closure with the most inliers (to an older map); a TP when that closure's pose is within
+    the radius of the true one, else an FP; a revisit map without a decision is an FN."""
     from map_closures.config import MapClosuresConfig
     from map_closures.map_closures import MapClosures
     closer, cfg = MapClosures(MapClosuresConfig()), MapClosuresConfig()
     maps, start, parts = [], 0, []  # maps: scan index ranges [start, end); parts: the open map's points
-    found = []  # (query map, match map, (4, 4) pose)
+    best = {}  # query map -> (inliers, match map, (4, 4) pose) of its closure with the most inliers
     for i in range(len(seq)):
         rel = np.linalg.inv(odom[start]) @ odom[i]  # local map frame <- scan i
         p = seq.points(i)[:, :3].astype(np.float64)
@@ -156,8 +158,9 @@ def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> d
         if np.linalg.norm(rel[:3, 3]) > MAP_TRAVEL_M or i == len(seq) - 1:
             points = np.concatenate(parts)
             for c in closer.get_closures(len(maps), points):
-                if c.number_of_inliers > cfg.inliers_threshold:
-                    found.append((max(c.source_id, c.target_id), min(c.source_id, c.target_id), np.asarray(c.pose)))
+                a = max(c.source_id, c.target_id)
+                if c.number_of_inliers > cfg.inliers_threshold and c.number_of_inliers > best.get(a, (-1,))[0]:
+                    best[a] = (c.number_of_inliers, min(c.source_id, c.target_id), np.asarray(c.pose))
             maps.append((start, i + 1))
             near = np.linalg.norm(points - rel[:3, 3], axis=1) <= MAP_TRAVEL_M
             to_new = np.linalg.inv(rel)  # the next map's frame (scan i) <- this map's frame
@@ -171,14 +174,12 @@ def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> d
             gap = t[s0:s1, None] - t[None, r0:r1] > exclusion
             revisit[a] |= bool((d[gap] <= radius).any())
     tp = fp = 0
-    closed = set()
-    for a, b, pose in found:
+    for a, (_, b, pose) in best.items():
         true_rel = np.linalg.inv(gt[maps[b][0]]) @ gt[maps[a][0]]  # map b <- map a, ground truth
         ok = np.linalg.norm(pose[:3, 3] - true_rel[:3, 3]) <= radius or \
             np.linalg.norm(np.linalg.inv(pose)[:3, 3] - true_rel[:3, 3]) <= radius  # either pose direction
         tp, fp = tp + ok, fp + (not ok)
-        closed |= {a} if ok else set()
-    fn = int(np.count_nonzero(revisit)) - len(closed & set(np.flatnonzero(revisit).tolist()))
+    fn = int(np.count_nonzero(revisit)) - sum(a in best for a in np.flatnonzero(revisit).tolist())
     return {'tp': tp, 'fp': fp, 'fn': fn, 'precision': tp / (tp + fp) if tp + fp else 0.0,
             'recall': tp / (tp + fn) if tp + fn else 0.0, 'f1': 2 * tp / (2 * tp + fp + fn) if tp else 0.0,
             'maps': len(maps), 'map_scans': [list(m) for m in maps]}  # [start, end) scan indices per map

@@ -70,7 +70,11 @@ class OnlineLearner:
         self._queue: queue.Queue = queue.Queue(maxsize=max_lag_frames)
         self._error: BaseException | None = None
         self._worker = None
-        if mode == 'background':
+        self.start()
+
+    def start(self) -> None:
+        """Start the background worker (background mode; at construction, and again after close)."""
+        if self.mode == 'background' and self._worker is None:
             self._worker = threading.Thread(target=self._run, name='oclplace-learner', daemon=True)
             self._worker.start()
 
@@ -179,7 +183,9 @@ class OnlineLearner:
     def state_dict(self) -> dict:
         return {'pending': [{'index': f.index, 'image': f.image, 'position': f.position, 'time': f.time,
                              'env': f.env} for f in self.pending],
-                'loops': self.loops.keys, 'counts': [self.learned, self.skipped, self.loop_pairs, self.publishes]}
+                'loops': self.loops.keys, 'counts': [self.learned, self.skipped, self.loop_pairs, self.publishes],
+                'lag': np.array(self.lag, dtype=np.float64).reshape(-1, 2),
+                'learn_s': np.array(self.learn_s, dtype=np.float64)}
 
     def load_state_dict(self, sd: dict) -> None:
         self.pending = [Frame(index=int(f['index']), image=np.asarray(f['image'], dtype=np.uint8),
@@ -187,3 +193,6 @@ class OnlineLearner:
                               env=int(f['env'])) for f in sd['pending']]
         self.loops.keys = np.asarray(sd['loops'], dtype=np.int64)
         self.learned, self.skipped, self.loop_pairs, self.publishes = (int(v) for v in sd['counts'])
+        # files saved before the lag was kept have none: lag() then covers the frames since the load
+        self.lag = [(int(f), float(s)) for f, s in np.asarray(sd.get('lag', np.zeros((0, 2)))).reshape(-1, 2)]
+        self.learn_s = [float(v) for v in np.asarray(sd.get('learn_s', []))]

@@ -83,6 +83,11 @@ def test_save_and_load_continue_with_the_same_closures(ckpt, scans, tmp_path):
     assert [f.index for f in first.learner.pending] == [cut - 1]
     first.save(tmp_path / 'det.pth')
     resumed = LoopDetector.load(tmp_path / 'det.pth')
+    # the session's closures, the timings and the learner's counts and lag so far are part of the file
+    full = lambda c: (c.query_id, c.match_id, c.query_stamp, c.match_stamp, c.distance, c.yaw_deg,  # noqa: E731
+                      c.verified, c.fitness, c.rmse_m, None if c.pose is None else c.pose.tolist())
+    assert [full(c) for c in resumed.closures] == [full(c) for c in first.closures] and first.closures
+    assert resumed.timings == first.timings and len(first.timings) == cut and resumed.lag() == first.lag()
     rest = feed(resumed, scans, range(cut, n))
     key = lambda per: [(c.query_id, c.match_id, c.verified) for c in per]  # noqa: E731
     assert [key(p) for p in whole[cut:]] == [key(p) for p in rest] and any(rest)
@@ -276,8 +281,16 @@ def test_a_session_ends_as_an_environment_of_run_ocl(ckpt, scans):
     det.new_session()
     assert calls == [('end', 0, 21, 0), ('begin', 1)] and len(det.method.ltm) == 3
     feed(det, scans, range(3))
-    det.close()
+    det.close()  # the stream's end ends its session too
     assert det.method.counters['frames'] == 3 and not det.learner.pending
+    assert calls[2:] == [('end', 1, 3, 0)]
+    with pytest.raises(RuntimeError, match=r'LoopDetector.add: the detector was closed.*new_session\(\)'):
+        feed(det, scans, range(1))
+    det.close()  # once only
+    det.new_session()  # the closed session has ended already: no second end_env
+    assert calls[3:] == [('begin', 2)]
+    feed(det, scans, range(3))
+    assert det.method.counters['frames'] == 2 and len(det.learner.pending) == 1  # one batch of 2 learnt
 
 
 def test_background_learning_flushes_in_its_worker_at_a_session_boundary(ckpt, scans):
@@ -294,6 +307,10 @@ def test_background_learning_flushes_in_its_worker_at_a_session_boundary(ckpt, s
     assert det.method.counters['frames'] == 3 and det.lag()['skipped'] == 0
     # session 0: two full batches and the flushed one; session 1: one full, one flushed at close
     assert len(threads) == 5 and set(threads) == {'oclplace-learner'}
+    det.new_session()  # after close: the worker starts again
+    feed(det, scans, range(2))
+    det.drain()
+    assert len(threads) == 6 and threads[-1] == 'oclplace-learner'
 
 
 def test_bev_yaw_and_icp_recover_a_known_motion(scans):
@@ -451,8 +468,11 @@ class _StepOdometry:
         pose[0, 3] = 0.5 * self.updates
         return pose
 
+    def state_dict(self):
+        return {}
 
-def test_track_moves_the_odometry_and_stores_nothing(ckpt, scans):
+
+def test_track_moves_the_odometry_and_stores_nothing(ckpt, scans, tmp_path):
     points = scans[0]
     # odometry=auto: KISS-ICP's slot
     det = LoopDetector.from_checkpoint(ckpt, 'configs/debug.yaml', 'loop_closure.learning=frozen')
@@ -468,6 +488,12 @@ def test_track_moves_the_odometry_and_stores_nothing(ckpt, scans):
     det.track(points[0], 0.6)
     with pytest.raises(ValueError, match='LoopDetector.add: stamp 0.5 s precedes the previous scan.s 0.6 s'):
         det.add(points[1], 0.5)  # after a tracked scan, not only after the last keyframe
+    assert len(det.track_s) == 4 and det.latency()['track']['max_ms'] > 0.0  # the refused scan is not timed
+    det.save(tmp_path / 'det.pth')
+    resumed = LoopDetector.load(tmp_path / 'det.pth')
+    with pytest.raises(ValueError, match='LoopDetector.add: stamp 0.5 s precedes the previous scan.s 0.6 s'):
+        resumed.add(points[1], 0.5)  # the tracked scan's stamp, kept in the file, not the database's 0.4 s
+    assert resumed.track_s == det.track_s and len(resumed.timings) == 2
     given = detector(ckpt, 'loop_closure.learning=frozen')
     with pytest.raises(ValueError, match='LoopDetector.track: no pose given and loop_closure.odometry is given'):
         given.track(points[0], 0.0)

@@ -57,8 +57,8 @@ def closer(monkeypatch):
     return seen, answers
 
 
-def closure(source, target, pose):
-    return types.SimpleNamespace(source_id=source, target_id=target, number_of_inliers=20, pose=pose)
+def closure(source, target, pose, inliers=20):
+    return types.SimpleNamespace(source_id=source, target_id=target, number_of_inliers=inliers, pose=pose)
 
 
 def test_a_route_that_never_returns_has_no_revisited_map(closer):
@@ -73,7 +73,9 @@ def test_a_route_that_never_returns_has_no_revisited_map(closer):
 
 def test_a_return_is_a_revisit_and_its_closure_is_true_only_with_the_true_pose(closer):
     """Out 98 m and back 2 m to the side: the maps of the way back are revisits; a closure of the last map to
-    the first is true with their true relative pose and false 20 m off."""
+    the first is true with their true relative pose and false 20 m off. A map is the unit, as a scan is in
+    detection_scores: its closure with the most inliers is its one decision, and a false one is an FP, not
+    also an FN."""
     _, answers = closer
     out = np.arange(0.0, 100.0, 2.0)
     seq = Sequence(np.stack([np.r_[out, out[::-1]], np.r_[np.zeros(50), np.full(50, 2.0)]], 1))
@@ -88,7 +90,13 @@ def test_a_return_is_a_revisit_and_its_closure_is_true_only_with_the_true_pose(c
     wrong = true.copy()
     wrong[0, 3] += 20.0
     answers[q] = [closure(q, 0, wrong)]
-    assert slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)['fp'] == 1
+    false = slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)
+    assert (false['tp'], false['fp'], false['fn']) == (0, 1, first['fn'] - 1)
+    answers[q] = [closure(q, 0, wrong, inliers=10), closure(0, q, true, inliers=30), closure(q, 0, wrong, 4)]
+    both = slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)  # the last is below inliers_threshold
+    assert (both['tp'], both['fp'], both['fn']) == (1, 0, first['fn'] - 1)
+    answers[q] = [closure(q, 0, wrong, inliers=30), closure(q, 0, true, inliers=10)]
+    assert slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)['fp'] == 1  # the right one is outvoted
 
 
 def test_odometry_error_is_measured_from_the_first_scan():
