@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import collect
+import metrics
 import tables
 
 FIXTURES = Path(__file__).parent / 'fixtures'
@@ -89,14 +90,17 @@ def test_malformed_record_names_the_file(tmp_path):
     run = tmp_path / 'x' / 's0'
     shutil.copytree(RUNS / 'table2' / 'er_m100' / 's0', run)
     rec = json.loads((run / 'results.json').read_text())
-    del rec['mf1']
-    (run / 'results.json').write_text(json.dumps(rec))
+    (run / 'results.json').write_text(json.dumps({k: v for k, v in rec.items() if k != 'mf1'}))
     with pytest.raises(tables.RecordError, match=r'x/s0/results.json: missing keys \[.mf1.\]'):
         tables.load_records([tmp_path])
-    for key, value in (('mf1', 'x'), ('f1', 'oops'), ('f1', [[0.5, 0.4]]), ('seed', True), ('method', 3),
-                       ('mf1', math.nan), ('forgetting', math.inf)):  # NaN: no best, nothing bold
-        (run / 'results.json').write_text(json.dumps({**rec, 'mf1': 0.5, key: value}))
+    for key, value in (('mf1', 'x'), ('f1', 'oops'), ('f1', [[0.5, 0.4]]), ('f1', []), ('seed', True),
+                       ('method', 3), ('mf1', math.nan), ('forgetting', math.inf)):  # NaN: no best, nothing bold
+        (run / 'results.json').write_text(json.dumps({**rec, key: value}))
         with pytest.raises(tables.RecordError, match=rf"x/s0/results.json: key '{key}' has a value of the wrong type"):
+            tables.load_records([tmp_path])
+    for key in ('mf1', 'forgetting'):  # a hand-edited number: not what the record's own F1 matrix gives
+        (run / 'results.json').write_text(json.dumps({**rec, key: rec[key] + 0.001}))
+        with pytest.raises(tables.RecordError, match=rf"x/s0/results.json: key '{key}' is .*, but its F1 matrix gives"):
             tables.load_records([tmp_path])
     (run / 'results.json').write_bytes(b'\xff\xfe not text')
     with pytest.raises(tables.RecordError, match=r'x/s0/results.json: not a results object'):
@@ -104,12 +108,16 @@ def test_malformed_record_names_the_file(tmp_path):
     (tmp_path / 'bin.json').write_bytes(b'\xff\xfe')
     with pytest.raises(tables.RecordError, match=r'bin.json: not a record file of collect.py'):
         tables.load_records([tmp_path / 'bin.json'])
-    (run / 'results.json').write_text(json.dumps({**rec, 'mf1': 0.5}))
+    (run / 'results.json').write_text(json.dumps(rec))
     collect.main([str(tmp_path), '--out', str(tmp_path / 'rec.json')])
     data = json.loads((tmp_path / 'rec.json').read_text())
     del data['records'][0]['forgetting']  # every report reads it: named here, not a KeyError later
     (tmp_path / 'rec.json').write_text(json.dumps(data))
     with pytest.raises(tables.RecordError, match=r"rec.json: records miss keys \['forgetting'\]"):
+        tables.load_records([tmp_path / 'rec.json'])
+    data['records'][0].update(forgetting=rec['forgetting'], mf1=0.9)  # a committed record edited by hand
+    (tmp_path / 'rec.json').write_text(json.dumps(data))
+    with pytest.raises(tables.RecordError, match=r"rec.json: run x/s0: key 'mf1' is 0.900000, but its F1 matrix gives 0.800000"):
         tables.load_records([tmp_path / 'rec.json'])
 
 
@@ -179,8 +187,10 @@ def test_a_reference_row_is_never_bold_even_where_it_ties_the_best(tmp_path):
     shutil.copytree(RUNS / 'table2', tmp_path / 'runs')
     for path in (tmp_path / 'runs').glob('*/s*/results.json'):
         rec = json.loads(path.read_text())
-        if rec['method'] == 'er':
-            path.write_text(json.dumps({**rec, 'forgetting': 0.00001}))
+        if rec['method'] == 'er':  # every step scores the last one's F1, but roads 0.002 % lower at the end
+            rows = [list(rec['f1'][-1]) for _ in rec['f1']]
+            rows[-1][0] -= (len(rows) - 1) * 1e-5  # F = 1e-5 (one of the T - 1 environments it averages)
+            path.write_text(json.dumps(derived({**rec, 'f1': rows})))
     table = tables.table2(tables.load_records([tmp_path / 'runs']), 'synthetic', with_paper=False)
     rows = {line.split(' | ')[0]: line for line in tables.markdown(table).splitlines() if line.startswith('| ')}
     assert '**' not in rows['| Source-only'] and '0.00 ± 0.00' in rows['| Source-only']
@@ -404,7 +414,7 @@ def test_runs_beyond_the_paper_stay_out_of_tables_2_and_3(tmp_path, capsys):
     rec = json.loads((extra / 'results.json').read_text())
     rec['config']['methods']['oclplace']['current_share'] = 0.5
     rec['f1'] = [[0.0] * len(rec['f1'])] * len(rec['f1'])
-    rec['mf1'], rec['seed'] = 0.0, 7  # a new seed: one_per_seed would otherwise hide it
+    rec = {**derived(rec), 'seed': 7}  # a new seed: one_per_seed would otherwise hide it
     (extra / 'results.json').write_text(json.dumps(rec))
     variant = tmp_path / 'table2' / 'ltm0_m100' / 's0'  # a diagnostic variant: no LTM anchors (ltm_share 0)
     shutil.copytree(extra, variant)
@@ -439,8 +449,7 @@ def test_a_seed_in_two_records_keeps_the_same_run_in_table_2_and_steps(tmp_path,
     shutil.copytree(RUNS / 'table2' / 'er_m100' / 's0', again)
     rec = json.loads((again / 'results.json').read_text())
     rec['f1'] = [[0.5] * len(rec['f1'])] * len(rec['f1'])
-    rec['mf1'] = 0.5
-    (again / 'results.json').write_text(json.dumps(rec))
+    (again / 'results.json').write_text(json.dumps(derived(rec)))
     collect.main([str(RUNS / 'table2'), '--out', str(tmp_path / 'zz' / 'a.json')])
     collect.main([str(tmp_path / 'again'), '--out', str(tmp_path / 'b.json')])
     records = tables.load_records([tmp_path / 'zz' / 'a.json', tmp_path / 'b.json'])
@@ -588,13 +597,20 @@ def test_bench_adds_the_gpu_rows_and_targets_of_a_gpu_report(tmp_path, capsys):
         '50 scans learned, 3 skipped, at most 1 frame behind', 'none skipped ✗ |']
 
 
-def _write_run(root: Path, setting: str, seed: int, method: str, f1: list, forgetting: float, memory_size: int = 500,
+def derived(rec: dict) -> dict:
+    """rec with the mF1 and F of its own F1 matrix (load_records refuses a record whose numbers differ)."""
+    matrix = np.array(rec['f1'])
+    return {**rec, 'mf1': metrics.mean_f1(matrix), 'forgetting': metrics.forgetting(matrix)}
+
+
+def _write_run(root: Path, setting: str, seed: int, method: str, f1: list, memory_size: int = 500,
                pairs: int | None = None, protocol: str = 'synthetic') -> None:
     run = root / setting / f's{seed}'
     run.mkdir(parents=True)
     envs = ['roads', 'campus', 'city']
     rec = {'method': method, 'seed': seed, 'protocol': protocol, 'memory_size': memory_size, 'envs': envs,
-           'f1': f1, 'recall_at_1': f1, 'mf1': float(np.mean(f1[-1])), 'forgetting': forgetting, 'config': {}}
+           'f1': f1, 'recall_at_1': f1, 'config': {}}
+    rec = derived(rec)
     if pairs is not None:
         rec['mechanisms'] = [{'env': e, 'pairs_formed': pairs + i} for i, e in enumerate(envs[1:])]
     (run / 'results.json').write_text(json.dumps(rec))
@@ -607,15 +623,15 @@ def _benchmark_rows(text: str) -> dict[str, list[str]]:
 
 def test_benchmark_reports_each_design_target_from_the_runs(tmp_path, capsys):
     fixed = lambda row: [row] * 3  # noqa: E731 (a reference row's model never changes)
-    _write_run(tmp_path, 'scan_context', 0, 'scan_context', fixed([0.80, 0.60, 0.40]), 0.0)
-    _write_run(tmp_path, 'source_only', 0, 'source_only', fixed([0.85, 0.30, 0.20]), 0.0)
+    _write_run(tmp_path, 'scan_context', 0, 'scan_context', fixed([0.80, 0.60, 0.40]))
+    _write_run(tmp_path, 'source_only', 0, 'source_only', fixed([0.85, 0.30, 0.20]))
     for s in range(2):  # joint counts no stream pairs (it does not stream): the check must not read them
-        _write_run(tmp_path, 'joint', s, 'joint', fixed([0.90, 0.70, 0.60 + 0.02 * s]), 0.0, pairs=0)
+        _write_run(tmp_path, 'joint', s, 'joint', fixed([0.90, 0.70, 0.60 + 0.02 * s]), pairs=0)
     for s in range(5):  # fine-tuning forgets 20 points of roads and 10 of campus: F = 15
         _write_run(tmp_path, 'finetune_m500', s, 'finetune',
-                   [[0.85, 0.30, 0.20], [0.75, 0.80, 0.30], [0.65, 0.70, 0.90]], 0.15, pairs=1200)
+                   [[0.85, 0.30, 0.20], [0.75, 0.80, 0.30], [0.65, 0.70, 0.90]], pairs=1200)
         for method, mf1 in (('er', 0.70 + 0.01 * s), ('oclplace', 0.72 + 0.001 * s)):
-            _write_run(tmp_path, f'{method}_m500', s, method, fixed([0.9, 0.8, 3 * mf1 - 1.7]), 0.02)
+            _write_run(tmp_path, f'{method}_m500', s, method, fixed([0.9, 0.8, 3 * mf1 - 1.7]))
     assert tables.main([str(tmp_path), '--benchmark']) == 0
     rows = _benchmark_rows(capsys.readouterr().out)
     assert rows['roads'] == ['80.0', '85.0', '90.0', '85.0 → 65.0', '–']
@@ -635,13 +651,13 @@ def test_benchmark_reports_each_design_target_from_the_runs(tmp_path, capsys):
 
 def test_benchmark_names_what_fails_and_what_too_few_seeds_cannot_show(tmp_path, capsys):
     fixed = lambda row: [row] * 3  # noqa: E731
-    _write_run(tmp_path, 'scan_context', 0, 'scan_context', fixed([0.80, 0.95, 0.30]), 0.0)
-    _write_run(tmp_path, 'source_only', 0, 'source_only', fixed([0.75, 0.30, 0.20]), 0.0)
-    for s in range(3):  # fine-tuning gains on roads and forgets 4 points: F small, 3 seeds only
+    _write_run(tmp_path, 'scan_context', 0, 'scan_context', fixed([0.80, 0.95, 0.30]))
+    _write_run(tmp_path, 'source_only', 0, 'source_only', fixed([0.75, 0.30, 0.20]))
+    for s in range(3):  # fine-tuning gains 5 points on roads, forgets 13 of campus: F = 4, 3 seeds only
         _write_run(tmp_path, 'finetune_m500', s, 'finetune',
-                   [[0.75, 0.30, 0.20], [0.80, 0.80, 0.30], [0.85, 0.76, 0.90]], 0.04, pairs=900)
+                   [[0.75, 0.30, 0.20], [0.80, 0.80, 0.30], [0.85, 0.67, 0.90]], pairs=900)
     for s in range(5):  # ER's seeds spread by 4 points
-        _write_run(tmp_path, 'er_m500', s, 'er', fixed([0.9, 0.8, 0.5 + 0.12 * (s % 2)]), 0.02)
+        _write_run(tmp_path, 'er_m500', s, 'er', fixed([0.9, 0.8, 0.5 + 0.12 * (s % 2)]))
     assert tables.main([str(tmp_path), '--benchmark']) == 0
     rows = _benchmark_rows(capsys.readouterr().out)
     assert rows['Scan Context within 35-90 on every environment'] == \
@@ -664,7 +680,7 @@ def test_benchmark_names_what_fails_and_what_too_few_seeds_cannot_show(tmp_path,
 
 
 def test_benchmark_checks_one_protocol_and_prints_nothing_else(tmp_path):
-    _write_run(tmp_path, 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0)
+    _write_run(tmp_path, 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3)
     with pytest.raises(tables.RecordError, match='--benchmark and --steps each print a report of their own'):
         tables.main([str(tmp_path), '--benchmark', '--steps'])
     with pytest.raises(tables.RecordError, match='--benchmark prints Markdown only: drop --latex'):
@@ -675,14 +691,14 @@ def test_benchmark_checks_one_protocol_and_prints_nothing_else(tmp_path):
         tables.main([str(tmp_path), '--steps', '--ablation-memory', '100'])
     with pytest.raises(tables.RecordError, match='--only works with'):
         tables.main([str(tmp_path), '--benchmark', '--only', 'source_only'])
-    _write_run(tmp_path / 'real', 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0, protocol='real')
+    _write_run(tmp_path / 'real', 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, protocol='real')
     with pytest.raises(tables.RecordError, match='only synthetic runs, not real'):
         tables.main([str(tmp_path), '--benchmark'])
 
 
 def test_benchmark_names_runs_of_different_environments(tmp_path):
-    _write_run(tmp_path, 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3, 0.0)
-    _write_run(tmp_path, 'scan_context', 0, 'scan_context', [[0.8, 0.3, 0.2]] * 3, 0.0)
+    _write_run(tmp_path, 'source_only', 0, 'source_only', [[0.8, 0.3, 0.2]] * 3)
+    _write_run(tmp_path, 'scan_context', 0, 'scan_context', [[0.8, 0.3, 0.2]] * 3)
     path = tmp_path / 'scan_context' / 's0' / 'results.json'
     path.write_text(json.dumps({**json.loads(path.read_text()), 'envs': ['roads', 'city', 'campus']}))
     with pytest.raises(tables.RecordError, match=r"different environments \(.*scan_context/s0: \['roads', 'city'"):
@@ -692,7 +708,7 @@ def test_benchmark_names_runs_of_different_environments(tmp_path):
 def test_cost_sums_each_settings_run_time_over_its_seeds(tmp_path, capsys):
     for setting, method, times in (('er_m500', 'er', (100.0, 140.0, 120.0)), ('joint', 'joint', (400.0,))):
         for seed, t in enumerate(times):
-            _write_run(tmp_path, setting, seed, method, [[0.8, 0.3, 0.2]] * 3, 0.0)
+            _write_run(tmp_path, setting, seed, method, [[0.8, 0.3, 0.2]] * 3)
             path = tmp_path / setting / f's{seed}' / 'results.json'
             rec = json.loads(path.read_text())
             path.write_text(json.dumps({**rec, 'time_s': t, 'config': {'num_threads': 1},
@@ -715,7 +731,7 @@ def test_cost_sums_each_settings_run_time_over_its_seeds(tmp_path, capsys):
     assert tables.main([str(tmp_path), '--cost']) == 0
     text = capsys.readouterr().out
     assert text.rstrip().endswith('on AMD EPYC × 2') and "| joint | 1 | 2 |" in text
-    _write_run(tmp_path / 'untimed', 'er_m500', 0, 'er', [[0.8, 0.3, 0.2]] * 3, 0.0)  # no time_s
+    _write_run(tmp_path / 'untimed', 'er_m500', 0, 'er', [[0.8, 0.3, 0.2]] * 3)  # no time_s
     with pytest.raises(tables.RecordError, match='records its time_s'):
         tables.main([str(tmp_path / 'untimed'), '--cost'])
 
@@ -723,17 +739,17 @@ def test_cost_sums_each_settings_run_time_over_its_seeds(tmp_path, capsys):
 def test_runs_prints_every_runs_scores_time_and_commit_sorted(tmp_path, capsys):
     for setting, method, seed, t in (('er_m500', 'er', 1, 120.0), ('er_m500', 'er', 0, 100.0),
                                      ('source_only', 'source_only', 0, 7.0)):
-        _write_run(tmp_path, setting, seed, method, [[0.8, 0.3, 0.2], [0.7, 0.6, 0.2], [0.7, 0.5, 0.9]], 0.05)
+        _write_run(tmp_path, setting, seed, method, [[0.8, 0.3, 0.2], [0.7, 0.6, 0.2], [0.7, 0.5, 0.9]])
         path = tmp_path / setting / f's{seed}' / 'results.json'
         path.write_text(json.dumps({**json.loads(path.read_text()), 'time_s': t, 'git': f'abc{seed}'}))
     assert tables.main([str(tmp_path), '--runs', '--only', 'er*']) == 0
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith('| er')]
-    assert lines == ['| er_m500 | 0 | er | 500 | 70.00 | 5.00 | 100 | abc0 |',
-                     '| er_m500 | 1 | er | 500 | 70.00 | 5.00 | 120 | abc1 |']
+    assert lines == ['| er_m500 | 0 | er | 500 | 70.00 | 10.00 | 100 | abc0 |',
+                     '| er_m500 | 1 | er | 500 | 70.00 | 10.00 | 120 | abc1 |']
     assert tables.main([str(tmp_path), '--runs', '--seeds', '0']) == 0
     rows = _benchmark_rows(capsys.readouterr().out)
-    assert rows['source_only'] == ['0', 'source_only', '–', '70.00', '5.00', '7', 'abc0']  # no M: a reference row
-    _write_run(tmp_path, 'lwf_m100', 0, 'lwf', [[0.8, 0.3, 0.2]] * 3, 0.0, memory_size=100)  # no time_s, no git
+    assert rows['source_only'] == ['0', 'source_only', '–', '70.00', '10.00', '7', 'abc0']  # no M: a reference row
+    _write_run(tmp_path, 'lwf_m100', 0, 'lwf', [[0.8, 0.3, 0.2]] * 3, memory_size=100)  # no time_s, no git
     assert tables.main([str(tmp_path), '--runs', '--only', 'lwf*']) == 0
     assert _benchmark_rows(capsys.readouterr().out)['lwf_m100'] == ['0', 'lwf', '100', '43.33', '0.00', '–', '–']
     with pytest.raises(tables.RecordError, match='--runs and --steps each print a report of their own'):
@@ -744,7 +760,7 @@ def test_runs_names_the_record_of_each_row_when_there_are_several(tmp_path, caps
     # The same seed of one setting in two sweeps (a rerun at a later commit) would print two rows that differ
     # only in their commit; a 'from' column says which record each comes from.
     for sweep, git in (('first', 'abc1'), ('rerun', 'def2')):
-        _write_run(tmp_path / sweep, 'er_m500', 0, 'er', [[0.8, 0.3, 0.2]] * 3, 0.0)
+        _write_run(tmp_path / sweep, 'er_m500', 0, 'er', [[0.8, 0.3, 0.2]] * 3)
         path = tmp_path / sweep / 'er_m500' / 's0' / 'results.json'
         path.write_text(json.dumps({**json.loads(path.read_text()), 'git': git}))
     collect.main([str(tmp_path / 'rerun'), '--out', str(tmp_path / 'rerun.json')])
@@ -784,7 +800,7 @@ def test_a_result_quoted_in_the_prose_must_be_printed_by_a_block_of_its_file(tmp
     path = tmp_path / 'runs' / 'er_m100' / 's0' / 'results.json'
     rec = json.loads(path.read_text())
     rec['f1'][-1] = [v + 0.03 for v in rec['f1'][-1]]
-    path.write_text(json.dumps({**rec, 'mf1': float(np.mean(rec['f1'][-1]))}))
+    path.write_text(json.dumps(derived(rec)))
     assert tables.main(['--docs', str(doc)]) == 1
     assert f'{doc}:1: 81.00 is quoted in the prose' in capsys.readouterr().out
     assert tables.refresh_docs([doc], check=True) == []  # the block was rewritten all the same

@@ -2,7 +2,7 @@
 
 A record is a finished run's results.json (written by run_ocl.py; `done` marks it finished) plus the
 LOADER_KEYS: '_dir', its folder, and '_from', the root (folder or collect.py record file) it was found in.
-Nothing here reloads a model.
+Nothing here reloads a model; mF1 and F are checked against the record's F1 matrix (metrics.py).
 """
 from __future__ import annotations
 
@@ -13,6 +13,10 @@ import math
 import re
 import sys
 from pathlib import Path
+
+import numpy as np
+
+import metrics
 
 SWITCHES = ('loop_aware_mining', 'memory_forgetting', 'hardness_consolidation')  # methods.oclplace.*
 TABLE3_ROWS = {'[a]': (False, False, False), '[b]': (True, False, False), '[c]': (True, True, False),
@@ -57,19 +61,27 @@ def only_seeds(records: list[dict], seeds: list[int]) -> list[dict]:
 
 def _check_values(rec: dict, where: str) -> None:
     """RecordError naming `where` and the key when a value the tables read has the wrong type (a hand-edited or
-    foreign file): method a name, seed an int, mF1 and F finite numbers, f1 a square matrix of them."""
+    foreign file): method a name, seed an int, mF1 and F finite numbers, f1 a non-empty square matrix of them;
+    or when mF1 or F is not what that matrix gives."""
     def number(v) -> bool:  # NaN would make every comparison false: no best, no bold
         return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
     f1 = rec['f1']
     checks = {'method': isinstance(rec['method'], str),
               'seed': isinstance(rec['seed'], int) and not isinstance(rec['seed'], bool),
               'mf1': number(rec['mf1']), 'forgetting': number(rec.get('forgetting', 0.0)),
-              'f1': isinstance(f1, list) and all(isinstance(row, list) and len(row) == len(f1)
+              'f1': isinstance(f1, list) and len(f1) > 0 and all(isinstance(row, list) and len(row) == len(f1)
                                                  and all(number(v) for v in row) for row in f1)}
     bad = [k for k, ok in checks.items() if not ok]
     if bad:
         raise RecordError(f'{where}: key {bad[0]!r} has a value of the wrong type or a non-finite number '
                           f'({rec[bad[0]]!r:.60})')
+    # the tables print the stored mF1 and F: they must be what the record's own F1 matrix gives (Eqs. 21-22),
+    # so a hand-edited number cannot reach a table (1e-6: a file rounded to 6 decimals passes; tables print 4)
+    matrix = np.array(f1, dtype=np.float64)
+    derived = {'mf1': metrics.mean_f1(matrix), 'forgetting': metrics.forgetting(matrix) if len(f1) > 1 else 0.0}
+    for key, value in derived.items():
+        if abs(rec.get(key, 0.0) - value) > 1e-6:
+            raise RecordError(f'{where}: key {key!r} is {rec.get(key, 0.0):.6f}, but its F1 matrix gives {value:.6f}')
 
 
 def load_records(roots: list[Path]) -> list[dict]:
