@@ -363,21 +363,55 @@ class SlurmRun:
         return submitit.helpers.DelayedSubmission(SlurmRun(), job, threads)
 
 
+QUEUED = 'queued.json'  # in the sweep's _slurm folder: run folder -> the SLURM task (array_index) submitted for it
+
+
+def still_queued(folder: Path) -> dict[str, str]:
+    """The runs an earlier launch submitted to SLURM that squeue still lists (pending, running, requeued):
+    run folder -> task id. A relaunch skips them rather than submitting them a second time."""
+    path = folder / QUEUED
+    try:
+        recorded = json.loads(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as e:
+        raise SweepError(f'{path}: cannot be read ({e}); remove it once squeue shows none of its tasks') from None
+    if shutil.which('squeue') is None:
+        print(f'warning: squeue not found: the runs submitted before (listed in {path}) may be submitted again',
+              file=sys.stderr)
+        return {}
+    listed = set()
+    for array in sorted({task.split('_')[0] for task in recorded.values()}):  # one array at a time: squeue
+        # fails on an array it no longer knows (ended and purged), and that array then has nothing queued
+        out = subprocess.run(['squeue', '--noheader', '--array', '--format=%i', f'--jobs={array}'],
+                             capture_output=True, text=True)
+        listed |= set(out.stdout.split()) if out.returncode == 0 else set()
+    return {run: task for run, task in recorded.items() if task in listed}
+
+
 def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> list[Job]:
     """Submit each wave as a SLURM job array through submitit (an optional dependency imported only here).
 
     Without waiting, each array starts after the previous one has ended (afterany) and nothing is reported:
     rerun the sweep later, it skips the finished runs. With args.slurm_wait (always for --slurm-cluster local
     or debug, submitit's executors that run the array on this machine), each wave is waited for before the next
-    is submitted, and the failed runs are returned after their logs are named.
+    is submitted, and the failed runs are returned after their logs are named. On a cluster every submitted
+    task is recorded (QUEUED); a relaunch skips the runs whose tasks squeue still lists, and its first array
+    starts after their arrays have ended.
     """
     try:
         import submitit
     except ImportError:
         raise SweepError('--slurm needs submitit: pip install submitit (see requirements-extra.txt)') from None
+    cluster = args.slurm_cluster == 'slurm'
+    queued = still_queued(folder) if cluster else {}
+    for job in (j for j in jobs if str(j.run_dir.resolve()) in queued):
+        print(f'{"queued":>16}  {job.run_dir} (SLURM task {queued[str(job.run_dir.resolve())]}, submitted before)',
+              flush=True)
+    jobs = [j for j in jobs if str(j.run_dir.resolve()) not in queued]
     executor = submitit.AutoExecutor(folder=folder, cluster=args.slurm_cluster)
-    wait = args.slurm_wait or args.slurm_cluster != 'slurm'
-    previous, failed = '', []
+    wait = args.slurm_wait or not cluster
+    previous, failed = ':'.join(sorted({task.split('_')[0] for task in queued.values()})), []
     for wave in waves(jobs):
         executor.update_parameters(
             timeout_min=args.slurm_time_min, cpus_per_task=args.slurm_cpus, gpus_per_node=args.slurm_gpus,
@@ -388,6 +422,9 @@ def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> list[J
             submitted = [executor.submit(SlurmRun(), job, args.slurm_cpus) for job in wave]
         previous = submitted[0].job_id.split('_')[0]
         print(f'submitted {len(wave)} runs as {args.slurm_cluster} job array {previous}; logs in {folder}', flush=True)
+        if cluster:
+            queued.update({str(job.run_dir.resolve()): sjob.job_id for job, sjob in zip(wave, submitted)})
+            atomic_write_json(folder / QUEUED, queued)
         if wait:
             failed += report(wave, submitted)
             previous = ''  # the wave has ended: no dependency needed

@@ -293,6 +293,7 @@ def test_slurm_path_through_submitits_local_executor(tmp_path, capsys):
     logs = out.split('logs: ')[1].split()[0].rstrip(',')
     assert Path(logs).parent == sweep_dir / '_slurm' and Path(logs).is_file()  # submitit's log of the job
     assert 'none.pth' in (sweep_dir / 'bad' / 's0' / 'stderr.txt').read_text()
+    assert not (sweep_dir / '_slurm' / sweep.QUEUED).exists()  # a local executor waits: nothing stays queued
     assert sweep.main(args) == 1  # resubmission: the finished run is skipped, the failed one runs again
     out = capsys.readouterr().out
     assert '2 runs, 1 finished (skipped), 1 to run' in out and out.count('submitted 1 runs') == 1
@@ -460,31 +461,71 @@ def test_a_slurm_task_at_its_time_limit_is_requeued_as_the_same_run(tmp_path, mo
     assert again.args == (job, 8)
 
 
-def test_slurm_waves_without_waiting_chain_each_array_after_the_previous_one(tmp_path, monkeypatch):
-    """On a real cluster the sweep submits every wave at once: each array must start after the previous one
-    has ended, failed or not (afterany), or the firsts would build the offline model beside the lead."""
+SLURM_ARGS = types.SimpleNamespace(slurm_cluster='slurm', slurm_wait=False, slurm_time_min=60, slurm_cpus=4,
+                                   slurm_gpus=0, slurm_parallel=8, slurm_partition='')
+
+
+@pytest.fixture
+def fake_executor(monkeypatch):
+    """submitit.AutoExecutor's calls that run_slurm makes, recorded: each update_parameters (one per array) and
+    each submission as (task id, run folder); the arrays are numbered from 101, their tasks from 0."""
     import contextlib
     submitit = pytest.importorskip('submitit')
-    params, ids = [], iter(['101', '102', '103'])
+    params, submitted, arrays = [], [], iter(range(101, 200))
 
-    class FakeExecutor:  # submitit.AutoExecutor's calls that run_slurm makes; array n gets job id 10n
+    class FakeExecutor:
         def __init__(self, folder, cluster):
-            self.array = None
+            self.array, self.tasks = None, 0
 
         def update_parameters(self, **kw):
             params.append(kw)
-            self.array = next(ids)
+            self.array, self.tasks = next(arrays), 0
 
         def batch(self):
             return contextlib.nullcontext()
 
         def submit(self, fn, job, cpus):
             assert isinstance(fn, sweep.SlurmRun) and cpus == 4
-            return types.SimpleNamespace(job_id=f'{self.array}_0')
+            submitted.append((f'{self.array}_{self.tasks}', job.run_dir))
+            self.tasks += 1
+            return types.SimpleNamespace(job_id=submitted[-1][0])
     monkeypatch.setattr(submitit, 'AutoExecutor', FakeExecutor)
+    return params, submitted
+
+
+def test_slurm_waves_without_waiting_chain_each_array_after_the_previous_one(tmp_path, fake_executor):
+    """On a real cluster the sweep submits every wave at once: each array must start after the previous one
+    has ended, failed or not (afterany), or the firsts would build the offline model beside the lead."""
+    params, _ = fake_executor
     jobs = sweep.plan([Path(c) for c in CELLS], 2, tmp_path, [], [])  # waves: lead, the other first, the rest
-    args = types.SimpleNamespace(slurm_cluster='slurm', slurm_wait=False, slurm_time_min=60, slurm_cpus=4,
-                                 slurm_gpus=0, slurm_parallel=8, slurm_partition='')
-    assert sweep.run_slurm(jobs, tmp_path / '_slurm', args) == []
+    assert sweep.run_slurm(jobs, tmp_path / '_slurm', SLURM_ARGS) == []
     deps = [p['slurm_additional_parameters'] for p in params]
     assert deps == [{}, {'dependency': 'afterany:101'}, {'dependency': 'afterany:102'}]
+
+
+def test_a_relaunch_skips_the_runs_whose_slurm_tasks_are_still_queued(tmp_path, fake_executor, monkeypatch, capsys):
+    """Relaunched while its arrays wait or run, a sweep submits only the runs whose tasks squeue no longer
+    lists (ended, failed or purged: squeue fails on an array it no longer knows), after the queued arrays."""
+    params, submitted = fake_executor
+    jobs = sweep.plan([Path(c) for c in CELLS], 2, tmp_path, [], [])
+    sweep.run_slurm(jobs, tmp_path / '_slurm', SLURM_ARGS)
+    queued = json.loads((tmp_path / '_slurm' / sweep.QUEUED).read_text())
+    assert queued == {str(run.resolve()): task for task, run in submitted} and len(queued) == 4
+    lead = submitted[0][1]
+    bin_dir = tmp_path / 'bin'  # a squeue: array 101 (the lead) has ended, 102 runs, 103 waits
+    bin_dir.mkdir()
+    (bin_dir / 'squeue').write_text('#!/bin/sh\ncase "$*" in\n'
+                                    '  *--jobs=101*) echo "slurm_load_jobs error: Invalid job id specified" >&2; exit 1;;\n'
+                                    '  *--jobs=102*) echo 102_0;;\n  *--jobs=103*) printf "103_0\\n103_1\\n";;\nesac\n')
+    (bin_dir / 'squeue').chmod(0o755)
+    monkeypatch.setenv('PATH', f'{bin_dir}{os.pathsep}{os.environ["PATH"]}')
+    capsys.readouterr()
+    assert sweep.run_slurm(jobs, tmp_path / '_slurm', SLURM_ARGS) == []
+    out = capsys.readouterr().out
+    assert submitted[4:] == [('104_0', lead)] and out.count('submitted before') == 3 and f'{lead} ' not in out
+    assert params[-1]['slurm_additional_parameters'] == {'dependency': 'afterany:102:103'}
+    queued = json.loads((tmp_path / '_slurm' / sweep.QUEUED).read_text())
+    assert queued[str(lead.resolve())] == '104_0' and sorted(queued.values()) == ['102_0', '103_0', '103_1', '104_0']
+    monkeypatch.setenv('PATH', str(tmp_path / 'nothing'))  # no squeue to ask: said, and everything is submitted
+    sweep.run_slurm(jobs, tmp_path / '_slurm', SLURM_ARGS)
+    assert len(submitted) == 9 and 'squeue not found' in capsys.readouterr().err
