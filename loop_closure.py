@@ -86,7 +86,8 @@ def _closures_state(closures: list[Closure]) -> dict:
 def _closures_of(state: dict) -> list[Closure]:
     """The inverse of _closures_state."""
     rows = zip(*(state[k].tolist() for k in _CLOSURE_FIELDS), state['pose'])
-    return [Closure(*row[:-1], pose=None if np.isnan(row[-1]).all() else row[-1]) for row in rows]
+    return [Closure(**dict(zip(_CLOSURE_FIELDS, row[:-1])), pose=None if np.isnan(row[-1]).all() else row[-1])
+            for row in rows]
 
 
 class Database:
@@ -382,11 +383,10 @@ class LoopDetector:
         """End the stream: the learner learns the pending partial stream batch and stops (after the frames it
         has queued), and the session ends as new_session ends it (the method's end_env: OCLPlace consolidates
         its LTM). add and track then refuse until new_session; so does a detector saved after close and loaded."""
-        if self.closed:
-            return
         if self.learner is not None:
-            self.learner.close()
-            self.method.end_env(self.session)
+            self.learner.close()  # again after a load of a closed detector: stops the worker the load started
+            if not self.closed:
+                self.method.end_env(self.session)
         self.closed = True
 
     def save(self, path: str | Path) -> None:

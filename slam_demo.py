@@ -12,8 +12,9 @@ HANDHELD below), while only the saved scans are keyframes of the detector:
   * the frozen offline model: the same detector with learning off, on the same odometry poses;
   * Scan Context (models/scan_context.py) with the same exclusion window and the same ICP verification;
   * MapClosures (`pip install map-closures`), the KISS-ICP authors' detector, on local maps of the same
-    odometry; it closes local maps, not scans, so its row is scored per local map (a closure is true when its
-    relative pose is within the revisit radius of the true one; a map is a revisit when one of its scans is).
+    odometry; it closes local maps, not scans, so its row is scored per local map (a map's decision is its
+    closure with the most inliers, true when its relative pose is within the revisit radius of the true one;
+    a map is a revisit when one of its scans is).
 Each scan's decision is its nearest verified closure; precision, recall and F1 against the ground truth follow
 metrics.detection_scores (revisit radius, exclusion window and min_support of the environment's eval block),
 averaged over the test sequences. Then: latency percentiles per stage, how far background learning falls behind a 10 Hz
@@ -144,8 +145,9 @@ def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> d
     sessions turn back within 100 m, so they would hold one or two maps. A map is a revisit when one of its
     scans lies within the radius of an older map's scan: eval.min_support applies to scans, not maps, so this
     row counts no marginal revisits. Scored as detection_scores scores scans, with maps as the unit: a map's
-    decision is its closure with the most inliers (to an older map); a TP when that closure's pose is within
-    the radius of the true one, else an FP; a revisit map without a decision is an FN."""
+    decision is its closure with the most inliers (to an older map): a TP when its pose is within the radius
+    of the true one and the two maps are a revisit of each other, `ignored` when the pose is right but they
+    are not (neighbours inside the exclusion window), else an FP; a revisit map without a decision is an FN."""
     from map_closures.config import MapClosuresConfig
     from map_closures.map_closures import MapClosures
     closer, cfg = MapClosures(MapClosuresConfig()), MapClosuresConfig()
@@ -167,20 +169,23 @@ def map_closures_run(seq, odom: np.ndarray, gt: np.ndarray, env_eval: dict) -> d
             start, parts = i, [points[near] @ to_new[:3, :3].T + to_new[:3, 3]]
     radius, exclusion = env_eval['revisit_radius_m'], env_eval['exclusion_s']
     t, pos = seq.times, gt[:, :3, 3]
-    revisit = np.zeros(len(maps), bool)  # some scan of map a lies within the radius of an older map's scan
-    for a, (s0, s1) in enumerate(maps):
+    pair = np.zeros((len(maps), len(maps)), bool)  # [a, b]: a scan of map a lies within the radius of a scan
+    for a, (s0, s1) in enumerate(maps):            # of the older map b, outside the exclusion window
         for b, (r0, r1) in enumerate(maps[:a]):
             d = np.linalg.norm(pos[s0:s1, None] - pos[None, r0:r1], axis=2)  # (n, m) m
             gap = t[s0:s1, None] - t[None, r0:r1] > exclusion
-            revisit[a] |= bool((d[gap] <= radius).any())
-    tp = fp = 0
+            pair[a, b] = bool((d[gap] <= radius).any())
+    revisit = pair.any(axis=1)
+    tp = fp = ignored = 0
     for a, (_, b, pose) in best.items():
         true_rel = np.linalg.inv(gt[maps[b][0]]) @ gt[maps[a][0]]  # map b <- map a, ground truth
         ok = np.linalg.norm(pose[:3, 3] - true_rel[:3, 3]) <= radius or \
             np.linalg.norm(np.linalg.inv(pose)[:3, 3] - true_rel[:3, 3]) <= radius  # either pose direction
-        tp, fp = tp + ok, fp + (not ok)
+        # a right pose between maps that are no revisit of each other (neighbours inside the exclusion
+        # window, which the scan detectors never match) counts nowhere, as detection_scores' marginal ones
+        tp, fp, ignored = tp + (ok and pair[a, b]), fp + (not ok), ignored + (ok and not pair[a, b])
     fn = int(np.count_nonzero(revisit)) - sum(a in best for a in np.flatnonzero(revisit).tolist())
-    return {'tp': tp, 'fp': fp, 'fn': fn, 'precision': tp / (tp + fp) if tp + fp else 0.0,
+    return {'tp': tp, 'fp': fp, 'fn': fn, 'ignored': ignored, 'precision': tp / (tp + fp) if tp + fp else 0.0,
             'recall': tp / (tp + fn) if tp + fn else 0.0, 'f1': 2 * tp / (2 * tp + fp + fn) if tp else 0.0,
             'maps': len(maps), 'map_scans': [list(m) for m in maps]}  # [start, end) scan indices per map
 
@@ -194,9 +199,10 @@ def paced_lag(ckpt: Path, config: list[str], seq, poses: np.ndarray, hz: float =
         time.sleep(max(0.0, t0 + i / hz - time.perf_counter()))
         detector.add(points, float(seq.times[i]), poses[i])
     behind = time.perf_counter()
-    detector.close()
+    detector.drain()  # the frames queued at the last scan; close then also ends the session (not timed)
     lag = detector.lag()
     lag['catch_up_s'] = time.perf_counter() - behind  # time the learner needed after the last scan
+    detector.close()
     return lag
 
 

@@ -62,9 +62,10 @@ def learning_lag(frames: int, rng: np.random.Generator, hz: float = 10.0, device
         time.sleep(max(0.0, t0 + i / hz - time.perf_counter()))
         det.add(scans[i % 8], i / hz, pose)
     end = time.perf_counter()
-    det.close()
+    det.drain()  # the catch-up: the frames queued at the last scan (close then also ends the session)
     lag = det.lag()
     lag['catch_up_s'] = time.perf_counter() - end
+    det.close()
     lag['stream_hz'], lag['frames'], lag['device'] = hz, frames, device
     return lag
 

@@ -293,7 +293,7 @@ def test_a_session_ends_as_an_environment_of_run_ocl(ckpt, scans):
     assert det.method.counters['frames'] == 2 and len(det.learner.pending) == 1  # one batch of 2 learnt
 
 
-def test_background_learning_flushes_in_its_worker_at_a_session_boundary(ckpt, scans):
+def test_background_learning_flushes_in_its_worker_at_a_session_boundary(ckpt, scans, tmp_path):
     """The worker learns the pending batch after the frames queued before it, and new_session waits for it."""
     det = detector(ckpt, 'loop_closure.learning=background', 'loop_closure.max_lag_frames=50')
     calls = spy_on_boundaries(det)
@@ -311,6 +311,12 @@ def test_background_learning_flushes_in_its_worker_at_a_session_boundary(ckpt, s
     feed(det, scans, range(2))
     det.drain()
     assert len(threads) == 6 and threads[-1] == 'oclplace-learner'
+    det.close()
+    det.save(tmp_path / 'det.pth')
+    loaded = LoopDetector.load(tmp_path / 'det.pth')  # closed, with a worker its construction started
+    assert loaded.closed and loaded.learner._worker is not None
+    loaded.close()  # stops that worker; the session ended before the save
+    assert loaded.learner._worker is None and loaded.method.env == 2
 
 
 def test_bev_yaw_and_icp_recover_a_known_motion(scans):

@@ -75,7 +75,7 @@ def test_a_return_is_a_revisit_and_its_closure_is_true_only_with_the_true_pose(c
     """Out 98 m and back 2 m to the side: the maps of the way back are revisits; a closure of the last map to
     the first is true with their true relative pose and false 20 m off. A map is the unit, as a scan is in
     detection_scores: its closure with the most inliers is its one decision, and a false one is an FP, not
-    also an FN."""
+    also an FN; a right pose to its neighbour, no revisit of it, counts nowhere."""
     _, answers = closer
     out = np.arange(0.0, 100.0, 2.0)
     seq = Sequence(np.stack([np.r_[out, out[::-1]], np.r_[np.zeros(50), np.full(50, 2.0)]], 1))
@@ -97,6 +97,10 @@ def test_a_return_is_a_revisit_and_its_closure_is_true_only_with_the_true_pose(c
     assert (both['tp'], both['fp'], both['fn']) == (1, 0, first['fn'] - 1)
     answers[q] = [closure(q, 0, wrong, inliers=30), closure(q, 0, true, inliers=10)]
     assert slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)['fp'] == 1  # the right one is outvoted
+    start_n = first['map_scans'][q - 1][0]  # the map before q: its neighbour, inside the exclusion window
+    answers[q] = [closure(q, q - 1, np.linalg.inv(seq.poses[start_n]) @ seq.poses[start_q])]
+    near = slam_demo.map_closures_run(seq, seq.poses, seq.poses, EVAL)  # a right pose, but no revisit
+    assert (near['tp'], near['fp'], near['ignored'], near['fn']) == (0, 0, 1, first['fn'] - 1)
 
 
 def test_odometry_error_is_measured_from_the_first_scan():
