@@ -3,7 +3,9 @@
 Each (config, seed) is one run in runs/<sweep>/<config stem>/s<seed>/ (DomainBed's sweep.py):
 run_ocl.py writes its resolved config, log, checkpoints, results.json and finally `done` there. A relaunch
 skips every run that has `done` and resumes the others from their last checkpoint; `--clean` deletes the
-incomplete ones instead. The paper reports 5 independent runs per cell (Sec. VI), hence 5 seeds by default.
+incomplete ones instead. On a SLURM cluster a relaunch also skips the runs whose tasks squeue still lists
+(_slurm/queued.json records what was submitted), and its arrays start after theirs. The paper reports 5
+independent runs per cell (Sec. VI), hence 5 seeds by default.
 
     python sweep.py configs/table2/*.yaml --workers 2 --preset configs/cpu.yaml --name table2_cpu
     python sweep.py configs/table3/*.yaml --slurm --slurm-partition gpu
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import getpass
 import glob
 import json
 import os
@@ -207,8 +210,9 @@ def stages(jobs: list[Job]) -> tuple[Job | None, list[Job], list[Job]]:
 
     The lead: one job alone (it generates the synthetic world and the BEV caches, shared by every run, and the
     offline model, shared by every seed: pretrain.seed), never a training-free row (Scan Context builds no
-    model). It is a source-only run where the sweep has one: that builds the same and then only evaluates, so the other cores wait minutes, not a whole online run (on
-    2 cores the first A-GEM run kept one idle for 20 min). The firsts: the first seed of every other cell
+    model). It is a source-only run where the sweep has one: that builds the same and then only evaluates, so
+    the other cores wait minutes, not a whole online run (on 2 cores the first A-GEM run kept one idle for
+    20 min). The firsts: the first seed of every other cell
     (each builds what only its cell uses, such as Scan Context's descriptors). The rest: the other seeds. A
     finished run (`done`) has built what its run needs: once the sweep folder holds one (other than a
     training-free row's), there is no lead, and
@@ -368,7 +372,8 @@ QUEUED = 'queued.json'  # in the sweep's _slurm folder: run folder -> the SLURM 
 
 def still_queued(folder: Path) -> dict[str, str]:
     """The runs an earlier launch submitted to SLURM that squeue still lists (pending, running, requeued):
-    run folder -> task id. A relaunch skips them rather than submitting them a second time."""
+    run folder -> task id ('<array>_<index>', or the job id of a one-run array). The caller holds `folder`
+    (hold_folder), so two launches never read and rewrite QUEUED at once."""
     path = folder / QUEUED
     try:
         recorded = json.loads(path.read_text())
@@ -376,39 +381,37 @@ def still_queued(folder: Path) -> dict[str, str]:
         return {}
     except (OSError, ValueError) as e:
         raise SweepError(f'{path}: cannot be read ({e}); remove it once squeue shows none of its tasks') from None
-    if shutil.which('squeue') is None:
-        print(f'warning: squeue not found: the runs submitted before (listed in {path}) may be submitted again',
-              file=sys.stderr)
-        return {}
-    listed = set()
-    for array in sorted({task.split('_')[0] for task in recorded.values()}):  # one array at a time: squeue
-        # fails on an array it no longer knows (ended and purged), and that array then has nothing queued
-        out = subprocess.run(['squeue', '--noheader', '--array', '--format=%i', f'--jobs={array}'],
+    advice = f'remove {path} once squeue shows none of its tasks, or every run it lists is submitted again'
+    # this user's jobs, one line per array task (--array: pending tasks too, not a collapsed range), in one
+    # call that succeeds whenever the controller answers; a job id reused by another user cannot match
+    try:
+        out = subprocess.run(['squeue', '--noheader', '--array', '--format=%i', f'--user={getpass.getuser()}'],
                              capture_output=True, text=True)
-        listed |= set(out.stdout.split()) if out.returncode == 0 else set()
+    except FileNotFoundError:
+        raise SweepError(f'squeue not found: cannot tell which SLURM tasks are still queued ({advice})') from None
+    if out.returncode != 0:
+        raise SweepError(f'squeue failed ({out.stderr.strip() or out.returncode}): cannot tell which SLURM tasks '
+                         f'are still queued ({advice})')
+    listed = set(out.stdout.split())
     return {run: task for run, task in recorded.items() if task in listed}
 
 
-def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> list[Job]:
+def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace, queued: dict | None = None) -> list[Job]:
     """Submit each wave as a SLURM job array through submitit (an optional dependency imported only here).
 
     Without waiting, each array starts after the previous one has ended (afterany) and nothing is reported:
     rerun the sweep later, it skips the finished runs. With args.slurm_wait (always for --slurm-cluster local
     or debug, submitit's executors that run the array on this machine), each wave is waited for before the next
     is submitted, and the failed runs are returned after their logs are named. On a cluster every submitted
-    task is recorded (QUEUED); a relaunch skips the runs whose tasks squeue still lists, and its first array
-    starts after their arrays have ended.
+    task is recorded (QUEUED) beside `queued`, the tasks of earlier launches still queued (still_queued: main
+    leaves their runs out of `jobs`); the first array starts after theirs have ended.
     """
     try:
         import submitit
     except ImportError:
         raise SweepError('--slurm needs submitit: pip install submitit (see requirements-extra.txt)') from None
     cluster = args.slurm_cluster == 'slurm'
-    queued = still_queued(folder) if cluster else {}
-    for job in (j for j in jobs if str(j.run_dir.resolve()) in queued):
-        print(f'{"queued":>16}  {job.run_dir} (SLURM task {queued[str(job.run_dir.resolve())]}, submitted before)',
-              flush=True)
-    jobs = [j for j in jobs if str(j.run_dir.resolve()) not in queued]
+    queued = dict(queued or {})
     executor = submitit.AutoExecutor(folder=folder, cluster=args.slurm_cluster)
     wait = args.slurm_wait or not cluster
     previous, failed = ':'.join(sorted({task.split('_')[0] for task in queued.values()})), []
@@ -423,7 +426,7 @@ def run_slurm(jobs: list[Job], folder: Path, args: argparse.Namespace) -> list[J
         previous = submitted[0].job_id.split('_')[0]
         print(f'submitted {len(wave)} runs as {args.slurm_cluster} job array {previous}; logs in {folder}', flush=True)
         if cluster:
-            queued.update({str(job.run_dir.resolve()): sjob.job_id for job, sjob in zip(wave, submitted)})
+            queued.update({str(job.run_dir): sjob.job_id for job, sjob in zip(wave, submitted)})
             atomic_write_json(folder / QUEUED, queued)
         if wait:
             failed += report(wave, submitted)
@@ -539,13 +542,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f'warning: {job.run_dir} finished with other configs/overrides (see its sweep.json); '
               'it is kept and skipped, use another --name for a different sweep', file=sys.stderr)
     todo = [j for j in jobs if not j.done]
-    print(f'sweep {root}: {len(jobs)} runs, {len(finished)} finished (skipped), {len(todo)} to run')
+    queued = {}
+    if args.slurm and args.slurm_cluster == 'slurm':  # on a cluster: runs an earlier launch left queued
+        try:
+            hold_folder(root / '_slurm', 'sweep.py --slurm')  # one launch at a time reads and writes QUEUED
+        except FolderBusy as e:
+            raise SweepError(f'another sweep is submitting this one: {e}') from None
+        queued = still_queued(root / '_slurm')  # every still-listed task: runs of other configs stay recorded
+    waiting = [j for j in todo if str(j.run_dir) in queued]
+    for job in waiting:
+        print(f'{"queued":>16}  {job.run_dir} (SLURM task {queued[str(job.run_dir)]}, submitted before)')
+    todo = [j for j in todo if str(j.run_dir) not in queued]
+    skipped = f', {len(waiting)} queued on SLURM (skipped)' if waiting else ''
+    print(f'sweep {root}: {len(jobs)} runs, {len(finished)} finished (skipped){skipped}, {len(todo)} to run')
     if args.dry_run or not todo:
         threads = args.slurm_cpus if args.slurm else local_threads(workers)  # what the runs would get
         for k, wave in enumerate(waves(todo), 1):
             print(f'wave {k}:\n' + '\n'.join('  ' + ' '.join(job.command(threads)[1:]) for job in wave))
         return 0
-    failed = run_slurm(todo, root / '_slurm', args) if args.slurm else run_local(todo, workers)
+    failed = run_slurm(todo, root / '_slurm', args, queued) if args.slurm else run_local(todo, workers)
     if failed:
         print(f'{len(failed)} runs failed; see stderr.txt and log.txt in their folders', file=sys.stderr)
     return 1 if failed else 0

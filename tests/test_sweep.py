@@ -503,29 +503,37 @@ def test_slurm_waves_without_waiting_chain_each_array_after_the_previous_one(tmp
     assert deps == [{}, {'dependency': 'afterany:101'}, {'dependency': 'afterany:102'}]
 
 
-def test_a_relaunch_skips_the_runs_whose_slurm_tasks_are_still_queued(tmp_path, fake_executor, monkeypatch, capsys):
-    """Relaunched while its arrays wait or run, a sweep submits only the runs whose tasks squeue no longer
-    lists (ended, failed or purged: squeue fails on an array it no longer knows), after the queued arrays."""
-    params, submitted = fake_executor
-    jobs = sweep.plan([Path(c) for c in CELLS], 2, tmp_path, [], [])
-    sweep.run_slurm(jobs, tmp_path / '_slurm', SLURM_ARGS)
-    queued = json.loads((tmp_path / '_slurm' / sweep.QUEUED).read_text())
-    assert queued == {str(run.resolve()): task for task, run in submitted} and len(queued) == 4
-    lead = submitted[0][1]
-    bin_dir = tmp_path / 'bin'  # a squeue: array 101 (the lead) has ended, 102 runs, 103 waits
-    bin_dir.mkdir()
-    (bin_dir / 'squeue').write_text('#!/bin/sh\ncase "$*" in\n'
-                                    '  *--jobs=101*) echo "slurm_load_jobs error: Invalid job id specified" >&2; exit 1;;\n'
-                                    '  *--jobs=102*) echo 102_0;;\n  *--jobs=103*) printf "103_0\\n103_1\\n";;\nesac\n')
+def fake_squeue(tmp_path, monkeypatch, script: str) -> None:
+    """A squeue on PATH running the shell `script`."""
+    bin_dir = tmp_path / 'bin'
+    bin_dir.mkdir(exist_ok=True)
+    (bin_dir / 'squeue').write_text(f'#!/bin/sh\n{script}\n')
     (bin_dir / 'squeue').chmod(0o755)
     monkeypatch.setenv('PATH', f'{bin_dir}{os.pathsep}{os.environ["PATH"]}')
+
+
+def test_a_relaunch_skips_the_runs_whose_slurm_tasks_are_still_queued(tmp_path, fake_executor, monkeypatch, capsys):
+    """Relaunched while its arrays wait or run, a sweep submits only the runs whose tasks squeue no longer
+    lists (ended, failed, purged), after the queued arrays; a squeue that cannot answer stops it."""
+    params, submitted = fake_executor
+    args = [*CELLS, '--seeds', '2', '--root', str(tmp_path), '--slurm', '--slurm-cpus', '4', '--slurm-gpus', '0']
+    record = tmp_path / 'table3' / '_slurm' / sweep.QUEUED
+    assert sweep.main(args) == 0  # waves: the lead (array 101), the other first (102), the rest (103)
+    assert json.loads(record.read_text()) == {str(run): task for task, run in submitted} and len(submitted) == 4
+    lead = submitted[0][1]
+    # this user's tasks: the lead's has ended, unfinished (7_0 is another sweep's)
+    fake_squeue(tmp_path, monkeypatch, 'case "$*" in *--array*--user=*) printf "102_0\\n103_0\\n103_1\\n7_0\\n";; esac')
     capsys.readouterr()
-    assert sweep.run_slurm(jobs, tmp_path / '_slurm', SLURM_ARGS) == []
+    assert sweep.main(args) == 0
     out = capsys.readouterr().out
-    assert submitted[4:] == [('104_0', lead)] and out.count('submitted before') == 3 and f'{lead} ' not in out
+    assert '4 runs, 0 finished (skipped), 3 queued on SLURM (skipped), 1 to run' in out
+    assert submitted[4:] == [('104_0', lead)] and out.count('submitted before') == 3
     assert params[-1]['slurm_additional_parameters'] == {'dependency': 'afterany:102:103'}
-    queued = json.loads((tmp_path / '_slurm' / sweep.QUEUED).read_text())
-    assert queued[str(lead.resolve())] == '104_0' and sorted(queued.values()) == ['102_0', '103_0', '103_1', '104_0']
-    monkeypatch.setenv('PATH', str(tmp_path / 'nothing'))  # no squeue to ask: said, and everything is submitted
-    sweep.run_slurm(jobs, tmp_path / '_slurm', SLURM_ARGS)
-    assert len(submitted) == 9 and 'squeue not found' in capsys.readouterr().err
+    queued = json.loads(record.read_text())
+    assert queued[str(lead)] == '104_0' and sorted(queued.values()) == ['102_0', '103_0', '103_1', '104_0']
+    fake_squeue(tmp_path, monkeypatch, 'printf "102_0\\n103_0\\n103_1\\n104_0\\n"')
+    assert sweep.main([*args, '--dry-run']) == 0 and '4 queued on SLURM (skipped), 0 to run' in capsys.readouterr().out
+    fake_squeue(tmp_path, monkeypatch, 'echo "slurm_load_jobs error: Unable to contact slurm controller" >&2; exit 1')
+    with pytest.raises(sweep.SweepError, match=r'squeue failed \(slurm_load_jobs error: Unable to contact.*remove '):
+        sweep.main(args)
+    assert json.loads(record.read_text()) == queued and len(submitted) == 5  # nothing submitted, nothing lost
