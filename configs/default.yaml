@@ -191,6 +191,8 @@ real:                        # the paper's datasets in their native layouts (REA
     botanic:    {loader: botanic,    path: botanic,    train: '1005_00',    test: ['1006_01', '1008_03'],       bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 90.0, min_support: 1}}
     wildplaces: {loader: wildplaces, path: wildplaces, train: V-01,         test: [V-04, K-04],                 bev: density, z_range_m: null, aggregate: 1,  subsample_m: 1.0, eval: {revisit_radius_m: 5.0,  fp_radius_m: 20.0, exclusion_s: 300.0, min_support: 1}}
     mars:       {loader: mars,       path: mars,       train: AMtown02,     test: [AMtown01],                   bev: height,  z_range_m: 200.0, aggregate: 10, subsample_m: 1.0, eval: {revisit_radius_m: 10.0, fp_radius_m: 20.0, exclusion_s: 90.0, min_support: 1},
-                 ground_truth: auto, time_offset_s: 0.0, mount: nadir}  # MARS-LVIG only: ground truth auto | rtk | tum;
-                             # the clock of the one in use - the LiDAR clock, s; the Avia's mount: nadir (top to the
-                             # nose), nadir_z_aft | nadir_z_left | nadir_z_right, or level (datasets/mars.py, Mount)
+                 ground_truth: auto, time_offset_s: 0.0, mount: nadir, blind_m: 0.8}  # MARS-LVIG only: ground truth
+                             # auto | rtk | tum; the clock of the one in use - the LiDAR clock, s; the Avia's mount:
+                             # nadir (top to the nose), nadir_z_aft | nadir_z_left | nadir_z_right, or level
+                             # (datasets/mars.py, Mount); points nearer the sensor than blind_m (m, >= 0) are
+                             # dropped, as FAST-LIVO2 does for MARS-LVIG (datasets/mars.py, Points)

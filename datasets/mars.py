@@ -46,8 +46,11 @@ doubled structure before trusting RTK-based images.
 Points: CustomMsg points are 19-byte packed CustomPoint records (uint32 offset_time, float32 x y z, uint8
 reflectivity, tag, line). Their layout, and the offset of the points array behind the variable-length header, are
 taken from the bag's own embedded message definition and read as a zero-copy numpy view (rosbags' generic
-deserialiser builds one Python object per point, ~40 ms per scan), then moved into the body frame (Mount
-above); no tag/line filtering is applied.
+deserialiser builds one Python object per point, ~40 ms per scan), then filtered as FAST-LIVO2 preprocesses
+the Avia for MARS-LVIG (src/preprocess.cpp, avia_handler without features; config/MARS_LVIG.yaml: scan_line 6,
+blind 0.8): points of a line >= AVIA_LINES, and points within `blind_m` of the sensor (the UAV's own frame and
+landing gear, which would stand at the centre of every height BEV), are dropped; the tag bits are not read
+(FAST-LIVO2 does not filter them either). Then they are moved into the body frame (Mount above).
 
 Stamps: `times[i]` is header.stamp (the Livox driver sets it to `timebase`, the first point's time); the pose is
 interpolated there (linear position, Slerp rotation). Bag receive time is not used.
@@ -60,7 +63,8 @@ Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
                          quaternion (RTK);
     'outside_gt'         frames outside the ground-truth span (RTK: of both topics, after the time offset),
                          or inside a gap longer than max_gap_s;
-    points with a NaN/inf coordinate are dropped when read (per scan in `.dropped_nonfinite`).
+    points with a NaN/inf coordinate are dropped when read (per scan in `.dropped_nonfinite`), and those of the
+    filter above (per scan in `.dropped_filtered`).
 The stationary start-hover frames (~75 s on AMtown01, ~50 s on AMtown02) are kept: dropping or subsampling them
 by travelled distance is the stream's choice, not the loader's.
 Errors (DatasetError naming the file): missing bag, no TUM file and no RTK topic, several GT candidates, a bag
@@ -99,6 +103,7 @@ MOUNTS = {'nadir': _turned(0), 'nadir_z_aft': _turned(180), 'nadir_z_left': _tur
           'nadir_z_right': _turned(-90), 'level': np.eye(4)}
 
 CUSTOM_MSG = 'livox_ros_driver/msg/CustomMsg'
+AVIA_LINES = 6  # the Avia's laser lines: CustomPoint.line is 0..5
 NAV_SAT_FIX = 'sensor_msgs/msg/NavSatFix'
 QUATERNION_STAMPED = 'geometry_msgs/msg/QuaternionStamped'
 RTK_TOPIC = '/dji_osdk_ros/rtk_position'
@@ -113,19 +118,26 @@ class MarsSequence:
     clock minus LiDAR clock, s; lidar_in_body: a MOUNTS name or a (4, 4) LiDAR -> body FLU transform
     (module docstring, Mount); rtk_topic,
     attitude_topic: their topics; max_gap_s: largest ground-truth gap to interpolate across; origin_m: optional
-    (3,) world origin in metres subtracted from every position.
+    (3,) world origin in metres subtracted from every position; blind_m: points nearer the sensor are dropped
+    (m; module docstring, Points).
     """
 
-    version = 1  # bump when what the loader returns (points, poses, times, skips) changes: cache keys hold it
+    version = 2  # bump when what the loader returns (points, poses, times, skips) changes: cache keys hold it
+    # 2: the line and blind-range filter of FAST-LIVO2
 
     def __init__(self, root: str | Path, sequence: str, *, topic: str = '/livox/lidar', ground_truth: str = 'auto',
                  time_offset_s: float = 0.0, lidar_in_body: str | np.ndarray = 'nadir', rtk_topic: str = RTK_TOPIC,
-                 attitude_topic: str = ATTITUDE_TOPIC, max_gap_s: float = 0.5, origin_m: np.ndarray | None = None):
+                 attitude_topic: str = ATTITUDE_TOPIC, max_gap_s: float = 0.5, origin_m: np.ndarray | None = None,
+                 blind_m: float = 0.8):
         if ground_truth not in ('auto', 'rtk', 'tum'):
             raise DatasetError(f"ground_truth={ground_truth!r}: expected 'auto', 'rtk' or 'tum'")
+        if not blind_m >= 0.0:
+            raise DatasetError(f'blind_m={blind_m!r}: expected a distance >= 0 m')
         root = Path(root)
         self.name = f"mars/{sequence}"
+        self.blind_m = float(blind_m)
         self.dropped_nonfinite: dict[int, int] = {}  # scan index -> non-finite points dropped at last read
+        self.dropped_filtered: dict[int, int] = {}  # scan index -> points of a bad line or within blind_m, same
         bag = root / f'{sequence}.bag'
         if not bag.is_file():
             raise DatasetError(f"{bag}: bag not found")
@@ -154,17 +166,21 @@ class MarsSequence:
 
     def points(self, i: int) -> np.ndarray:
         """(M, 4) float32 x, y, z (m, body frame: module docstring, Mount) and reflectivity (0-255) of frame i;
-        non-finite points dropped."""
+        non-finite points, points of a line >= AVIA_LINES and points within blind_m of the sensor dropped."""
         k = int(self._messages[i])
         raw = self._topic.raw(k)  # (re)opens the bag, so the layout below exists
         recs = self._topic.layout.sequence(raw, 'points')
-        if not {'x', 'y', 'z', 'reflectivity'} <= set(recs.dtype.names):
-            raise DatasetError(f"{self._topic.where}: CustomPoint lacks x/y/z/reflectivity "
+        if not {'x', 'y', 'z', 'reflectivity', 'line'} <= set(recs.dtype.names):
+            raise DatasetError(f"{self._topic.where}: CustomPoint lacks x/y/z/reflectivity/line "
                                f"(fields: {', '.join(recs.dtype.names)})")
         pts = np.column_stack([recs['x'], recs['y'], recs['z'], recs['reflectivity']]).astype(np.float32)
         finite = np.isfinite(pts).all(axis=1)
         self.dropped_nonfinite[i] = int((~finite).sum())
-        pts = pts[finite]
+        # range in the sensor's own frame, before the mount; NaN ranges of non-finite points compare False
+        with np.errstate(invalid='ignore'):
+            kept = (recs['line'] < AVIA_LINES) & (np.einsum('ij,ij->i', pts[:, :3], pts[:, :3]) >= self.blind_m ** 2)
+        self.dropped_filtered[i] = int(np.count_nonzero(finite & ~kept))
+        pts = pts[finite & kept]
         rot, shift = self.lidar_in_body[:3, :3].astype(np.float32), self.lidar_in_body[:3, 3].astype(np.float32)
         pts[:, :3] = pts[:, :3] @ rot.T + shift
         return pts

@@ -47,7 +47,8 @@ def loader_versions(cfg: dict, names: list[str]) -> dict[str, int]:
 def _open_real(loader: str, root: Path, seq: str, env_cfg: dict) -> LidarSequence:
     if loader == 'mars':
         return loader_class(loader)(root, seq, ground_truth=env_cfg['ground_truth'],
-                                    time_offset_s=env_cfg['time_offset_s'], lidar_in_body=env_cfg['mount'])
+                                    time_offset_s=env_cfg['time_offset_s'], lidar_in_body=env_cfg['mount'],
+                                    blind_m=env_cfg['blind_m'])
     return loader_class(loader)(root, seq)
 
 
@@ -126,7 +127,7 @@ def open_sequences(cfg: dict, names: list[str], tests: bool = True) -> dict[str,
         return out
     for n, root in real_roots(cfg, names).items():
         e = block['environments'][n]
-        options = {k: e[k] for k in ('ground_truth', 'time_offset_s', 'mount') if k in e}  # loader options (MARS-LVIG)
+        options = {k: e[k] for k in ('ground_truth', 'time_offset_s', 'mount', 'blind_m') if k in e}  # MARS-LVIG's
         out[n] = (_open_real(e['loader'], root, e['train'], e),
                   [_open_real(e['loader'], root, s, e) for s in e['test']] if tests else [],
                   {'loader': e['loader'], 'loader_version': loader_class(e['loader']).version,

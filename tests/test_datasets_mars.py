@@ -154,6 +154,25 @@ def test_empty_frame_and_nonfinite_points(tmp_path):
     seq = MarsSequence(make_mars(tmp_path, frames), SEQ)
     assert len(seq) == 2 and seq.skipped['empty'] == 1
     assert len(seq.points(1)) == 2 and sum(seq.dropped_nonfinite.values()) == 1
+    assert seq.dropped_filtered[1] == 0  # the non-finite point is counted once
+
+
+def test_points_of_no_laser_line_and_within_the_blind_range_are_dropped(tmp_path):
+    """As FAST-LIVO2 preprocesses the Avia for MARS-LVIG: a line >= 6 is no laser of the Avia, and returns
+    within 0.8 m of the sensor (the UAV itself) are dropped; the range is the sensor's, before the mount."""
+    pytest.importorskip('rosbags')
+    ts = noetic_typestore(livox=True)
+    recs = records(LIVOX_POINT, offset_time=[0, 1, 2, 3, 4], x=[0.5, 3.0, 0.79, 0.81, -50.0],
+                   y=[0.2, 0.5, 0.0, 0.0, 0.0], z=[0.1, 1.0, 0.0, 0.0, 0.0], reflectivity=[9, 255, 1, 2, 3],
+                   tag=[0, 0, 0, 0, 0x22], line=[0, 6, 1, 5, 2])
+    frames = [(T0_NS + 100_000_000 * k, custom_msg(ts, T0_NS + 100_000_000 * k, recs)) for k in range(2)]
+    seq = MarsSequence(make_mars(tmp_path, frames), SEQ)
+    pts = seq.points(0)
+    assert pts[:, 3].tolist() == [2.0, 3.0] and seq.dropped_filtered == {0: 3}  # 0.5 m, line 6 and 0.79 m
+    np.testing.assert_allclose(pts[:, :3], np.array([[0.81, 0.0, 0.0], [-50.0, 0.0, 0.0]]) @ NADIR.T, atol=1e-6)
+    assert len(MarsSequence(tmp_path, SEQ, blind_m=0.0).points(0)) == 4  # the line filter alone
+    with pytest.raises(DatasetError, match='blind_m=-1.0: expected a distance >= 0 m'):
+        MarsSequence(tmp_path, SEQ, blind_m=-1.0)
 
 
 @pytest.mark.parametrize('case, message', [
@@ -298,4 +317,5 @@ def test_protocol_passes_the_configured_time_offset_to_the_loader(tmp_path):
     train, tests, source = open_sequences(cfg, ['mars'])['mars']
     assert train.ground_truth == 'rtk' and len(train) == 4 and tests == []
     assert source['time_offset_s'] == RTK_OFFSET_S and source['ground_truth'] == 'auto' and source['mount'] == 'nadir'
+    assert source['blind_m'] == 0.8 == train.blind_m
     assert source['loader_version'] == MarsSequence.version  # a loader fix (version bump) rebuilds its caches

@@ -202,6 +202,7 @@ RANGES = {
     'synthetic.world.dropout_prob': 'in [0, 1)', 'synthetic.world.workers': '>= 1',
     '*.environments.*.z_range_m': '> 0', '*.environments.*.aggregate': '>= 1',
     'real.environments.*.subsample_m': '>= 0', 'real.max_skip_share': 'in [0, 1]',
+    'real.environments.*.blind_m': '>= 0',
     '*.environments.*.eval.revisit_radius_m': '>= 0', '*.environments.*.eval.fp_radius_m': '>= 0',
     '*.environments.*.eval.exclusion_s': '>= 0', '*.environments.*.eval.min_support': '>= 1',
     'loop_closure.exclusion_s': '>= 0', 'loop_closure.threshold': '>= 0', 'loop_closure.top_k': '>= 1',
