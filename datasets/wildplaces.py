@@ -15,9 +15,11 @@ qy, qz, qw (m, scalar-last quaternion; x = easting, y = northing). A cloud match
 equals its file stem exactly (1:1, no nearest search); `times` are those strings read as seconds.
 
 A cloud is a pre-aggregated, downsampled submap, not a single sweep, so it must not be aggregated further.
-Its points are returned as stored and taken to be in the submap's local frame (world <- local is the CSV pose);
-Wild-Places' README and scripts do not state this, so check once on real data that a submap's centroid lies near
-the origin rather than near its CSV position.
+Its points are returned as stored, in the submap's local frame (world <- local is the CSV pose). Wild-Places'
+README does not say so; CS-Wild-Places' post-processing of these submaps (csiro-robotics, Griffiths et al.)
+crops each one to a 30 m radius around its origin before anything else and calls the CSV pose local -> map,
+which only makes sense for local points. A cloud whose every point lies over FAR_M from the origin (UTM or
+map coordinates: the VLP-16 reaches 100 m) is refused when read rather than turned into an empty BEV.
 
 Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     'nonfinite_gt_rows'   CSV rows with a NaN/inf value are dropped;
@@ -27,7 +29,7 @@ Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     points with a NaN/inf value are dropped when read (per scan in `.dropped_nonfinite`).
 Errors (DatasetError naming the file): missing folders or CSV, a CSV without a time column or pose column, a
 malformed or non-increasing CSV line (e.g. a repeated time), a .bin size that is not a multiple of 16 bytes,
-no cloud matching any CSV time, .pcd clouds without pypcd4 installed.
+no cloud matching any CSV time, .pcd clouds without pypcd4 installed, a cloud that is not in its local frame.
 """
 from __future__ import annotations
 
@@ -48,6 +50,7 @@ FORESTS = {'V': 'Venman', 'K': 'Karawatha'}
 POSE_FILES = ('poses_aligned.csv', 'submap_poses.csv')
 TIME_COLUMNS = ('%time', 'timestamp')
 POSE_COLUMNS = ('x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')
+FAR_M = 1000.0  # a local submap has points within the sensor's range of its origin (module docstring)
 PYPCD4_HINT = "pip install pypcd4 (needed for Wild-Places v1/v2 .pcd submaps)"
 
 
@@ -107,7 +110,12 @@ class WildPlacesSequence:
             pts = _read_pcd(path)
         finite = np.isfinite(pts).all(axis=1)
         self.dropped_nonfinite[i] = int((~finite).sum())
-        return pts[finite]
+        pts = pts[finite]
+        if len(pts) and np.einsum('ij,ij->i', pts[:, :2], pts[:, :2]).min() > FAR_M ** 2:
+            raise DatasetError(f"{path}: every point lies over {FAR_M:.0f} m from the origin (nearest "
+                               f"{np.sqrt(np.einsum('ij,ij->i', pts[:, :2], pts[:, :2]).min()):.0f} m): "
+                               "not a submap in its local frame, which the loader expects")
+        return pts
 
 
 def _cloud_files(folder: Path) -> list[Path]:
