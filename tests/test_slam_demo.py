@@ -127,8 +127,10 @@ def test_slam_demo_runs_on_the_debug_world_and_writes_its_record(tmp_path):
     online = 'OCLPlace online' + ('' if kiss else slam_demo.GT_ODOMETRY)
     rows = {online, 'frozen offline', 'Scan Context'}
     assert rows <= set(rec['scores'])
-    for row in rows:
-        assert 0.0 <= rec['scores'][row]['city']['f1'] <= 1.0
+    for row in rows:  # one test session: its F1 is that of its own precision and recall
+        score = rec['scores'][row]['city']
+        p, r = score['precision'], score['recall']
+        assert 0.0 <= p <= 1.0 and 0.0 <= r <= 1.0 and score['f1'] == pytest.approx(2 * p * r / (p + r) if p + r else 0.0)
     assert rec['scores']['Scan Context']['city']['f1'] > 0.0  # the debug city's revisits are closed
     assert set(rec['latency_ms']) == {*STAGES, 'query (BEV + descriptor + search)'}
     assert rec['lag']['learned'] + rec['lag']['skipped'] > 0 and rec['lag']['steps'] > 0
