@@ -16,9 +16,10 @@ Frame policy: frames are kept causally when the platform moved >= subsample_m si
 Skips: meta.json counts every skip per reason: `skipped` holds the scans the loader dropped (its `.skipped`
 counter: 'empty', 'outside_gt', 'duplicate_stamp', 'no_pose', ...) plus 'empty_bev', over `source_scans`
 scans in all; `skipped_rows` the ground-truth rows it dropped (`datasets.base.ROW_REASONS`); and
-`nonfinite_points` of `points_read` the points with a NaN/inf coordinate dropped from the scans read. Every
-use of an entry prints this on one line. A sequence that loses more than `max_skip_share` of its scans, or of the points
-read, is an error (a ground truth covering half the recording is a broken download, not a smaller dataset).
+`nonfinite_points` of `points_read` the points with a NaN/inf coordinate dropped from the scans read, and
+`filtered_points` those a loader's own filter dropped (`.dropped_filtered`: MARS-LVIG's line and blind range).
+Every use of an entry prints this on one line. A sequence that loses more than `max_skip_share` of its scans,
+or of the points read, is an error (a ground truth covering half the recording is a broken download, not a smaller dataset).
 
 Scan Context (the training-free reference row): `load_or_build_scan_context` caches the descriptors of the
 frames a BEV entry kept in one file `<cache_dir>/scan_context/<name>-<key>.npy`, (N, rings, sectors) float32.
@@ -97,11 +98,14 @@ def skip_summary(seq: LidarSequence, empty_bev: int = 0, points: dict | None = N
     if empty_bev:
         scans['empty_bev'] = empty_bev
     dropped = getattr(seq, 'dropped_nonfinite', {})  # scan index -> non-finite points dropped at its last read
+    filtered = getattr(seq, 'dropped_filtered', {})  # scan index -> points the loader's filter dropped, same
     points = points or {}
     nonfinite = sum(dropped.get(i, 0) for i in points)
+    kept_out = sum(filtered.get(i, 0) for i in points)
     return {'source_scans': len(seq) + sum(v for k, v in scans.items() if k != 'empty_bev'),
             'skipped': scans, 'skipped_rows': {k: v for k, v in counts.items() if k in ROW_REASONS and v},
-            'nonfinite_points': int(nonfinite), 'points_read': int(sum(points.values()) + nonfinite)}
+            'nonfinite_points': int(nonfinite), 'filtered_points': int(kept_out),
+            'points_read': int(sum(points.values()) + nonfinite + kept_out)}
 
 
 def _reasons(counts: dict) -> str:
@@ -117,6 +121,8 @@ def describe(name: str, frames: int, summary: dict) -> str:
         text += f', ground-truth rows {_reasons(summary["skipped_rows"])}'
     if summary['nonfinite_points']:
         text += f', {summary["nonfinite_points"]} of {summary["points_read"]} points non-finite'
+    if summary.get('filtered_points'):  # meta.json files written before the count have none
+        text += f', {summary["filtered_points"]} of {summary["points_read"]} points dropped by the loader\'s filter'
     return text
 
 

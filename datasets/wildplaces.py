@@ -18,8 +18,9 @@ A cloud is a pre-aggregated, downsampled submap, not a single sweep, so it must 
 Its points are returned as stored, in the submap's local frame (world <- local is the CSV pose). Wild-Places'
 README does not say so; CS-Wild-Places' post-processing of these submaps (csiro-robotics, Griffiths et al.)
 crops each one to a 30 m radius around its origin before anything else and calls the CSV pose local -> map,
-which only makes sense for local points. A cloud whose every point lies over FAR_M from the origin (UTM or
-map coordinates: the VLP-16 reaches 100 m) is refused when read rather than turned into an empty BEV.
+which only makes sense for local points. A cloud whose every point lies over FAR_M from the origin
+horizontally (UTM coordinates, or a map frame away from its origin: a local submap's nearest point is metres
+away) is refused when read rather than turned into an empty BEV.
 
 Skip policy (counts in `.skipped`, written to the BEV cache's meta.json):
     'nonfinite_gt_rows'   CSV rows with a NaN/inf value are dropped;
@@ -50,7 +51,7 @@ FORESTS = {'V': 'Venman', 'K': 'Karawatha'}
 POSE_FILES = ('poses_aligned.csv', 'submap_poses.csv')
 TIME_COLUMNS = ('%time', 'timestamp')
 POSE_COLUMNS = ('x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')
-FAR_M = 1000.0  # a local submap has points within the sensor's range of its origin (module docstring)
+FAR_M = 150.0  # m: a local submap has points near its origin, the VLP-16 reaches 100 m (module docstring)
 PYPCD4_HINT = "pip install pypcd4 (needed for Wild-Places v1/v2 .pcd submaps)"
 
 
@@ -112,7 +113,7 @@ class WildPlacesSequence:
         self.dropped_nonfinite[i] = int((~finite).sum())
         pts = pts[finite]
         if len(pts) and np.einsum('ij,ij->i', pts[:, :2], pts[:, :2]).min() > FAR_M ** 2:
-            raise DatasetError(f"{path}: every point lies over {FAR_M:.0f} m from the origin (nearest "
+            raise DatasetError(f"{path}: every point lies over {FAR_M:.0f} m from the origin horizontally (nearest "
                                f"{np.sqrt(np.einsum('ij,ij->i', pts[:, :2], pts[:, :2]).min()):.0f} m): "
                                "not a submap in its local frame, which the loader expects")
         return pts

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from datasets.base import DatasetError, aggregate
+from datasets.cache import describe, skip_summary
 from datasets.mars import MarsSequence
 from tests.fixtures_native import (LIVOX_POINT, custom_msg, navsatfix, noetic_typestore, pointcloud2, quaternion_stamped,
                                    records, write_bag, write_bag_topics, write_tum)
@@ -170,6 +171,9 @@ def test_points_of_no_laser_line_and_within_the_blind_range_are_dropped(tmp_path
     pts = seq.points(0)
     assert pts[:, 3].tolist() == [2.0, 3.0] and seq.dropped_filtered == {0: 3}  # 0.5 m, line 6 and 0.79 m
     np.testing.assert_allclose(pts[:, :3], np.array([[0.81, 0.0, 0.0], [-50.0, 0.0, 0.0]]) @ NADIR.T, atol=1e-6)
+    summary = skip_summary(seq, 0, {0: len(pts)})  # what the BEV cache's meta.json and its log line say
+    assert (summary['filtered_points'], summary['points_read']) == (3, 5)
+    assert describe(seq.name, 2, summary).endswith("3 of 5 points dropped by the loader's filter")
     assert len(MarsSequence(tmp_path, SEQ, blind_m=0.0).points(0)) == 4  # the line filter alone
     with pytest.raises(DatasetError, match='blind_m=-1.0: expected a distance >= 0 m'):
         MarsSequence(tmp_path, SEQ, blind_m=-1.0)

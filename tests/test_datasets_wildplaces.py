@@ -66,8 +66,8 @@ def test_a_submap_in_world_coordinates_is_refused(tmp_path):
     c = cloud(1) + np.array([519786.7, 6943613.5, 2.9, 0.0], np.float32)  # V-01's origin in UTM zone 56
     write_binary(tmp_path / 'V-01' / 'Clouds_downsampled' / '1000.25.bin',
                  records(WILDPLACES_RECORD, x=c[:, 0], y=c[:, 1], z=c[:, 2], intensity=c[:, 3]))
-    with pytest.raises(DatasetError, match=r'1000.25.bin: every point lies over 1000 m from the origin \(nearest '
-                                           r'69\d{5} m\): not a submap in its local frame'):
+    with pytest.raises(DatasetError, match=r'1000.25.bin: every point lies over 150 m from the origin '
+                                           r'horizontally \(nearest 69\d{5} m\): not a submap in its local frame'):
         seq.points(1)
     assert len(seq.points(0)) == 2  # the local submaps beside it still read
 
