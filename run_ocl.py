@@ -34,8 +34,8 @@ import yaml
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import (environment_names, load_environments, load_scan_contexts, offline_model_settings,
-                               real_roots)
+from datasets.protocol import (data_record, environment_names, load_environments, load_scan_contexts,
+                               offline_model_settings, real_roots)
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, check_initial_weights, load_weights, set_precision
@@ -161,11 +161,26 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     if changed:
         raise ConfigError(f'{last}: --resume with a different config (changed: {changes_text(changed, cfg, stored)}'
                           '); use another run_dir or the same settings')
+    # the config cannot show a new world generator or loader version: the checkpoint's data record can (none in
+    # checkpoints written before it was kept)
+    then, now = state.get('data'), data_record(cfg, environment_names(cfg))
+    if then is not None and then != now:
+        moved = ', '.join(f'{k}: {a} -> {b}' for k, a, b in _differences(then, now))
+        raise CheckpointError(f'{last}: its environments\' data came from another world generator or loader '
+                              f'version ({moved}); rerun without --resume in a new run_dir')
     if stored['num_threads'] != cfg['num_threads']:  # allowed (another machine), but not without a word
         print(f'note: {last} ran with num_threads={stored["num_threads"]}, resumed with {cfg["num_threads"]}: '
               'the rest of the run sums in another order, so its numbers differ in the last bits from an '
               'uninterrupted run', file=sys.stderr)
     return state
+
+
+def _differences(old, new, prefix: str = '') -> list[tuple[str, object, object]]:
+    """(dotted key, old, new) of every leaf where two nested dicts differ."""
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return [] if old == new else [(prefix or '(record)', old, new)]
+    keys = sorted(set(old) | set(new))
+    return [d for k in keys for d in _differences(old.get(k), new.get(k), f'{prefix}.{k}' if prefix else k)]
 
 
 def write_results(run_dir: Path, cfg: dict, progress: dict, t_start: float) -> None:
@@ -260,11 +275,13 @@ def main(argv=None) -> None:
         t_start = time.time() - progress['elapsed_s']  # time_s counts the killed run's time too
         print(f'resumed at environment {progress["env"]} frame {progress["pos"]}')
 
+    data = data_record(cfg, environment_names(cfg))  # checked again by a --resume (check_before_work)
+
     def save(name: str) -> None:
         progress['elapsed_s'] = time.time() - t_start
         atomic_torch_save(ckpt_dir / name, {'method': method.state_dict(), 'rng': rng_state(rng),
                                             'progress': progress, 'config': cfg, 'git': git_revision(),
-                                            'format': CHECKPOINT_FORMAT})
+                                            'format': CHECKPOINT_FORMAT, 'data': data})
 
     def evaluate(step: int) -> None:
         # a method that never trains (source_only) keeps the offline model: its first row is every row

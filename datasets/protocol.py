@@ -74,6 +74,15 @@ def synthetic_source(cfg: dict) -> dict:
     return {'loader': 'synthetic', 'world': world, 'generator': GENERATOR_VERSION}
 
 
+def data_record(cfg: dict, names: list[str]) -> dict:
+    """What the raw data of environments `names` are, beyond the config: the synthetic world's settings and
+    generator version, or the data root and each real loader's version (a later commit may change either
+    under the same config; checkpoints keep this to refuse a resume across such a change)."""
+    if cfg['protocol'] == 'synthetic':
+        return synthetic_source(cfg)
+    return {'root': cfg[cfg['protocol']]['data_root'], 'loaders': loader_versions(cfg, names)}
+
+
 def offline_model_settings(cfg: dict) -> dict:
     """What an offline model's weights depend on besides the thread count: the environments it is trained on
     (the first, or every one for pretrain.environments 'all') with their blocks and raw data, the BEV images,
@@ -84,8 +93,7 @@ def offline_model_settings(cfg: dict) -> dict:
     block, names = cfg[cfg['protocol']], environment_names(cfg)
     trained = names if cfg['pretrain']['environments'] == 'all' else names[:1]
     return {'protocol': cfg['protocol'], 'envs': trained, 'env_cfg': {n: block['environments'][n] for n in trained},
-            'data': synthetic_source(cfg) if cfg['protocol'] == 'synthetic' else
-            {'root': block['data_root'], 'loaders': loader_versions(cfg, trained)},
+            'data': data_record(cfg, trained),
             'bev': cfg['bev'], 'model': cfg['model'],
             'pretrain': {k: v for k, v in cfg['pretrain'].items() if k not in ('checkpoint', 'run_dir', 'num_threads')},
             'numerics': {'channels_last': cfg['channels_last'], 'precision': cfg['precision'],

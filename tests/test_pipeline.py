@@ -646,6 +646,29 @@ def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path
     assert f"ran with num_threads=7, resumed with {cfg['num_threads']}" in capsys.readouterr().err
 
 
+def test_resume_refuses_a_checkpoint_of_another_world_generator(tmp_path):
+    """run_ocl.py's checkpoints keep their data record: the same config with a new generator (or loader)
+    version would resume on other images; one written before the record was kept resumes as before."""
+    import run_ocl
+    from datasets.protocol import data_record, environment_names
+    from utils.config import load_config
+    from utils.io import CheckpointError
+    cfg = load_config(['configs/debug.yaml'], [f'run_dir={tmp_path}'])
+    last = tmp_path / 'checkpoints' / 'last.pth'
+    last.parent.mkdir()
+    data = data_record(cfg, environment_names(cfg))
+    for record in (data, None):
+        torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
+                    **({'data': record} if record else {})}, last)
+        assert run_ocl.check_before_work(cfg, resume=True)['config'] == cfg
+    torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
+                'data': {**data, 'generator': data['generator'] - 1}}, last)
+    with pytest.raises(CheckpointError, match=rf"last.pth: its environments' data came from another world generator "
+                                              rf"or loader version \(generator: {data['generator'] - 1} -> "
+                                              rf"{data['generator']}\); rerun without --resume"):
+        run_ocl.check_before_work(cfg, resume=True)
+
+
 def test_a_run_finished_by_another_process_while_this_one_waited_for_the_folder(tmp_path, monkeypatch, capsys):
     """The done check before the lock saw nothing; a second launcher got the folder after the first finished:
     nothing of the finished run is touched (its config.yaml and log stay), for a method and for Scan Context."""
