@@ -167,7 +167,8 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     if then is not None and then != now:
         moved = ', '.join(f'{k}: {a} -> {b}' for k, a, b in _differences(then, now))
         raise CheckpointError(f'{last}: its environments\' data came from another world generator or loader '
-                              f'version ({moved}); rerun without --resume in a new run_dir')
+                              f'version ({moved}); rerun without --resume in a new run_dir (in a sweep: '
+                              'sweep.py --clean removes the unfinished runs)')
     if stored['num_threads'] != cfg['num_threads']:  # allowed (another machine), but not without a word
         print(f'note: {last} ran with num_threads={stored["num_threads"]}, resumed with {cfg["num_threads"]}: '
               'the rest of the run sums in another order, so its numbers differ in the last bits from an '
@@ -176,11 +177,12 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
 
 
 def _differences(old, new, prefix: str = '') -> list[tuple[str, object, object]]:
-    """(dotted key, old, new) of every leaf where two nested dicts differ."""
+    """(dotted key, old, new) of every leaf where two nested dicts differ ('(none)' for a missing key)."""
     if not (isinstance(old, dict) and isinstance(new, dict)):
         return [] if old == new else [(prefix or '(record)', old, new)]
     keys = sorted(set(old) | set(new))
-    return [d for k in keys for d in _differences(old.get(k), new.get(k), f'{prefix}.{k}' if prefix else k)]
+    return [d for k in keys for d in _differences(old.get(k, '(none)'), new.get(k, '(none)'),
+                                                  f'{prefix}.{k}' if prefix else k)]
 
 
 def write_results(run_dir: Path, cfg: dict, progress: dict, t_start: float) -> None:
