@@ -22,16 +22,17 @@ csiro-robotics/LoGG3D-Net evaluation/eval_sequence.py, and InCloud, eval/eval_si
     F1max is the exact maximum over every distinct top-1 distance (no fixed grid).
   * R@1 = share of revisit queries whose top-1 lies within revisit_radius_m (no threshold).
 
-Continual learning over the (T, T) matrix F1[i, j] = score on environment j after training step i
-(row 0 = after offline training on environment 0): mF1 (Eq. 21), forgetting (Eq. 22 with
-L_t = steps after t was learned, as Chaudhry et al. 2018 define it in words; the official A-GEM code,
-facebookresearch/agem utils/utils.py compute_fgt, also takes the steps before t) and backward transfer.
+Continual learning over the (T, T) F1 matrix: mF1 (Eq. 21), forgetting (Eq. 22) and backward transfer, in
+utils/cl_scores.py and re-exported here.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+# the continual-learning scores of the F1 matrix live in utils (the record loader checks against them)
+from utils.cl_scores import backward_transfer, forgetting, forgetting_per_env, mean_f1  # noqa: F401
 
 DEFAULT_CHUNK = 512  # queries per matrix product: 61 MB float32 scratch at N = 30 000; fastest of 128-1024
 _PAIRS_PER_BLOCK = 1 << 22  # position pairs per block of the revisit search: 32 MB of float64 scratch
@@ -515,48 +516,3 @@ def evaluate_scan_context(envs, num_candidates: int) -> list[dict]:
         rows.append(environment_row(env.name, per_seq, draws))
     return rows
 
-
-# ==== continual learning over the step x environment matrix ====
-
-def _check_matrix(matrix: np.ndarray, min_steps: int) -> np.ndarray:
-    m = np.asarray(matrix, dtype=np.float64)
-    if m.ndim != 2 or m.shape[0] != m.shape[1]:
-        raise ValueError(f"matrix: expected a square (T, T) array, got shape {m.shape}")
-    if m.shape[0] < min_steps:
-        raise ValueError(f"matrix: needs T >= {min_steps} steps, got T = {m.shape[0]}")
-    if not np.all(np.isfinite(m)):
-        raise ValueError("matrix: every entry must be finite (evaluate every environment at every step)")
-    return m
-
-
-def mean_f1(matrix: np.ndarray) -> float:
-    """mF1 (Eq. 21): mean over environments of the last row, i.e. the scores after the final step.
-
-    matrix[i, j] = score on environment j after training step i (row 0 = offline training on env 0).
-    """
-    return float(_check_matrix(matrix, 1)[-1].mean())
-
-
-def forgetting_per_env(matrix: np.ndarray) -> np.ndarray:
-    """(T-1,) forgetting of environments 0..T-2: f_j = max_{i in [j, T-2]} matrix[i, j] - matrix[T-1, j].
-
-    Eq. 22 with L_t = {t, ..., T-1} in the paper's 1-indexed steps, i.e. rows j..T-2 here: only rows
-    from the step that learned environment j up to the one before the last, so scores measured before
-    j was learned are ignored and f_j < 0 when the final model beats every earlier one on j.
-    Requires T >= 2.
-    """
-    m = _check_matrix(matrix, 2)
-    t = m.shape[0]
-    before_last = np.where(np.tril(np.ones((t - 1, t - 1), dtype=bool)), m[:-1, :-1], -np.inf)  # rows i >= j
-    return before_last.max(axis=0) - m[-1, :-1]
-
-
-def forgetting(matrix: np.ndarray) -> float:
-    """F (Eq. 22): mean of forgetting_per_env over environments 0..T-2 (the last has no later step)."""
-    return float(forgetting_per_env(matrix).mean())
-
-
-def backward_transfer(matrix: np.ndarray) -> float:
-    """BWT (Lopez-Paz & Ranzato 2017): mean over j in [0, T-2] of matrix[T-1, j] - matrix[j, j]."""
-    m = _check_matrix(matrix, 2)
-    return float(np.mean(m[-1, :-1] - np.diag(m)[:-1]))

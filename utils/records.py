@@ -2,7 +2,7 @@
 
 A record is a finished run's results.json (written by run_ocl.py; `done` marks it finished) plus the
 LOADER_KEYS: '_dir', its folder, and '_from', the root (folder or collect.py record file) it was found in.
-Nothing here reloads a model; mF1 and F are checked against the record's F1 matrix (metrics.py).
+Nothing here reloads a model; mF1 and F are checked against the record's F1 matrix (utils.cl_scores).
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-import metrics
+from utils import cl_scores
 
 SWITCHES = ('loop_aware_mining', 'memory_forgetting', 'hardness_consolidation')  # methods.oclplace.*
 TABLE3_ROWS = {'[a]': (False, False, False), '[b]': (True, False, False), '[c]': (True, True, False),
@@ -78,7 +78,8 @@ def _check_values(rec: dict, where: str) -> None:
     # the tables print the stored mF1 and F: they must be what the record's own F1 matrix gives (Eqs. 21-22),
     # so a hand-edited number cannot reach a table (1e-6: a file rounded to 6 decimals passes; tables print 4)
     matrix = np.array(f1, dtype=np.float64)
-    derived = {'mf1': metrics.mean_f1(matrix), 'forgetting': metrics.forgetting(matrix) if len(f1) > 1 else 0.0}
+    derived = {'mf1': cl_scores.mean_f1(matrix),
+               'forgetting': cl_scores.forgetting(matrix) if len(f1) > 1 else 0.0}
     for key, value in derived.items():
         if abs(rec.get(key, 0.0) - value) > 1e-6:
             raise RecordError(f'{where}: key {key!r} is {rec.get(key, 0.0):.6f}, but its F1 matrix gives {value:.6f}')
