@@ -8,6 +8,7 @@
     detector.track(points, stamp)                    # a scan between keyframes: KISS-ICP only
     detector.save('detector.pth')                    # database, memories, networks; LoopDetector.load(...)
     print(detector.latency(), detector.lag())
+    detector.close()                                 # the stream's end (then new_session() to map another)
 
 Per scan `add` runs, in this order: odometry (when no pose is given), the BEV image, the descriptor of the
 query network, the search (L2 over database frames older than loop_closure.exclusion_s, the top_k nearest,
