@@ -164,7 +164,10 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     # the config cannot show a new world generator or loader version: the checkpoint's data record can (none in
     # checkpoints written before it was kept)
     then, now = state.get('data'), data_record(cfg, environment_names(cfg))
-    if then is not None and then != now:
+    if then is None:
+        print(f'note: {last} holds no data record: a world generator or loader version changed since it was '
+              'written would go unseen', file=sys.stderr)
+    elif then != now:
         moved = ', '.join(f'{k}: {a} -> {b}' for k, a, b in _differences(then, now))
         raise CheckpointError(f'{last}: its environments\' data came from another world generator or loader '
                               f'version ({moved}); rerun without --resume in a new run_dir (in a sweep: '

@@ -103,14 +103,22 @@ def test_save_and_load_continue_with_the_same_closures(ckpt, scans, tmp_path):
 
 def test_a_detector_saved_before_a_new_config_key_loads_with_its_default(ckpt, scans, tmp_path):
     """A file saved by an earlier commit lacks keys added since (here loop_closure.kiss_icp.max_points_per_voxel):
-    they take their defaults; a key this repository no longer has is a one-line error naming it."""
-    det = detector(ckpt, 'loop_closure.learning=frozen')
+    they take their defaults; so do the state entries a file of session 25 lacks (stamp, closed flag,
+    closures, timings, the learner's lag); a key this repository no longer has is a one-line error naming it."""
+    det = detector(ckpt, 'loop_closure.learning=sync')
     feed(det, scans, range(3))
     det.save(tmp_path / 'det.pth')
     sd = torch.load(tmp_path / 'det.pth', weights_only=False)
     del sd['config']['loop_closure']['kiss_icp']['max_points_per_voxel']
+    for key in ('stamp', 'closed', 'closures', 'timings', 'track_s'):
+        del sd[key]
+    del sd['learner']['lag'], sd['learner']['learn_s']
     torch.save(sd, tmp_path / 'old.pth')
-    assert LoopDetector.load(tmp_path / 'old.pth').cfg['loop_closure']['kiss_icp']['max_points_per_voxel'] == 20
+    old = LoopDetector.load(tmp_path / 'old.pth')
+    assert old.cfg['loop_closure']['kiss_icp']['max_points_per_voxel'] == 20
+    assert (old.closures, old.timings, old.track_s, old.closed, old._stamp) == ([], [], [], False, None)
+    assert old.learner.lag == [] and old.learner.learned == 3 and old.lag()['learn_ms_per_frame_mean'] == 0.0
+    feed(old, scans, range(3, 5))  # and goes on
     sd['config']['loop_closure']['retired_key'] = 1
     torch.save(sd, tmp_path / 'alien.pth')
     with pytest.raises(CheckpointError, match=r"alien.pth: saved with settings .*'loop_closure.retired_key'"):

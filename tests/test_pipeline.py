@@ -646,7 +646,7 @@ def test_resume_takes_keys_added_since_the_checkpoint_at_their_defaults(tmp_path
     assert f"ran with num_threads=7, resumed with {cfg['num_threads']}" in capsys.readouterr().err
 
 
-def test_resume_refuses_a_checkpoint_of_another_world_generator(tmp_path):
+def test_resume_refuses_a_checkpoint_of_another_world_generator(tmp_path, capsys):
     """run_ocl.py's checkpoints keep their data record: the same config with a new generator (or loader)
     version would resume on other images; one written before the record was kept resumes as before."""
     import run_ocl
@@ -661,6 +661,7 @@ def test_resume_refuses_a_checkpoint_of_another_world_generator(tmp_path):
         torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
                     **({'data': record} if record else {})}, last)
         assert run_ocl.check_before_work(cfg, resume=True)['config'] == cfg
+        assert ('holds no data record' in capsys.readouterr().err) == (record is None)  # said, not refused
     torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
                 'data': {**data, 'generator': data['generator'] - 1}}, last)
     with pytest.raises(CheckpointError, match=rf"last.pth: its environments' data came from another world generator "

@@ -76,13 +76,14 @@ def _check_values(rec: dict, where: str) -> None:
         raise RecordError(f'{where}: key {bad[0]!r} has a value of the wrong type or a non-finite number '
                           f'({rec[bad[0]]!r:.60})')
     # the tables print the stored mF1 and F: they must be what the record's own F1 matrix gives (Eqs. 21-22),
-    # so a hand-edited number cannot reach a table (1e-6: a file rounded to 6 decimals passes; tables print 4)
+    # so a hand-edited number cannot reach a table (2e-6: a file whose matrix and numbers are rounded to 6
+    # decimals passes, F then being off by up to 1.5e-6; tables print 4 decimals of a fraction)
     matrix = np.array(f1, dtype=np.float64)
     derived = {'mf1': cl_scores.mean_f1(matrix),
                'forgetting': cl_scores.forgetting(matrix) if len(f1) > 1 else 0.0}
     for key, value in derived.items():
-        if abs(rec.get(key, 0.0) - value) > 1e-6:
-            raise RecordError(f'{where}: key {key!r} is {rec.get(key, 0.0):.6f}, but its F1 matrix gives {value:.6f}')
+        if abs(rec[key] - value) > 2e-6:
+            raise RecordError(f'{where}: key {key!r} is {rec[key]:.6f}, but its F1 matrix gives {value:.6f}')
 
 
 def load_records(roots: list[Path]) -> list[dict]:
