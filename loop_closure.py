@@ -352,12 +352,16 @@ class LoopDetector:
         added scan; `track`: the same per scan given to track, when there were any."""
         per = {}
         if self.timings:
-            per = {s: np.array([t[s] for t in self.timings]) for s in STAGES}
+            per = self._timing_columns()
             per['query'] = sum(per[s] for s in QUERY_STAGES)
         if self.track_s:
             per['track'] = np.array(self.track_s)
         return {s: {'p50_ms': 1e3 * float(np.percentile(v, 50)), 'p95_ms': 1e3 * float(np.percentile(v, 95)),
                     'max_ms': 1e3 * float(v.max())} for s, v in per.items()}
+
+    def _timing_columns(self) -> dict:
+        """Stage -> (scans added,) float64 wall seconds: the columns of `timings`."""
+        return {s: np.array([t[s] for t in self.timings], dtype=np.float64) for s in STAGES}
 
     def lag(self) -> dict:
         """How far learning is behind the stream: frames queued and age of the oldest queued frame at each add
@@ -399,7 +403,7 @@ class LoopDetector:
             state = {'format': FORMAT, 'config': self.cfg, 'query_model': self.query_model.state_dict(),
                      'db': self.db.state_dict(), 'last_pose': self.last_pose, 'stamp': self._stamp,
                      'closed': self.closed, 'closures': _closures_state(self.closures),
-                     'timings': {s: np.array([t[s] for t in self.timings], dtype=np.float64) for s in STAGES},
+                     'timings': self._timing_columns(),
                      'track_s': np.array(self.track_s, dtype=np.float64),
                      'session': [self.session, self.first_id], 'rng': self.rng.bit_generator.state,
                      'torch_rng': torch.get_rng_state(),
