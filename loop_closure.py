@@ -24,7 +24,7 @@ The network, its BEV geometry and the protocol's data come from the checkpoint (
 the method, memories and online settings never do (they belong to the run that wrote it): configs/default.yaml,
 then the config files and key=value words given to from_checkpoint, set them (its loop_closure block here).
 `latency()` gives per-stage percentiles of the wall time per scan; `lag()` how far the background learner is
-behind the stream.
+behind the stream; both over the last loop_closure.report_window scans (utils.window: memory that stops growing).
 """
 from __future__ import annotations
 
@@ -51,6 +51,7 @@ from slam.yaw import relative_yaw
 from utils.config import ConfigError, checkpoint_config, load_config, origin, split_args, stored_config
 from utils.io import CheckpointError, atomic_torch_save, torch_load
 from utils.runtime import resolve_device
+from utils.window import Window
 
 STAGES = ('odometry', 'bev', 'descriptor', 'search', 'verification', 'learning')
 QUERY_STAGES = ('bev', 'descriptor', 'search')  # the query latency of the issue's target
@@ -160,8 +161,9 @@ class LoopDetector:
         size = 2 * round(bev['range_m'] / bev['pixel_m']) + 1
         self.db = Database(self.query_model.descriptor_dim, size)
         self.closures: list[Closure] = []
-        self.timings: list[dict] = []  # per added scan: stage -> wall seconds
-        self.track_s: list[float] = []  # per tracked scan (track): wall seconds of its odometry
+        window = self.lc['report_window']
+        self.timings = Window(STAGES, window)  # per added scan: wall seconds of each stage
+        self.track_s = Window(('seconds',), window)  # per tracked scan (track): wall seconds of its odometry
         self.closed = False  # close() ended the session: add and track wait for new_session
         self._lock = threading.Lock()  # query network and database descriptors change together (publish)
         self._odometry = None
@@ -178,7 +180,8 @@ class LoopDetector:
             self.method = get_method(cfg['method']['name'])(model, cfg, (size, size), self.device, self.rng)
             self.method.begin_env(0)
             self.learner = OnlineLearner(self.method, self.lc['learning'], cfg['ocl']['stream_batch'],
-                                         self.lc['publish_every'], self.lc['max_lag_frames'], self._publish)
+                                         self.lc['publish_every'], self.lc['max_lag_frames'], self._publish,
+                                         window)
 
     # ---- construction ----
     @classmethod
@@ -259,7 +262,6 @@ class LoopDetector:
         """Add one scan ((M, >=3) sensor-frame points, stamp s, optional (4, 4) world <- sensor pose) and return
         its closures with earlier scans, nearest first: the accepted top-k candidates, each marked verified
         or not."""
-        t = {}
         t0 = time.perf_counter()
         pose = self.last_pose = self._pose(points, stamp, pose)
         t1 = time.perf_counter()
@@ -276,7 +278,6 @@ class LoopDetector:
             closures = [self._closure(qid, stamp, image, scan, m, d) for m, d in candidates]
             self.db.append(q, image, stamp, pose, scan)
         t5 = time.perf_counter()
-        t.update(odometry=t1 - t0, bev=t2 - t1, descriptor=t3 - t2, search=t4 - t3, verification=t5 - t4)
         self.closures += closures
         if self.learner is not None:  # after the answer: learning never delays this query
             query = Frame(index=self.first_id + qid, image=image, position=pose[:3, 3].copy(), time=float(stamp),
@@ -285,8 +286,7 @@ class LoopDetector:
             loops = [(query, self._placed_match(c, pose)) for c in closures
                      if c.verified and c.pose is not None and self.lc['learn_loops']]
             self.learner.submit(query, loops)
-        t['learning'] = time.perf_counter() - t5
-        self.timings.append(t)
+        self.timings.append(t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, time.perf_counter() - t5)  # STAGES
         return closures
 
     def _search(self, q: np.ndarray, stamp: float) -> list[tuple[int, float]]:
@@ -349,29 +349,32 @@ class LoopDetector:
     # ---- reports ----
     def latency(self) -> dict:
         """Per stage of add (and `query` = BEV + descriptor + search): p50 / p95 / max wall milliseconds per
-        added scan; `track`: the same per scan given to track, when there were any."""
+        added scan; `track`: the same per scan given to track, when there were any (the last
+        loop_closure.report_window scans of each)."""
         per = {}
-        if self.timings:
+        if len(self.timings):
             per = self._timing_columns()
             per['query'] = sum(per[s] for s in QUERY_STAGES)
-        if self.track_s:
-            per['track'] = np.array(self.track_s)
+        if len(self.track_s):
+            per['track'] = self.track_s.column('seconds')
         return {s: {'p50_ms': 1e3 * float(np.percentile(v, 50)), 'p95_ms': 1e3 * float(np.percentile(v, 95)),
                     'max_ms': 1e3 * float(v.max())} for s, v in per.items()}
 
     def _timing_columns(self) -> dict:
-        """Stage -> (scans added,) float64 wall seconds: the columns of `timings`."""
-        return {s: np.array([t[s] for t in self.timings], dtype=np.float64) for s in STAGES}
+        """Stage -> (scans in the window,) float64 wall seconds: the columns of `timings`."""
+        rows = self.timings.rows()
+        return {s: rows[:, i] for i, s in enumerate(STAGES)}
 
     def lag(self) -> dict:
         """How far learning is behind the stream: frames queued and age of the oldest queued frame at each add
-        (background mode), frames learned and skipped, and learning seconds per frame."""
+        (background mode) and learning seconds per frame, over the last loop_closure.report_window of each;
+        frames learned and skipped since the start."""
         if self.learner is None:
             return {}
         lr = self.learner
-        frames = np.array([f for f, _ in lr.lag]) if lr.lag else np.zeros(1)
-        seconds = np.array([s for _, s in lr.lag]) if lr.lag else np.zeros(1)
-        learn = np.array(lr.learn_s) if lr.learn_s else np.zeros(1)
+        behind = lr.lag.rows() if len(lr.lag) else np.zeros((1, 2))
+        frames, seconds = behind[:, 0], behind[:, 1]
+        learn = lr.learn_s.column('seconds') if len(lr.learn_s) else np.zeros(1)
         return {'mode': lr.mode, 'learned': lr.learned, 'skipped': lr.skipped, 'loop_pairs': lr.loop_pairs,
                 'publishes': lr.publishes, 'steps': self.method.steps,
                 'frames_behind_p95': float(np.percentile(frames, 95)), 'frames_behind_max': int(frames.max()),
@@ -404,7 +407,7 @@ class LoopDetector:
                      'db': self.db.state_dict(), 'last_pose': self.last_pose, 'stamp': self._stamp,
                      'closed': self.closed, 'closures': _closures_state(self.closures),
                      'timings': self._timing_columns(),
-                     'track_s': np.array(self.track_s, dtype=np.float64),
+                     'track_s': self.track_s.column('seconds'),
                      'session': [self.session, self.first_id], 'rng': self.rng.bit_generator.state,
                      'torch_rng': torch.get_rng_state(),
                      'odometry': self._odometry.state_dict() if self._odometry is not None else {},
@@ -431,9 +434,9 @@ class LoopDetector:
         detector.closed = bool(sd.get('closed', False))
         detector.closures = _closures_of(numpy_tree(sd['closures'])) if 'closures' in sd else []
         timings = numpy_tree(sd.get('timings', {}))
-        detector.timings = [dict(zip(STAGES, row)) for row in zip(*(timings[s].tolist() for s in STAGES))] \
-            if timings else []
-        detector.track_s = np.asarray(numpy_tree(sd.get('track_s', [])), dtype=np.float64).tolist()
+        if timings:  # stage -> column, as _timing_columns gives them
+            detector.timings.load_state_dict({'columns': STAGES, 'rows': np.stack([timings[s] for s in STAGES], 1)})
+        detector.track_s.load_state_dict({'columns': ('seconds',), 'rows': numpy_tree(sd.get('track_s', []))})
         odometry = sd.get('odometry')
         if odometry or detector._odometry is not None:  # a file without KISS-ICP's state restarts at the last pose
             detector._odometry = detector._make_odometry(detector.last_pose)

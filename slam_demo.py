@@ -328,14 +328,15 @@ def main(argv=None) -> None:
                 if lag is None:
                     print(f'replaying {seq.name} at 10 Hz with background learning ...', flush=True)
                     lag = paced_lag(ckpt, config, seq, odom)
-        latency += online.timings
+        latency.append(online.timings.rows())  # (scans, STAGES) s
         online.close()
         for k, v in per.items():
             if v:
                 rows[k][env] = mean_row(v)
 
     # ==== report ====
-    per_stage = {s: 1e3 * np.array([t[s] for t in latency]) for s in STAGES}
+    times = np.concatenate(latency)
+    per_stage = {s: 1e3 * times[:, i] for i, s in enumerate(STAGES)}
     per_stage['query (BEV + descriptor + search)'] = sum(per_stage[s] for s in ('bev', 'descriptor', 'search'))
     plot(out / 'trajectories.png', panels)
     record = {

@@ -41,9 +41,10 @@ def query_latency(queries: int, rng: np.random.Generator) -> dict:
     for i in range(DATABASE):
         det.db.append(z[i], image, 0.1 * i, np.eye(4), np.zeros((0, 3), np.float32))
     scans = [hdl64_like_scan(SCAN_POINTS, rng) for _ in range(4)]
-    for k in range(queries + 3):  # 3 warm-up queries
+    for k in range(queries + 3):
+        if k == 3:
+            det.timings.clear()  # 3 warm-up queries
         det.add(scans[k % 4], 0.1 * (DATABASE + k), np.eye(4))
-    det.timings = det.timings[3:]
     lat = det.latency()
     keep = ('bev', 'descriptor', 'search', 'query')
     return {'database_frames': DATABASE, 'scan_points': SCAN_POINTS, 'queries': queries,

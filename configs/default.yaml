@@ -137,6 +137,8 @@ loop_closure:                # loop_closure.py / slam_demo.py: online loop detec
   publish_every: 10          # int >= 1, optimiser steps; the query network takes the learner's weights this
                              # often and the database is re-embedded with them
   max_lag_frames: 50         # int >= 1; frames the background learner may have queued; later ones are skipped
+  report_window: 100000      # int >= 1, scans; latency() and lag() cover the last this many (memory that stops
+                             # growing: 80 bytes per scan; 100 000 is 2.8 h at 10 Hz)
   verify:                    # geometric verification: point-to-point ICP of the two scans (slam/icp.py)
     enabled: true            # bool; off: every accepted candidate counts as verified, and none is learnt as a loop
     voxel_m: 1.0             # float > 0, m; voxel size of the stored scans

@@ -27,6 +27,7 @@ import numpy as np
 
 from datasets.stream import Frame
 from memory.items import Items
+from utils.window import Window
 
 _FLUSH = object()  # a queue entry: the worker learns its pending partial batch (OnlineLearner.flush)
 
@@ -58,15 +59,17 @@ class OnlineLearner:
     (the detector then copies the weights to its query network and re-embeds its database)."""
 
     def __init__(self, method, mode: str, stream_batch: int, publish_every: int, max_lag_frames: int,
-                 publish: Callable[[], None]):
+                 publish: Callable[[], None], window: int):
         self.method, self.mode, self.stream_batch = method, mode, stream_batch
         self.publish_every, self.publish = publish_every, publish
         self.loops = VerifiedLoops()
         method.loop_gate = self.loops
         self.pending: list[Frame] = []  # the stream batch being gathered (consecutive frame indices)
         self.learned = self.skipped = self.loop_pairs = self.publishes = 0
-        self.learn_s: list[float] = []  # wall seconds of learning per frame learned (batch time / batch size)
-        self.lag: list[tuple[int, float]] = []  # per submitted frame: (frames queued, age of the oldest, s)
+        # the last `window` frames (utils.window): wall seconds of learning per frame learned (batch time / batch
+        # size), and per submitted frame (background mode) the frames queued and the age of the oldest, s
+        self.learn_s = Window(('seconds',), window)
+        self.lag = Window(('frames', 'seconds'), window)
         self._queue: queue.Queue = queue.Queue(maxsize=max_lag_frames)
         self._error: BaseException | None = None
         self._worker = None
@@ -88,7 +91,7 @@ class OnlineLearner:
         now = time.perf_counter()
         with self._queue.mutex:  # the worker pops under this lock
             pending = list(self._queue.queue)
-        self.lag.append((len(pending), now - pending[0][2] if pending else 0.0))
+        self.lag.append(len(pending), now - pending[0][2] if pending else 0.0)
         try:
             self._queue.put_nowait((frame, loop_pairs, time.perf_counter()))
         except queue.Full:
@@ -184,8 +187,7 @@ class OnlineLearner:
         return {'pending': [{'index': f.index, 'image': f.image, 'position': f.position, 'time': f.time,
                              'env': f.env} for f in self.pending],
                 'loops': self.loops.keys, 'counts': [self.learned, self.skipped, self.loop_pairs, self.publishes],
-                'lag': np.array(self.lag, dtype=np.float64).reshape(-1, 2),
-                'learn_s': np.array(self.learn_s, dtype=np.float64)}
+                'lag': self.lag.rows(), 'learn_s': self.learn_s.column('seconds')}
 
     def load_state_dict(self, sd: dict) -> None:
         self.pending = [Frame(index=int(f['index']), image=np.asarray(f['image'], dtype=np.uint8),
@@ -194,5 +196,5 @@ class OnlineLearner:
         self.loops.keys = np.asarray(sd['loops'], dtype=np.int64)
         self.learned, self.skipped, self.loop_pairs, self.publishes = (int(v) for v in sd['counts'])
         # files saved before the lag was kept have none: lag() then covers the frames since the load
-        self.lag = [(int(f), float(s)) for f, s in np.asarray(sd.get('lag', np.zeros((0, 2)))).reshape(-1, 2)]
-        self.learn_s = [float(v) for v in np.asarray(sd.get('learn_s', []))]
+        self.lag.load_state_dict({'columns': self.lag.columns, 'rows': sd.get('lag', np.zeros((0, 2)))})
+        self.learn_s.load_state_dict({'columns': ('seconds',), 'rows': sd.get('learn_s', [])})

@@ -87,7 +87,8 @@ def test_save_and_load_continue_with_the_same_closures(ckpt, scans, tmp_path):
     full = lambda c: (c.query_id, c.match_id, c.query_stamp, c.match_stamp, c.distance, c.yaw_deg,  # noqa: E731
                       c.verified, c.fitness, c.rmse_m, None if c.pose is None else c.pose.tolist())
     assert [full(c) for c in resumed.closures] == [full(c) for c in first.closures] and first.closures
-    assert resumed.timings == first.timings and len(first.timings) == cut and resumed.lag() == first.lag()
+    assert np.array_equal(resumed.timings.rows(), first.timings.rows()) and len(first.timings) == cut
+    assert resumed.lag() == first.lag()
     rest = feed(resumed, scans, range(cut, n))
     key = lambda per: [(c.query_id, c.match_id, c.verified) for c in per]  # noqa: E731
     assert [key(p) for p in whole[cut:]] == [key(p) for p in rest] and any(rest)
@@ -99,6 +100,20 @@ def test_save_and_load_continue_with_the_same_closures(ckpt, scans, tmp_path):
     assert resumed.method.steps == uninterrupted.method.steps  # the pending frame was learnt, in its batch
     for a, b in zip(resumed.method.model.parameters(), uninterrupted.method.model.parameters()):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+
+
+def test_latency_and_lag_cover_the_last_report_window_scans(ckpt, scans, tmp_path):
+    """A detector runs for days: its per-scan timings and the learner's per-frame seconds keep the last
+    loop_closure.report_window scans, not every scan, and a save and load keep that window."""
+    det = detector(ckpt, 'loop_closure.learning=sync', 'loop_closure.report_window=4')
+    feed(det, scans, range(7))
+    assert det.db.size == 7 and len(det.timings) == 4 and len(det.learner.learn_s) == 4
+    det.save(tmp_path / 'det.pth')
+    resumed = LoopDetector.load(tmp_path / 'det.pth')
+    np.testing.assert_array_equal(resumed.timings.rows(), det.timings.rows())
+    assert resumed.latency() == det.latency() and resumed.lag() == det.lag()
+    feed(resumed, scans, range(7, 9))
+    np.testing.assert_array_equal(resumed.timings.rows()[:2], det.timings.rows()[2:])  # the two oldest went
 
 
 def test_a_detector_saved_before_a_new_config_key_loads_with_its_default(ckpt, scans, tmp_path):
@@ -116,8 +131,8 @@ def test_a_detector_saved_before_a_new_config_key_loads_with_its_default(ckpt, s
     torch.save(sd, tmp_path / 'old.pth')
     old = LoopDetector.load(tmp_path / 'old.pth')
     assert old.cfg['loop_closure']['kiss_icp']['max_points_per_voxel'] == 20
-    assert (old.closures, old.timings, old.track_s, old.closed, old._stamp) == ([], [], [], False, None)
-    assert old.learner.lag == [] and old.learner.learned == 3 and old.lag()['learn_ms_per_frame_mean'] == 0.0
+    assert (old.closures, len(old.timings), len(old.track_s), old.closed, old._stamp) == ([], 0, 0, False, None)
+    assert len(old.learner.lag) == 0 and old.learner.learned == 3 and old.lag()['learn_ms_per_frame_mean'] == 0.0
     feed(old, scans, range(3, 5))  # and goes on
     sd['config']['loop_closure']['retired_key'] = 1
     torch.save(sd, tmp_path / 'alien.pth')
@@ -507,7 +522,7 @@ def test_track_moves_the_odometry_and_stores_nothing(ckpt, scans, tmp_path):
     resumed = LoopDetector.load(tmp_path / 'det.pth')
     with pytest.raises(ValueError, match='LoopDetector.add: stamp 0.5 s precedes the previous scan.s 0.6 s'):
         resumed.add(points[1], 0.5)  # the tracked scan's stamp, kept in the file, not the database's 0.4 s
-    assert resumed.track_s == det.track_s and len(resumed.timings) == 2
+    assert np.array_equal(resumed.track_s.rows(), det.track_s.rows()) and len(resumed.timings) == 2
     given = detector(ckpt, 'loop_closure.learning=frozen')
     with pytest.raises(ValueError, match='LoopDetector.track: no pose given and loop_closure.odometry is given'):
         given.track(points[0], 0.0)

@@ -207,7 +207,7 @@ RANGES = {
     '*.environments.*.eval.exclusion_s': '>= 0', '*.environments.*.eval.min_support': '>= 1',
     'loop_closure.exclusion_s': '>= 0', 'loop_closure.threshold': '>= 0', 'loop_closure.top_k': '>= 1',
     'loop_closure.kiss_icp.*': '> 0', 'loop_closure.publish_every': '>= 1',
-    'loop_closure.max_lag_frames': '>= 1',
+    'loop_closure.max_lag_frames': '>= 1', 'loop_closure.report_window': '>= 1',
     'loop_closure.verify.voxel_m': '> 0', 'loop_closure.verify.max_range_m': '> 0',
     'loop_closure.verify.ground_m': '>= 0', 'loop_closure.verify.max_points': '>= 3',
     'loop_closure.verify.iterations': '>= 1',
