@@ -169,8 +169,8 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
               'written would go unseen', file=sys.stderr)
     elif then != now:
         moved = ', '.join(f'{k}: {a} -> {b}' for k, a, b in _differences(then, now))
-        raise CheckpointError(f'{last}: its environments\' data came from another world generator or loader '
-                              f'version ({moved}); rerun without --resume in a new run_dir (in a sweep: '
+        raise CheckpointError(f'{last}: its environments\' data came from another data root, world generator or '
+                              f'loader version ({moved}); rerun without --resume in a new run_dir (in a sweep: '
                               'sweep.py --clean removes the unfinished runs)')
     if stored['num_threads'] != cfg['num_threads']:  # allowed (another machine), but not without a word
         print(f'note: {last} ran with num_threads={stored["num_threads"]}, resumed with {cfg["num_threads"]}: '

@@ -77,10 +77,12 @@ def synthetic_source(cfg: dict) -> dict:
 def data_record(cfg: dict, names: list[str]) -> dict:
     """What the raw data of environments `names` are, beyond the config: the synthetic world's settings and
     generator version, or the data root and each real loader's version (a later commit may change either
-    under the same config; checkpoints keep this to refuse a resume across such a change)."""
+    under the same config; checkpoints keep this to refuse a resume across such a change). A relative data root
+    is resolved as the BEV caches resolve it: from another working directory it names other files."""
     if cfg['protocol'] == 'synthetic':
         return synthetic_source(cfg)
-    return {'root': cfg[cfg['protocol']]['data_root'], 'loaders': loader_versions(cfg, names)}
+    root = cfg[cfg['protocol']]['data_root']
+    return {'root': str(Path(root).resolve()) if root else '', 'loaders': loader_versions(cfg, names)}
 
 
 def offline_model_settings(cfg: dict) -> dict:

@@ -664,9 +664,33 @@ def test_resume_refuses_a_checkpoint_of_another_world_generator(tmp_path, capsys
         assert ('holds no data record' in capsys.readouterr().err) == (record is None)  # said, not refused
     torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
                 'data': {**data, 'generator': data['generator'] - 1}}, last)
-    with pytest.raises(CheckpointError, match=rf"last.pth: its environments' data came from another world generator "
-                                              rf"or loader version \(generator: {data['generator'] - 1} -> "
+    with pytest.raises(CheckpointError, match=rf"last.pth: its environments' data came from another data root, world "
+                                              rf"generator or loader version \(generator: {data['generator'] - 1} -> "
                                               rf"{data['generator']}\); rerun without --resume"):
+        run_ocl.check_before_work(cfg, resume=True)
+
+
+def test_resume_refuses_a_relative_data_root_read_from_another_working_directory(tmp_path, monkeypatch):
+    """real.data_root=data names <cwd>/data: the data record keeps the resolved folder, so a resume from
+    another directory (other files under the same words) is refused, and the offline model's key differs."""
+    import run_ocl
+    from datasets.protocol import data_record, environment_names, offline_model_settings
+    from utils.config import load_config
+    from utils.io import CheckpointError
+    cfg = load_config(['configs/debug.yaml'], [f'run_dir={tmp_path / "run"}', 'protocol=real', 'real.data_root=data'])
+    (tmp_path / 'a').mkdir()
+    (tmp_path / 'b').mkdir()
+    monkeypatch.chdir(tmp_path / 'a')
+    data, key = data_record(cfg, environment_names(cfg)), offline_model_settings(cfg)
+    assert data['root'] == str((tmp_path / 'a' / 'data').resolve())
+    last = tmp_path / 'run' / 'checkpoints' / 'last.pth'
+    last.parent.mkdir(parents=True)
+    torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
+                'data': data}, last)
+    monkeypatch.chdir(tmp_path / 'b')
+    assert offline_model_settings(cfg) != key
+    with pytest.raises(CheckpointError, match=r"another data root, world generator or loader version \(root: .*a/data -> "
+                                              r".*b/data\)"):
         run_ocl.check_before_work(cfg, resume=True)
 
 
