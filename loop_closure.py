@@ -435,8 +435,10 @@ class LoopDetector:
         detector.closures = _closures_of(numpy_tree(sd['closures'])) if 'closures' in sd else []
         timings = numpy_tree(sd.get('timings', {}))
         if timings:  # stage -> column, as _timing_columns gives them
-            detector.timings.load_state_dict({'columns': STAGES, 'rows': np.stack([timings[s] for s in STAGES], 1)})
-        detector.track_s.load_state_dict({'columns': ('seconds',), 'rows': numpy_tree(sd.get('track_s', []))})
+            detector.timings.load_state_dict({'columns': STAGES, 'rows': np.stack([timings[s] for s in STAGES], 1)},
+                                             f'{path}: timings')
+        detector.track_s.load_state_dict({'columns': ('seconds',), 'rows': numpy_tree(sd.get('track_s', []))},
+                                         f'{path}: track_s')
         odometry = sd.get('odometry')
         if odometry or detector._odometry is not None:  # a file without KISS-ICP's state restarts at the last pose
             detector._odometry = detector._make_odometry(detector.last_pose)

@@ -34,8 +34,8 @@ import yaml
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import (data_record, environment_names, load_environments, load_scan_contexts,
-                               offline_model_settings, real_roots)
+from datasets.protocol import (comparable_data, data_record, environment_names, load_environments,
+                               load_scan_contexts, offline_model_settings, real_roots)
 from datasets.stream import Stream
 from methods import REFERENCE_ROWS, get_method
 from models.bevplace import build_model, check_initial_weights, load_weights, set_precision
@@ -164,6 +164,7 @@ def check_before_work(cfg: dict, resume: bool) -> dict | None:
     # the config cannot show a new world generator or loader version: the checkpoint's data record can (none in
     # checkpoints written before it was kept)
     then, now = state.get('data'), data_record(cfg, environment_names(cfg))
+    then = None if then is None else comparable_data(then)
     if then is None:
         print(f'note: {last} holds no data record: a world generator or loader version changed since it was '
               'written would go unseen', file=sys.stderr)

@@ -32,7 +32,8 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import metrics
-from datasets.protocol import environment_names, load_environments, offline_model_settings, real_roots
+from datasets.protocol import (comparable_data, environment_names, load_environments, offline_model_settings,
+                               real_roots)
 from models.bev import to_network_input
 from models.bevplace import (build_model, check_initial_weights, init_netvlad_kmeans, load_torchvision_resnet34,
                              load_weights)
@@ -127,8 +128,9 @@ def check_resume(cfg: dict, stored: dict | None, ckpt_path: Path, stored_data: d
     follow); the online settings do not count: runs of every method and seed share one offline model.
 
     stored_data: the checkpoint's own record of its raw data (offline_model_settings' 'data': world settings
-    and generator version, or the loader versions), since the stored config alone cannot show that a later
-    commit changed the generator or a loader; None for checkpoints written before it was recorded."""
+    and generator version, or the data root and loader versions), since the stored config alone cannot show
+    that a later commit changed the generator or a loader, nor from which working directory a relative root
+    was read; None for checkpoints written before it was recorded."""
     if not isinstance(stored, dict):
         return
     try:
@@ -144,8 +146,9 @@ def check_resume(cfg: dict, stored: dict | None, ckpt_path: Path, stored_data: d
         return s
     now, then = comparable(cfg), comparable(stored)
     if stored_data is not None:
-        then['data'] = stored_data
-    changed = sorted(k if k != 'data' else 'data (its settings, or a new world generator or loader version)'
+        then['data'] = comparable_data(stored_data)
+    changed = sorted(k if k != 'data' else 'data (its settings, or another data root, world generator or loader '
+                     'version)'
                      for k in now if now[k] != then[k])
     if changed:
         raise ConfigError(f'{ckpt_path}: --resume with a different config (changed: {", ".join(changed)}); use '

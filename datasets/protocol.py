@@ -9,6 +9,7 @@ datasets are read by their native-format loaders. Either way every sequence goes
 from __future__ import annotations
 
 import importlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,12 +78,19 @@ def synthetic_source(cfg: dict) -> dict:
 def data_record(cfg: dict, names: list[str]) -> dict:
     """What the raw data of environments `names` are, beyond the config: the synthetic world's settings and
     generator version, or the data root and each real loader's version (a later commit may change either
-    under the same config; checkpoints keep this to refuse a resume across such a change). A relative data root
-    is resolved as the BEV caches resolve it: from another working directory it names other files."""
+    under the same config; checkpoints keep this to refuse a resume across such a change). The data root is
+    made absolute (os.path.abspath: a relative one names other files from another working directory; an
+    absolute one keeps its words, links unresolved, so its offline model's key is what it was)."""
     if cfg['protocol'] == 'synthetic':
         return synthetic_source(cfg)
-    root = cfg[cfg['protocol']]['data_root']
-    return {'root': str(Path(root).resolve()) if root else '', 'loaders': loader_versions(cfg, names)}
+    return comparable_data({'root': cfg[cfg['protocol']]['data_root'], 'loaders': loader_versions(cfg, names)})
+
+
+def comparable_data(record: dict) -> dict:
+    """A data record with its root made absolute as data_record makes it: a checkpoint written before the root
+    was (a relative root, as typed) then compares as it did, read from the working directory it resumes in."""
+    root = record.get('root')
+    return {**record, 'root': os.path.abspath(root)} if isinstance(root, str) and root else record
 
 
 def offline_model_settings(cfg: dict) -> dict:

@@ -99,7 +99,8 @@ def test_offline_resume_refuses_a_checkpoint_of_an_older_world_generator(tmp_pat
     train_offline.check_resume(cfg, copy.deepcopy(cfg), tmp_path / 'checkpoint.pth', None)  # an older checkpoint
     old = {**data, 'generator': data['generator'] - 1}
     with pytest.raises(ConfigError, match=r'checkpoint.pth: --resume with a different config \(changed: data '
-                                          r'\(its settings, or a new world generator or loader version\)\)'):
+                                          r'\(its settings, or another data root, world generator or loader '
+                                          r'version\)\)'):
         train_offline.check_resume(cfg, copy.deepcopy(cfg), tmp_path / 'checkpoint.pth', old)
 
 
@@ -671,27 +672,40 @@ def test_resume_refuses_a_checkpoint_of_another_world_generator(tmp_path, capsys
 
 
 def test_resume_refuses_a_relative_data_root_read_from_another_working_directory(tmp_path, monkeypatch):
-    """real.data_root=data names <cwd>/data: the data record keeps the resolved folder, so a resume from
-    another directory (other files under the same words) is refused, and the offline model's key differs."""
+    """real.data_root=data names <cwd>/data: the data record keeps it absolute, so a resume from another
+    directory (other files under the same words) is refused by run_ocl and train_offline, and the offline
+    model's key differs; a checkpoint that kept the root as typed (before it was made absolute) resumes from
+    its own directory, as it did; an absolute root keeps its words (and so its offline model's key)."""
+    import copy
     import run_ocl
+    import train_offline
     from datasets.protocol import data_record, environment_names, offline_model_settings
-    from utils.config import load_config
+    from utils.config import ConfigError, load_config
     from utils.io import CheckpointError
     cfg = load_config(['configs/debug.yaml'], [f'run_dir={tmp_path / "run"}', 'protocol=real', 'real.data_root=data'])
     (tmp_path / 'a').mkdir()
     (tmp_path / 'b').mkdir()
     monkeypatch.chdir(tmp_path / 'a')
     data, key = data_record(cfg, environment_names(cfg)), offline_model_settings(cfg)
-    assert data['root'] == str((tmp_path / 'a' / 'data').resolve())
+    assert data['root'] == str(tmp_path / 'a' / 'data')
     last = tmp_path / 'run' / 'checkpoints' / 'last.pth'
     last.parent.mkdir(parents=True)
-    torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
-                'data': data}, last)
+    for root in (data['root'], 'data'):  # as written now, and as written before (the root as typed)
+        torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
+                    'data': {**data, 'root': root}}, last)
+        run_ocl.check_before_work(cfg, resume=True)
+        train_offline.check_resume(cfg, copy.deepcopy(cfg), last, {**key['data'], 'root': root})
     monkeypatch.chdir(tmp_path / 'b')
     assert offline_model_settings(cfg) != key
-    with pytest.raises(CheckpointError, match=r"another data root, world generator or loader version \(root: .*a/data -> "
-                                              r".*b/data\)"):
+    torch.save({'format': run_ocl.CHECKPOINT_FORMAT, 'method': {}, 'rng': {}, 'progress': {}, 'config': cfg,
+                'data': data}, last)
+    with pytest.raises(CheckpointError, match=r"another data root, world generator or loader version \(root: .*a/data "
+                                              r"-> .*b/data\)"):
         run_ocl.check_before_work(cfg, resume=True)
+    with pytest.raises(ConfigError, match=r'changed: data \(its settings, or another data root'):
+        train_offline.check_resume(cfg, copy.deepcopy(cfg), last, key['data'])
+    absolute = load_config([str(REPO / 'configs/debug.yaml')], ['protocol=real', 'real.data_root=/data/x'])
+    assert data_record(absolute, environment_names(absolute))['root'] == '/data/x'
 
 
 def test_a_run_finished_by_another_process_while_this_one_waited_for_the_folder(tmp_path, monkeypatch, capsys):
